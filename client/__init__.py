@@ -1,0 +1,1 @@
+"""Robot-side client for ricl-serve: numpy, msgpack, websockets and httpx only (no torch)."""

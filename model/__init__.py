@@ -1,0 +1,1 @@
+"""The RICL-VLA: encoders, FAST tokenizer, transformer, action interpolation, training."""

@@ -1,0 +1,1 @@
+"""Per-task demo storage, embeddings, FAISS index and k-NN queries."""

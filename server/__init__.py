@@ -1,0 +1,1 @@
+"""FastAPI app (server.app:app): REST, websocket, auth, settings, metrics."""

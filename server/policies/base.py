@@ -1,0 +1,56 @@
+"""The one policy contract every policy (retrieve-and-play, RICL, base VLA) implements.
+
+The server turns an observation into a ``Query`` (encoded images, state, prompt),
+retrieves ``num_neighbours`` neighbours from the task's buffer when the policy
+wants them, and calls ``infer_batch`` off the event loop. Policies are pure
+compute: no I/O, no knowledge of tasks, sockets or HTTP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Query:
+    features: np.ndarray  # (3 cameras [top, side, wrist], tokens, dim) float32
+    state: np.ndarray  # (8,) float32
+    prompt: str
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """One retrieved demo step, nearest first in a list."""
+
+    demo_id: str
+    step: int
+    distance: float  # L2 between top-image retrieval embeddings
+    actions: np.ndarray  # (horizon, 8) chunk from `step`, padded as RICL pads it
+    state: np.ndarray  # (8,)
+    features: np.ndarray  # (3, tokens, dim) float32
+    prompt: str
+
+
+@dataclass
+class PolicyResult:
+    actions: np.ndarray  # (horizon, 8) float32
+    info: dict[str, Any] = field(default_factory=dict)  # scalars and lists only (see wire docs)
+
+
+class Policy(Protocol):
+    name: str
+    num_neighbours: int  # 0: the policy never looks at a task's demos
+    horizon: int
+
+    def metadata(self) -> dict[str, Any]:
+        """What /v1/info and the websocket metadata frame say about this policy."""
+        ...
+
+    def infer_batch(
+        self, queries: list[Query], neighbours: list[list[Neighbour]]
+    ) -> list[PolicyResult]:
+        """One result per query; neighbours[i] are query i's, nearest first."""
+        ...

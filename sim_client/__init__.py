@@ -1,0 +1,1 @@
+"""The MuJoCo Franka simulation, task suite, experts, demo collection and evaluation."""
