@@ -37,13 +37,17 @@ class Demo:
 
 def _check_images(name: str, images: np.ndarray, length: int) -> None:
     if images.dtype != np.uint8:
-        raise DemoError(f"{name} must be uint8 (0-255), got {images.dtype}; convert with "
-                        f".astype(np.uint8) after scaling")
+        raise DemoError(
+            f"{name} must be uint8 (0-255), got {images.dtype}; convert with "
+            f".astype(np.uint8) after scaling"
+        )
     if images.ndim != 4 or images.shape[-1] != 3:
         raise DemoError(f"{name} must have shape (T, H, W, 3), got {images.shape}")
     if images.shape[0] != length:
-        raise DemoError(f"{name} has {images.shape[0]} steps but actions has {length}; "
-                        "every key needs the same number of steps T")
+        raise DemoError(
+            f"{name} has {images.shape[0]} steps but actions has {length}; "
+            "every key needs the same number of steps T"
+        )
     if min(images.shape[1:3]) < 8:
         raise DemoError(f"{name} frames are {images.shape[1]}x{images.shape[2]}; need >= 8x8")
 
@@ -83,8 +87,9 @@ def validate_demo(
     images = {"top": top_image, "side": side_image, "wrist": wrist_image}
     for camera, frames in images.items():
         _check_images(f"observation/{camera}_image", np.asarray(frames), length)
-    return Demo(np.asarray(top_image), np.asarray(side_image), np.asarray(wrist_image),
-                state, actions)
+    return Demo(
+        np.asarray(top_image), np.asarray(side_image), np.asarray(wrist_image), state, actions
+    )
 
 
 def action_chunk(actions: np.ndarray, step: int, horizon: int) -> np.ndarray:

@@ -27,18 +27,26 @@ class StepIndex:
         lengths = [len(e) for e in embeddings_per_demo]
         self.dim = embeddings_per_demo[0].shape[1] if embeddings_per_demo else 0
         self.demo_of_row = np.repeat(np.arange(len(lengths)), lengths)
-        self.step_of_row = np.concatenate([np.arange(n) for n in lengths]) if lengths else (
-            np.zeros(0, dtype=np.int64))
+        self.step_of_row = (
+            np.concatenate([np.arange(n) for n in lengths])
+            if lengths
+            else (np.zeros(0, dtype=np.int64))
+        )
         self._index = faiss.IndexFlatL2(max(self.dim, 1))
         if lengths:
-            self._index.add(np.ascontiguousarray(np.concatenate(embeddings_per_demo),
-                                                 dtype=np.float32))
+            self._index.add(
+                np.ascontiguousarray(np.concatenate(embeddings_per_demo), dtype=np.float32)
+            )
 
     def __len__(self) -> int:
         return self._index.ntotal
 
-    def search(self, queries: np.ndarray, k: int, exclude_demo: np.ndarray | None = None,
-               ) -> list[list[Hit]]:
+    def search(
+        self,
+        queries: np.ndarray,
+        k: int,
+        exclude_demo: np.ndarray | None = None,
+    ) -> list[list[Hit]]:
         """k nearest rows per query, nearest first; rows of `exclude_demo[i]` skipped for query i.
 
         Returns fewer than k hits only when the index holds fewer eligible rows.
@@ -62,8 +70,9 @@ class StepIndex:
                 demo = int(self.demo_of_row[row])
                 if exclude_demo is not None and demo == exclude_demo[i]:
                     continue
-                hits.append(Hit(int(row), demo, int(self.step_of_row[row]),
-                                float(np.sqrt(max(sq, 0.0)))))
+                hits.append(
+                    Hit(int(row), demo, int(self.step_of_row[row]), float(np.sqrt(max(sq, 0.0))))
+                )
                 if len(hits) == k:
                     break
             results.append(hits)

@@ -13,24 +13,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from retrieval_store.store import Neighbour
+
+__all__ = ["Neighbour", "Policy", "PolicyResult", "Query"]
+
 
 @dataclass(frozen=True)
 class Query:
     features: np.ndarray  # (3 cameras [top, side, wrist], tokens, dim) float32
     state: np.ndarray  # (8,) float32
-    prompt: str
-
-
-@dataclass(frozen=True)
-class Neighbour:
-    """One retrieved demo step, nearest first in a list."""
-
-    demo_id: str
-    step: int
-    distance: float  # L2 between top-image retrieval embeddings
-    actions: np.ndarray  # (horizon, 8) chunk from `step`, padded as RICL pads it
-    state: np.ndarray  # (8,)
-    features: np.ndarray  # (3, tokens, dim) float32
     prompt: str
 
 

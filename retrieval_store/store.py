@@ -1,0 +1,430 @@
+"""Per-task retrieval buffers on disk, with an in-memory snapshot per task for queries.
+
+Writers (task and demo changes) take the task's lock, write to disk atomically
+(staging directory + rename), then swap in a new immutable ``TaskBuffer``.
+Readers take whatever buffer is current: the old one or the new one, never a
+half-built one. See docs/DESIGN.md for the layout.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import shutil
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from retrieval_store.demo import CAMERAS, Demo, action_chunk
+from retrieval_store.encoder import ImageEncoder, retrieval_embedding
+from retrieval_store.images import resize_batch_with_pad
+from retrieval_store.index import StepIndex
+
+log = logging.getLogger("ricl.store")
+
+TASK_ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
+DEMO_ID_RE = re.compile(r"^demo-(\d{6})$")
+STAGING_PREFIX = ".staging-"
+TRASH_PREFIX = ".trash-"
+
+
+class StoreError(Exception):
+    """Base of the store's errors; messages are meant for the API's users."""
+
+
+class TaskNotFound(StoreError, KeyError):
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "task not found"
+
+
+class DemoNotFound(StoreError, KeyError):
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "demo not found"
+
+
+class InvalidTaskId(StoreError, ValueError):
+    pass
+
+
+class StoreFull(StoreError):
+    pass
+
+
+@dataclass(frozen=True)
+class TaskInfo:
+    task_id: str
+    prompt: str
+    description: str
+    created_at: float
+
+
+@dataclass(frozen=True)
+class StoredDemo:
+    demo_id: str
+    created_at: float
+    state: np.ndarray  # (T, 8) float32
+    actions: np.ndarray  # (T, 8) float32
+    features: np.ndarray  # (T, 3, tokens, dim) float16 (memory-mapped from disk)
+
+    @property
+    def steps(self) -> int:
+        return len(self.actions)
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """One retrieved demo step; lists of them are nearest first."""
+
+    demo_id: str
+    step: int
+    distance: float  # L2 between top-image retrieval embeddings
+    actions: np.ndarray  # (horizon, 8) chunk from `step`, padded as RICL pads it
+    state: np.ndarray  # (8,)
+    features: np.ndarray  # (3, tokens, dim) float32
+    prompt: str
+
+
+@dataclass(frozen=True)
+class TaskBuffer:
+    """An immutable snapshot of one task: its demos and the index over their top images."""
+
+    info: TaskInfo
+    demos: tuple[StoredDemo, ...]
+    index: StepIndex
+    horizon: int
+
+    @property
+    def num_steps(self) -> int:
+        return sum(d.steps for d in self.demos)
+
+    def query(self, embeddings: np.ndarray, k: int) -> list[list[Neighbour]]:
+        """k nearest demo steps for each (N, D) retrieval embedding, nearest first."""
+        return [
+            [self._neighbour(hit.demo, hit.step, hit.distance) for hit in hits]
+            for hits in self.index.search(embeddings, k)
+        ]
+
+    def _neighbour(self, demo_pos: int, step: int, distance: float) -> Neighbour:
+        demo = self.demos[demo_pos]
+        return Neighbour(
+            demo_id=demo.demo_id,
+            step=step,
+            distance=distance,
+            actions=action_chunk(demo.actions, step, self.horizon),
+            state=demo.state[step].copy(),
+            features=np.asarray(demo.features[step], dtype=np.float32),
+            prompt=self.info.prompt,
+        )
+
+
+def _build_buffer(info: TaskInfo, demos: tuple[StoredDemo, ...], horizon: int) -> TaskBuffer:
+    top = CAMERAS.index("top")
+    embeddings = [retrieval_embedding(np.asarray(d.features[:, top])) for d in demos]
+    return TaskBuffer(info, demos, StepIndex(embeddings), horizon)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _write_json_atomic(path: Path, payload: dict) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    _write_file(tmp, json.dumps(payload, indent=2).encode())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+def _save_npy(path: Path, array: np.ndarray) -> None:
+    with open(path, "wb") as f:
+        np.save(f, array, allow_pickle=False)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def validate_task_id(task_id: str) -> str:
+    if not isinstance(task_id, str) or not TASK_ID_RE.match(task_id):
+        raise InvalidTaskId(
+            f"invalid task id {task_id!r}: use 1-64 characters of a-z, 0-9, '.', '_' or '-', "
+            "starting with a letter or digit (no slashes or spaces)"
+        )
+    return task_id
+
+
+class RetrievalStore:
+    """All tasks under ``root``; thread-safe. ``load()`` before use."""
+
+    def __init__(
+        self,
+        root: Path,
+        encoder: ImageEncoder,
+        horizon: int = 15,
+        max_tasks: int = 1000,
+        encode_batch: int = 16,
+    ) -> None:
+        self.root = Path(root)
+        self.tasks_dir = self.root / "tasks"
+        self.encoder = encoder
+        self.horizon = horizon
+        self.max_tasks = max_tasks
+        self.encode_batch = encode_batch
+        self._buffers: dict[str, TaskBuffer] = {}
+        self._registry_lock = threading.Lock()
+        self._task_locks: dict[str, threading.Lock] = {}
+
+    # ---- loading -------------------------------------------------------------------------
+
+    def load(self) -> None:
+        """Read every task from disk, dropping leftovers of interrupted writes."""
+        self.tasks_dir.mkdir(parents=True, exist_ok=True)
+        for entry in sorted(self.tasks_dir.iterdir()):
+            if entry.name.startswith((STAGING_PREFIX, TRASH_PREFIX)):
+                shutil.rmtree(entry, ignore_errors=True)
+                continue
+            if not entry.is_dir() or not TASK_ID_RE.match(entry.name):
+                continue
+            if not (entry / "task.json").exists():
+                log.warning("skipping %s: no task.json", entry)
+                continue
+            self._buffers[entry.name] = self._load_task(entry)
+        log.info("loaded %d tasks from %s", len(self._buffers), self.tasks_dir)
+
+    def _load_task(self, task_dir: Path) -> TaskBuffer:
+        meta = json.loads((task_dir / "task.json").read_text())
+        info = TaskInfo(
+            task_dir.name, meta["prompt"], meta.get("description", ""), meta.get("created_at", 0.0)
+        )
+        demos_dir = task_dir / "demos"
+        demos_dir.mkdir(exist_ok=True)
+        for leftover in task_dir.glob(f"{STAGING_PREFIX}*"):
+            shutil.rmtree(leftover, ignore_errors=True)
+        for leftover in demos_dir.glob(f"{TRASH_PREFIX}*"):
+            shutil.rmtree(leftover, ignore_errors=True)
+        demos = []
+        for demo_dir in sorted(p for p in demos_dir.iterdir() if DEMO_ID_RE.match(p.name)):
+            stored = self._load_demo(demo_dir)
+            if stored is not None:
+                demos.append(stored)
+        return _build_buffer(info, tuple(demos), self.horizon)
+
+    def _load_demo(self, demo_dir: Path) -> StoredDemo | None:
+        meta_path = demo_dir / "meta.json"
+        if not meta_path.exists():
+            log.warning("skipping %s: incomplete (no meta.json)", demo_dir)
+            return None
+        meta = json.loads(meta_path.read_text())
+        with np.load(demo_dir / "demo.npz", allow_pickle=False) as npz:
+            state, actions = npz["state"], npz["actions"]
+            if meta.get("encoder_id") != self.encoder.encoder_id:
+                log.info("re-embedding %s for encoder %s", demo_dir, self.encoder.encoder_id)
+                features = self._embed({c: npz[f"{c}_image"] for c in CAMERAS}, demo_dir.name)
+                self._replace_features(demo_dir, features, meta)
+        features = np.load(demo_dir / "features.npy", mmap_mode="r", allow_pickle=False)
+        return StoredDemo(demo_dir.name, meta.get("created_at", 0.0), state, actions, features)
+
+    def _replace_features(self, demo_dir: Path, features: np.ndarray, meta: dict) -> None:
+        tmp = demo_dir / f".features.{uuid.uuid4().hex}.tmp"
+        _save_npy(tmp, features)
+        os.replace(tmp, demo_dir / "features.npy")
+        _write_json_atomic(demo_dir / "meta.json", {**meta, "encoder_id": self.encoder.encoder_id})
+
+    # ---- reading -------------------------------------------------------------------------
+
+    def task_ids(self) -> list[str]:
+        return sorted(self._buffers)
+
+    def buffers(self) -> Iterator[TaskBuffer]:
+        for task_id in self.task_ids():
+            buffer = self._buffers.get(task_id)
+            if buffer is not None:
+                yield buffer
+
+    def get(self, task_id: str) -> TaskBuffer:
+        buffer = self._buffers.get(task_id)
+        if buffer is None:
+            raise TaskNotFound(f"unknown task {task_id!r}; create it with PUT /v1/tasks/{task_id}")
+        return buffer
+
+    def find_by_prompt(self, prompt: str) -> list[str]:
+        wanted = _normalise_prompt(prompt)
+        return [
+            b.info.task_id for b in self.buffers() if _normalise_prompt(b.info.prompt) == wanted
+        ]
+
+    def demo_images(self, task_id: str, demo_id: str, camera: str) -> np.ndarray:
+        """(T, S, S, 3) stored frames of one camera, read from disk."""
+        path = self.tasks_dir / task_id / "demos" / demo_id / "demo.npz"
+        if not path.exists():
+            raise DemoNotFound(f"task {task_id!r} has no demo {demo_id!r}")
+        with np.load(path, allow_pickle=False) as npz:
+            return npz[f"{camera}_image"]
+
+    # ---- writing -------------------------------------------------------------------------
+
+    def _lock(self, task_id: str) -> threading.Lock:
+        with self._registry_lock:
+            return self._task_locks.setdefault(task_id, threading.Lock())
+
+    def put_task(self, task_id: str, prompt: str, description: str = "") -> TaskBuffer:
+        """Create a task, or change the prompt/description of an existing one."""
+        validate_task_id(task_id)
+        with self._lock(task_id):
+            existing = self._buffers.get(task_id)
+            if existing is None and len(self._buffers) >= self.max_tasks:
+                raise StoreFull(
+                    f"the server holds {self.max_tasks} tasks, its limit; "
+                    "delete one or raise RICL_MAX_TASKS"
+                )
+            created = existing.info.created_at if existing else time.time()
+            info = TaskInfo(task_id, prompt, description, created)
+            task_dir = self.tasks_dir / task_id
+            if existing is None:
+                staging = self.tasks_dir / f"{STAGING_PREFIX}{uuid.uuid4().hex}"
+                (staging / "demos").mkdir(parents=True)
+                _write_json_atomic(staging / "task.json", _task_json(info))
+                os.rename(staging, task_dir)
+                _fsync_dir(self.tasks_dir)
+                buffer = _build_buffer(info, (), self.horizon)
+            else:
+                _write_json_atomic(task_dir / "task.json", _task_json(info))
+                buffer = replace(existing, info=info)
+            self._buffers[task_id] = buffer
+            return buffer
+
+    def delete_task(self, task_id: str) -> None:
+        with self._lock(task_id):
+            self.get(task_id)
+            trash = self.tasks_dir / f"{TRASH_PREFIX}{task_id}-{uuid.uuid4().hex}"
+            os.rename(self.tasks_dir / task_id, trash)
+            _fsync_dir(self.tasks_dir)
+            del self._buffers[task_id]
+        shutil.rmtree(trash, ignore_errors=True)
+
+    def add_demo(self, task_id: str, demo: Demo) -> StoredDemo:
+        """Embed, store and index one demo; visible to queries only once all of it is stored."""
+        self.get(task_id)
+        size = self.encoder.image_size
+        images = {c: resize_batch_with_pad(demo.images(c), size) for c in CAMERAS}
+        features = self._embed(images, f"{task_id} (new demo)")
+        created = time.time()
+        task_dir = self.tasks_dir / task_id
+        staging = task_dir / f"{STAGING_PREFIX}{uuid.uuid4().hex}"
+        staging.mkdir()
+        try:
+            self._write_demo(staging, images, demo, features, created)
+            with self._lock(task_id):
+                buffer = self.get(task_id)  # the task may have been deleted meanwhile
+                demo_id = _next_demo_id(buffer)
+                final = task_dir / "demos" / demo_id
+                os.rename(staging, final)
+                _fsync_dir(final.parent)
+                stored = StoredDemo(
+                    demo_id,
+                    created,
+                    demo.state,
+                    demo.actions,
+                    np.load(final / "features.npy", mmap_mode="r"),
+                )
+                self._buffers[task_id] = _build_buffer(
+                    buffer.info, (*buffer.demos, stored), self.horizon
+                )
+        except FileNotFoundError as exc:
+            shutil.rmtree(staging, ignore_errors=True)
+            if task_id not in self._buffers or not task_dir.exists():
+                raise TaskNotFound(f"task {task_id!r} was deleted during the upload") from exc
+            raise
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        log.info("task %s: stored %s (%d steps)", task_id, demo_id, demo.length)
+        return stored
+
+    def delete_demo(self, task_id: str, demo_id: str) -> None:
+        with self._lock(task_id):
+            buffer = self.get(task_id)
+            remaining = tuple(d for d in buffer.demos if d.demo_id != demo_id)
+            if len(remaining) == len(buffer.demos):
+                raise DemoNotFound(f"task {task_id!r} has no demo {demo_id!r}")
+            demos_dir = self.tasks_dir / task_id / "demos"
+            trash = demos_dir / f"{TRASH_PREFIX}{demo_id}-{uuid.uuid4().hex}"
+            os.rename(demos_dir / demo_id, trash)
+            _fsync_dir(demos_dir)
+            self._buffers[task_id] = _build_buffer(buffer.info, remaining, self.horizon)
+        shutil.rmtree(trash, ignore_errors=True)
+
+    # ---- helpers -------------------------------------------------------------------------
+
+    def _embed(self, images: dict[str, np.ndarray], label: str) -> np.ndarray:
+        """(T, 3, tokens, dim) float16 features of the three cameras, batched, progress logged."""
+        steps = len(images["top"])
+        out = np.empty(
+            (steps, len(CAMERAS), self.encoder.tokens_per_image, self.encoder.token_dim),
+            dtype=np.float16,
+        )
+        total, done, last_log = steps * len(CAMERAS), 0, time.monotonic()
+        for cam_index, camera in enumerate(CAMERAS):
+            for start in range(0, steps, self.encode_batch):
+                batch = images[camera][start : start + self.encode_batch]
+                out[start : start + len(batch), cam_index] = self.encoder.encode(batch)
+                done += len(batch)
+                if time.monotonic() - last_log > 2.0 or done == total:
+                    log.info("embedding %s: %d/%d images", label, done, total)
+                    last_log = time.monotonic()
+        return out
+
+    def _write_demo(
+        self,
+        staging: Path,
+        images: dict[str, np.ndarray],
+        demo: Demo,
+        features: np.ndarray,
+        created: float,
+    ) -> None:
+        with open(staging / "demo.npz", "wb") as f:
+            np.savez_compressed(
+                f,
+                state=demo.state,
+                actions=demo.actions,
+                **{f"{c}_image": images[c] for c in CAMERAS},
+            )
+            f.flush()
+            os.fsync(f.fileno())
+        _save_npy(staging / "features.npy", features)
+        meta = {"steps": demo.length, "encoder_id": self.encoder.encoder_id, "created_at": created}
+        _write_file(staging / "meta.json", json.dumps(meta).encode())
+        _fsync_dir(staging)
+
+
+def _next_demo_id(buffer: TaskBuffer) -> str:
+    numbers = [int(DEMO_ID_RE.match(d.demo_id).group(1)) for d in buffer.demos]
+    return f"demo-{max(numbers, default=0) + 1:06d}"
+
+
+def _task_json(info: TaskInfo) -> dict:
+    return {
+        "task_id": info.task_id,
+        "prompt": info.prompt,
+        "description": info.description,
+        "created_at": info.created_at,
+    }
+
+
+def _normalise_prompt(prompt: str) -> str:
+    return " ".join(prompt.lower().strip().rstrip(".").split())

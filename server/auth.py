@@ -1,0 +1,32 @@
+"""API keys: `Authorization: Api-Key <key>` (what openpi-client sends), checked in constant time."""
+
+from __future__ import annotations
+
+import hmac
+
+from fastapi import HTTPException, Request
+from starlette.datastructures import Headers
+
+from server.state import StateDep
+
+SCHEME = "api-key"
+
+
+def key_is_valid(headers: Headers, keys: frozenset[str]) -> bool:
+    if not keys:
+        return True
+    scheme, _, presented = headers.get("authorization", "").partition(" ")
+    if scheme.lower() != SCHEME or not presented:
+        return False
+    presented_bytes = presented.strip().encode()
+    return any(hmac.compare_digest(presented_bytes, key.encode()) for key in keys)
+
+
+def require_api_key(request: Request, state: StateDep) -> None:
+    if not key_is_valid(request.headers, state.api_keys):
+        state.metrics.errors.labels("auth").inc()
+        raise HTTPException(
+            status_code=401,
+            detail="missing or wrong API key: send the header 'Authorization: Api-Key <key>'",
+            headers={"WWW-Authenticate": "Api-Key"},
+        )

@@ -1,0 +1,54 @@
+"""Which exceptions are the client's fault, and the HTTP status each maps to."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+from client.wire import WireError
+from retrieval_store.demo import DemoError
+from retrieval_store.store import DemoNotFound, InvalidTaskId, StoreFull, TaskNotFound
+from server.adapters import ObservationError
+from server.inference import TaskSelectionError
+
+log = logging.getLogger("ricl.server")
+
+# Most specific first: TaskNotFound is also a KeyError, InvalidTaskId a ValueError.
+CLIENT_ERRORS: tuple[tuple[type[Exception], int, str], ...] = (
+    (TaskNotFound, 404, "unknown_task"),
+    (DemoNotFound, 404, "unknown_demo"),
+    (InvalidTaskId, 422, "invalid_task_id"),
+    (StoreFull, 409, "store_full"),
+    (TaskSelectionError, 404, "no_task"),
+    (WireError, 400, "malformed_message"),
+    (ObservationError, 422, "bad_observation"),
+    (DemoError, 422, "bad_demo"),
+)
+CLIENT_ERROR_TYPES = tuple(exc for exc, _, _ in CLIENT_ERRORS)
+
+
+def classify(exc: Exception) -> tuple[int, str]:
+    for exc_type, status, kind in CLIENT_ERRORS:
+        if isinstance(exc, exc_type):
+            return status, kind
+    return 500, "internal"
+
+
+def install_handlers(app: FastAPI) -> None:
+    async def client_error(request: Request, exc: Exception) -> JSONResponse:
+        status, kind = classify(exc)
+        request.app.state.ricl.metrics.errors.labels(kind).inc()
+        return JSONResponse({"detail": str(exc)}, status_code=status)
+
+    async def internal_error(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("internal error on %s %s", request.method, request.url.path)
+        request.app.state.ricl.metrics.errors.labels("internal").inc()
+        return JSONResponse(
+            {"detail": "internal server error; see the server log"}, status_code=500
+        )
+
+    for exc_type in CLIENT_ERROR_TYPES:
+        app.add_exception_handler(exc_type, client_error)
+    app.add_exception_handler(Exception, internal_error)

@@ -1,0 +1,43 @@
+"""Prometheus metrics, one registry per app (so several apps can live in one process)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0)
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.requests = Counter(
+            "ricl_requests", "Requests handled", ["route", "status"], registry=self.registry
+        )
+        self.errors = Counter(
+            "ricl_errors", "Requests refused or failed, by kind", ["kind"], registry=self.registry
+        )
+        self.infer_seconds = Histogram(
+            "ricl_infer_seconds",
+            "Server-side inference time",
+            ["transport"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.retrieval_seconds = Histogram(
+            "ricl_retrieval_seconds",
+            "k-NN query time",
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.request_seconds = Histogram(
+            "ricl_request_seconds",
+            "REST request time",
+            ["route"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.tasks = Gauge("ricl_tasks", "Tasks held", registry=self.registry)
+        self.demos = Gauge("ricl_demos", "Demos held, all tasks", registry=self.registry)
+        self.connections = Gauge(
+            "ricl_websocket_connections", "Open websocket connections", registry=self.registry
+        )

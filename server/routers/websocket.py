@@ -1,0 +1,79 @@
+"""The openpi websocket protocol on /infer and /: metadata frame, then obs -> result frames.
+
+The transport knows nothing about models: it decodes, calls `answer`, encodes.
+A bad observation gets a text frame naming the problem; the connection stays open.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from client.wire import packb
+from server.auth import key_is_valid
+from server.errors import CLIENT_ERROR_TYPES, classify
+from server.routers.infer import answer
+from server.state import ServerState, get_ws_state
+
+log = logging.getLogger("ricl.server")
+router = APIRouter(tags=["websocket"])
+POLICY_VIOLATION = 1008
+
+
+async def _serve(websocket: WebSocket, state: ServerState, task: str | None) -> None:
+    prev_total_ms: float | None = None
+    while True:
+        message = await websocket.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+        started = time.perf_counter()
+        data = message.get("bytes")
+        if data is None:
+            state.metrics.errors.labels("text_frame").inc()
+            await websocket.send_text("send observations as binary msgpack frames, not text")
+            continue
+        try:
+            reply = await answer(state, data, task, "websocket")
+        except CLIENT_ERROR_TYPES as exc:
+            state.metrics.errors.labels(classify(exc)[1]).inc()
+            await websocket.send_text(str(exc))
+            continue
+        except Exception:
+            log.exception("websocket inference failed")
+            state.metrics.errors.labels("internal").inc()
+            await websocket.send_text("internal server error during inference; see server log")
+            continue
+        if prev_total_ms is not None:
+            reply["server_timing"]["prev_total_ms"] = prev_total_ms
+        await websocket.send_bytes(packb(reply))
+        state.metrics.requests.labels("ws /infer", "ok").inc()
+        prev_total_ms = 1e3 * (time.perf_counter() - started)
+
+
+async def policy_socket(websocket: WebSocket, task: str | None = None) -> None:
+    state = get_ws_state(websocket)
+    if not key_is_valid(websocket.headers, state.api_keys):
+        state.metrics.errors.labels("auth").inc()
+        await websocket.close(code=POLICY_VIOLATION, reason="missing or wrong API key")
+        return
+    if task is not None:
+        try:
+            state.store.get(task)
+        except CLIENT_ERROR_TYPES as exc:
+            await websocket.close(code=POLICY_VIOLATION, reason=str(exc)[:120])
+            return
+    await websocket.accept()
+    state.metrics.connections.inc()
+    try:
+        await websocket.send_bytes(packb({**state.info(), "task": task}))
+        await _serve(websocket, state, task)
+    except WebSocketDisconnect:
+        pass
+    finally:
+        state.metrics.connections.dec()
+
+
+router.add_api_websocket_route("/infer", policy_socket)
+router.add_api_websocket_route("/", policy_socket)

@@ -1,0 +1,60 @@
+"""Server settings from RICL_* environment variables (pydantic-settings)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SHIPPED_CHECKPOINT = REPO_ROOT / "checkpoints" / "ricl-default"
+
+PolicyName = Literal["ricl", "base", "retrieve-and-play"]
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="RICL_", extra="ignore")
+
+    data_dir: Path = Field(Path("data"), description="where tasks and their demos live")
+    checkpoint: Path | None = Field(
+        None, description="RICL-VLA checkpoint directory; default: the one shipped in the repo"
+    )
+    policy: PolicyName | None = Field(
+        None, description="ricl (default when a checkpoint exists), base, or retrieve-and-play"
+    )
+    api_keys: str = Field("", description="comma-separated API keys; empty = no auth")
+    encoder: str = Field(
+        "efficientnet-lite0", description="image encoder when the policy has no checkpoint"
+    )
+    num_neighbours: int = Field(4, ge=1, le=16, description="k of the k-NN query (RICL uses 4)")
+    horizon: int = Field(15, ge=1, le=64)
+    inference_workers: int = Field(2, ge=1, le=32, description="threads running inference")
+    max_message_bytes: int = Field(16 * 2**20, description="largest websocket/HTTP infer body")
+    max_demo_bytes: int = Field(512 * 2**20, description="largest demo upload body")
+    max_demo_steps: int = Field(3000, description="longest demo accepted (steps)")
+    max_tasks: int = Field(1000, description="most tasks the server holds")
+    max_image_side: int = Field(2048, description="largest image side accepted")
+
+    def keys(self) -> frozenset[str]:
+        return frozenset(k.strip() for k in self.api_keys.split(",") if k.strip())
+
+    def resolved_checkpoint(self) -> Path | None:
+        if self.checkpoint is not None:
+            return self.checkpoint
+        return SHIPPED_CHECKPOINT if (SHIPPED_CHECKPOINT / "config.json").exists() else None
+
+    def resolved_policy(self) -> PolicyName:
+        if self.policy is not None:
+            return self.policy
+        return "ricl" if self.resolved_checkpoint() is not None else "retrieve-and-play"
+
+    def limits(self) -> dict[str, int]:
+        return {
+            "max_message_bytes": self.max_message_bytes,
+            "max_demo_bytes": self.max_demo_bytes,
+            "max_demo_steps": self.max_demo_steps,
+            "max_tasks": self.max_tasks,
+            "max_image_side": self.max_image_side,
+        }

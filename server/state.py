@@ -1,0 +1,91 @@
+"""Everything a request handler needs, built once at start-up and injected with Depends."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from fastapi import Depends, Request, WebSocket
+
+from model.encoders import make_encoder
+from retrieval_store.encoder import ImageEncoder
+from retrieval_store.store import RetrievalStore
+from server.inference import InferenceEngine
+from server.metrics import Metrics
+from server.policies import Policy, make_policy
+from server.settings import Settings
+
+log = logging.getLogger("ricl.server")
+VERSION = "0.1.0"
+
+
+@dataclass
+class ServerState:
+    settings: Settings
+    encoder: ImageEncoder
+    store: RetrievalStore
+    policy: Policy
+    engine: InferenceEngine
+    metrics: Metrics
+    api_keys: frozenset[str]
+
+    def info(self) -> dict[str, Any]:
+        """Model and server metadata: /v1/info and the websocket's first frame."""
+        return {
+            "server": "ricl-serve",
+            "version": VERSION,
+            **self.policy.metadata(),
+            "policy": self.policy.name,
+            "cameras": ["top", "side", "wrist"],
+            "image_size": self.encoder.image_size,
+            "state_dim": 8,
+            "action_dim": 8,
+            "horizon": self.policy.horizon,
+            "num_neighbours": self.policy.num_neighbours,
+            "encoder": self.encoder.encoder_id,
+            "limits": self.settings.limits(),
+            "auth": bool(self.api_keys),
+        }
+
+    def refresh_gauges(self) -> None:
+        buffers = list(self.store.buffers())
+        self.metrics.tasks.set(len(buffers))
+        self.metrics.demos.set(sum(len(b.demos) for b in buffers))
+
+    def close(self) -> None:
+        self.engine.close()
+
+
+def build_state(settings: Settings) -> ServerState:
+    policy, encoder_spec = make_policy(settings)
+    encoder = make_encoder(encoder_spec)
+    store = RetrievalStore(
+        settings.data_dir, encoder, horizon=policy.horizon, max_tasks=settings.max_tasks
+    )
+    store.load()
+    metrics = Metrics()
+    engine = InferenceEngine(
+        policy, encoder, store, metrics, settings.num_neighbours, workers=settings.inference_workers
+    )
+    state = ServerState(settings, encoder, store, policy, engine, metrics, settings.keys())
+    state.refresh_gauges()
+    log.info(
+        "serving policy %s with encoder %s; %d tasks in %s",
+        policy.name,
+        encoder.encoder_id,
+        len(store.task_ids()),
+        settings.data_dir,
+    )
+    return state
+
+
+def get_state(request: Request) -> ServerState:
+    return request.app.state.ricl
+
+
+def get_ws_state(websocket: WebSocket) -> ServerState:
+    return websocket.app.state.ricl
+
+
+StateDep = Annotated[ServerState, Depends(get_state)]

@@ -1,0 +1,53 @@
+"""Shared fixtures: synthetic demos and an app over a temporary data directory."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from client import schema
+from server.app import create_app
+from server.settings import Settings
+
+# The real EfficientNet-Lite0 at a small input size keeps tests fast.
+TEST_ENCODER = "efficientnet-lite0@64"
+
+
+def make_demo(steps: int = 12, size: int = 48, seed: int = 0) -> dict[str, np.ndarray]:
+    """A synthetic episode whose frames differ step to step (so retrieval has signal)."""
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, (3, size, size, 3), dtype=np.uint8)
+    ramp = np.linspace(0, 120, steps).astype(np.uint8)[:, None, None, None]
+    frames = [(base[c][None] // 2 + ramp).astype(np.uint8) for c in range(3)]
+    actions = rng.uniform(-0.5, 0.5, (steps, 8)).astype(np.float32)
+    actions[:, 7] = (np.arange(steps) > steps // 2).astype(np.float32)
+    return {
+        schema.TOP_IMAGE: frames[0],
+        schema.SIDE_IMAGE: frames[1],
+        schema.WRIST_IMAGE: frames[2],
+        schema.STATE: rng.uniform(-1, 1, (steps, 8)).astype(np.float32),
+        schema.ACTIONS: actions,
+    }
+
+
+def observation_from(demo: dict[str, np.ndarray], step: int, prompt: str = "") -> dict:
+    obs = {key: demo[key][step] for key in schema.IMAGE_KEYS}
+    obs[schema.STATE] = demo[schema.STATE][step]
+    if prompt:
+        obs[schema.PROMPT] = prompt
+    return obs
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    return Settings(data_dir=tmp_path / "data", policy="retrieve-and-play", encoder=TEST_ENCODER)
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[TestClient]:
+    with TestClient(create_app(settings)) as test_client:
+        yield test_client
