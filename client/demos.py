@@ -18,6 +18,7 @@ import json
 import os
 import re
 import tempfile
+import zipfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -143,6 +144,8 @@ def _prompt(source: str, value: Any) -> str:
 
 
 def _load_npz(path: Path) -> dict[str, Any]:
+    if path.is_file() and not zipfile.is_zipfile(path):
+        raise DemoFormatError(f"{path}: not an npz file (an npz is a zip archive from np.savez)")
     try:
         with np.load(path, allow_pickle=False) as npz:
             return {key: npz[key] for key in npz.files}

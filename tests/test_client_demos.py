@@ -110,7 +110,7 @@ def test_pickled_npz_is_refused_not_unpickled(tmp_path: Path) -> None:
 def test_not_an_npz(tmp_path: Path) -> None:
     path = tmp_path / "demo_0000.npz"
     path.write_text("hello")
-    with pytest.raises(DemoFormatError, match="not a readable npz"):
+    with pytest.raises(DemoFormatError, match="not an npz file"):
         load_demo(path)
 
 
