@@ -39,6 +39,11 @@ class InferenceEngine:
 
     def select_task(self, obs: Observation, task_param: str | None) -> TaskBuffer:
         """Task from ?task=, then the observation's `task` key, then its prompt."""
+        if task_param and obs.task and task_param != obs.task:
+            raise TaskSelectionError(
+                f"the observation's task {obs.task!r} differs from the URL's task "
+                f"{task_param!r}; send one or make them agree"
+            )
         task_id = task_param or obs.task
         if task_id:
             return self.store.get(task_id)

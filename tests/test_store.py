@@ -1,0 +1,162 @@
+"""The retrieval store on its own: persistence, atomicity, concurrency, k-NN order."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import make_demo
+
+from client import schema
+from retrieval_store.demo import DemoError, action_chunk, validate_demo
+from retrieval_store.images import resize_with_pad
+from retrieval_store.store import (
+    STAGING_PREFIX,
+    InvalidTaskId,
+    RetrievalStore,
+    TaskNotFound,
+)
+
+
+class MeanColourEncoder:
+    """A cheap deterministic encoder: per-quadrant mean colour (4 tokens x 3)."""
+
+    image_size = 32
+    tokens_per_image = 4
+    token_dim = 3
+
+    def __init__(self, name: str = "mean-colour") -> None:
+        self.encoder_id = name
+        self.calls = 0
+
+    def encode(self, images: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        h = self.image_size // 2
+        quads = [images[:, :h, :h], images[:, :h, h:], images[:, h:, :h], images[:, h:, h:]]
+        return np.stack([q.mean(axis=(1, 2)) for q in quads], axis=1).astype(np.float32)
+
+
+def as_demo(raw: dict):
+    return validate_demo(
+        raw[schema.TOP_IMAGE],
+        raw[schema.SIDE_IMAGE],
+        raw[schema.WRIST_IMAGE],
+        raw[schema.STATE],
+        raw[schema.ACTIONS],
+    )
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> RetrievalStore:
+    store = RetrievalStore(tmp_path, MeanColourEncoder())
+    store.load()
+    store.put_task("t", "do it")
+    return store
+
+
+def test_query_returns_nearest_first_with_padded_chunks(store: RetrievalStore) -> None:
+    raws = [make_demo(steps=6, size=32, seed=s) for s in range(3)]
+    for raw in raws:
+        store.add_demo("t", as_demo(raw))
+    encoder = store.encoder
+    query = encoder.encode(raws[1][schema.TOP_IMAGE][5:6]).reshape(1, -1)
+    found = store.get("t").query(query, k=4)[0]
+    assert (found[0].demo_id, found[0].step) == ("demo-000002", 5)
+    assert found[0].distance == pytest.approx(0.0, abs=0.5)  # features stored as float16
+    assert [n.distance for n in found] == sorted(n.distance for n in found)
+    np.testing.assert_array_equal(found[0].actions, action_chunk(raws[1][schema.ACTIONS], 5, 15))
+    assert found[0].actions[1:, :7].sum() == 0  # past the end: zero joint velocity
+    assert (found[0].actions[1:, 7] == raws[1][schema.ACTIONS][-1, 7]).all()
+    assert found[0].features.shape == (3, 4, 3)
+
+
+def test_reload_after_restart_and_leftovers_ignored(tmp_path: Path) -> None:
+    store = RetrievalStore(tmp_path, MeanColourEncoder())
+    store.load()
+    store.put_task("t", "do it")
+    store.add_demo("t", as_demo(make_demo(steps=5, size=32)))
+    task_dir = tmp_path / "tasks" / "t"
+    (task_dir / f"{STAGING_PREFIX}crashed").mkdir()  # an upload killed mid-write
+    half = task_dir / "demos" / "demo-000009"  # a demo dir with no meta.json
+    half.mkdir()
+    (tmp_path / "tasks" / f"{STAGING_PREFIX}newtask").mkdir()
+
+    again = RetrievalStore(tmp_path, MeanColourEncoder())
+    again.load()
+    assert again.task_ids() == ["t"]
+    assert [d.demo_id for d in again.get("t").demos] == ["demo-000001"]
+    assert not (task_dir / f"{STAGING_PREFIX}crashed").exists()
+
+
+def test_encoder_change_reembeds_from_stored_images(tmp_path: Path) -> None:
+    store = RetrievalStore(tmp_path, MeanColourEncoder("old"))
+    store.load()
+    store.put_task("t", "p")
+    store.add_demo("t", as_demo(make_demo(steps=4, size=32)))
+    new_encoder = MeanColourEncoder("new")
+    again = RetrievalStore(tmp_path, new_encoder)
+    again.load()
+    assert new_encoder.calls > 0
+    third = MeanColourEncoder("new")
+    RetrievalStore(tmp_path, third).load()
+    assert third.calls == 0  # features were rewritten for "new"
+
+
+def test_concurrent_uploads_and_queries(store: RetrievalStore) -> None:
+    raws = [make_demo(steps=5, size=32, seed=s) for s in range(8)]
+    errors: list[BaseException] = []
+    stop = threading.Event()
+    query = np.zeros((1, 12), np.float32)
+
+    def upload(raw: dict) -> None:
+        try:
+            store.add_demo("t", as_demo(raw))
+        except BaseException as exc:
+            errors.append(exc)
+
+    def read() -> None:
+        while not stop.is_set():
+            buffer = store.get("t")
+            hits = buffer.query(query, k=4)[0] if buffer.demos else []
+            if len(hits) != min(4, buffer.num_steps):
+                errors.append(AssertionError("a query saw a half-built buffer"))
+
+    readers = [threading.Thread(target=read) for _ in range(2)]
+    writers = [threading.Thread(target=upload, args=(raw,)) for raw in raws]
+    for thread in readers + writers:
+        thread.start()
+    for thread in writers:
+        thread.join()
+    stop.set()
+    for thread in readers:
+        thread.join()
+    assert errors == []
+    ids = sorted(d.demo_id for d in store.get("t").demos)
+    assert ids == [f"demo-{n:06d}" for n in range(1, 9)]
+
+
+def test_task_deleted_while_querying_keeps_old_buffer_usable(store: RetrievalStore) -> None:
+    store.add_demo("t", as_demo(make_demo(steps=5, size=32)))
+    held = store.get("t")
+    store.delete_task("t")
+    assert len(held.query(np.zeros((1, 12), np.float32), k=2)[0]) == 2
+    with pytest.raises(TaskNotFound):
+        store.get("t")
+
+
+def test_validation_messages() -> None:
+    raw = make_demo(steps=4, size=32)
+    with pytest.raises(DemoError, match="T = 0"):
+        validate_demo(*(raw[k][:0] for k in schema.DEMO_KEYS))
+    with pytest.raises(InvalidTaskId, match="no slashes"):
+        RetrievalStore(Path("/nonexistent"), MeanColourEncoder()).put_task("../x", "p")
+
+
+def test_resize_with_pad_keeps_aspect() -> None:
+    image = np.full((40, 80, 3), 200, np.uint8)
+    out = resize_with_pad(image, 32)
+    assert out.shape == (32, 32, 3)
+    assert (out[:8] == 0).all() and (out[-8:] == 0).all()  # letterbox bars
+    assert (out[9:23] == 200).all()
