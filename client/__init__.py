@@ -1,1 +1,7 @@
-"""Robot-side client for ricl-serve: numpy, msgpack, websockets and httpx only (no torch)."""
+"""Robot-side client for ricl-serve: numpy, msgpack, websockets, httpx and tqdm only (no torch).
+
+- ``client.websocket_policy.WebsocketPolicy``: the openpi websocket policy client
+- ``client.chunking.ChunkExecutor``: RICL's execute-3-then-8 schedule over a policy
+- ``client.rest.RestClient``: tasks, demo upload, HTTP inference
+- ``client.demos``: demo files (ours and RICL's layout); ``client.cli``: the ``ricl`` command
+"""

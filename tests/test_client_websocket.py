@@ -26,13 +26,18 @@ class FakeServer:
     without answering (only on the first connection); ``slow`` -> sleep that long first.
     """
 
-    def __init__(self, api_key: str | None = None) -> None:
+    def __init__(self, api_key: str | None = None, max_size: int | None = None) -> None:
         self.api_key = api_key
         self.connections = 0
         self.headers: list = []  # websockets Headers (case-insensitive)
         self.paths: list[str] = []
         self._server = websockets.sync.server.serve(
-            self._handle, "127.0.0.1", 0, process_request=self._check_key, compression=None
+            self._handle,
+            "127.0.0.1",
+            0,
+            process_request=self._check_key,
+            compression=None,
+            max_size=max_size,
         )
         self.port = self._server.socket.getsockname()[1]
         self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
@@ -205,3 +210,15 @@ def test_close_is_idempotent_and_context_manager_closes(fake_server: FakeServer)
         policy.reset()
     policy.close()
     assert policy._conn is None
+
+
+def test_oversized_observation_is_a_clear_error_not_a_retry_loop() -> None:
+    server = FakeServer(max_size=1000)
+    try:
+        with WebsocketPolicy(server.url, retry_backoff_s=0.01) as policy:
+            with pytest.raises(ServerError, match="too large"):
+                policy.infer(_obs(image=np.zeros((64, 64, 3), np.uint8)))
+            assert server.connections == 1
+            assert policy.infer(_obs(0.2))["connection"] == 2  # next call reconnects
+    finally:
+        server.stop()
