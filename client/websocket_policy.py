@@ -221,9 +221,9 @@ class WebsocketPolicy:
 def _handshake_error(url: str, status: int, exc: Exception) -> ServerError:
     hints = {
         401: "the server needs an API key: pass api_key= or set RICL_API_KEY",
-        403: "the server refused the connection: a missing or wrong API key (api_key / "
-        "RICL_API_KEY), or a task that does not exist (see `ricl tasks`)",
-        404: "no websocket at this path: use ws://host:port/infer?task=<id> or ws://host:port/",
+        403: "the server refused the connection",
+        404: "unknown task (see `ricl tasks`) or no websocket at this path: use "
+        "ws://host:port/infer?task=<id> or ws://host:port/",
         400: "the server refused the handshake",
     }
     body = exc.response.body.decode("utf-8", "replace").strip() if exc.response.body else ""

@@ -56,9 +56,7 @@ def _decode_ndarray(obj: dict) -> np.ndarray:
     dtype = _parse_dtype(obj.get(b"dtype"))
     shape = obj.get(b"shape")
     data = obj.get(b"data")
-    if not isinstance(shape, list | tuple) or not all(
-        isinstance(n, int) and n >= 0 for n in shape
-    ):
+    if not isinstance(shape, list | tuple) or not all(isinstance(n, int) and n >= 0 for n in shape):
         raise WireError("array 'shape' must be a list of non-negative integers")
     if not isinstance(data, bytes):
         raise WireError("array 'data' must be raw bytes")

@@ -45,7 +45,7 @@ class EfficientNetLite0Encoder:
             )
         out = np.empty((len(images), self.tokens_per_image, self.token_dim), dtype=np.float32)
         for start in range(0, len(images), batch_size):
-            chunk = torch.from_numpy(np.ascontiguousarray(images[start : start + batch_size]))
+            chunk = torch.from_numpy(np.array(images[start : start + batch_size]))  # a writable copy
             # (x - 127) / 128 matched the weights better than ImageNet mean/std (offline-models.md).
             x = (chunk.permute(0, 3, 1, 2).float() - 127.0) / 128.0
             fmap = self._net.extract_features(x.contiguous(memory_format=torch.channels_last))

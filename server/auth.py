@@ -10,6 +10,7 @@ from starlette.datastructures import Headers
 from server.state import StateDep
 
 SCHEME = "api-key"
+AUTH_DETAIL = "missing or wrong API key: send the header 'Authorization: Api-Key <key>'"
 
 
 def key_is_valid(headers: Headers, keys: frozenset[str]) -> bool:
@@ -27,6 +28,6 @@ def require_api_key(request: Request, state: StateDep) -> None:
         state.metrics.errors.labels("auth").inc()
         raise HTTPException(
             status_code=401,
-            detail="missing or wrong API key: send the header 'Authorization: Api-Key <key>'",
+            detail=AUTH_DETAIL,
             headers={"WWW-Authenticate": "Api-Key"},
         )

@@ -138,7 +138,7 @@ def test_bad_observation_gets_server_error_and_connection_stays(server_url: str,
 def test_websocket_wrong_key_refused(server_url: str, task: str) -> None:
     with pytest.raises(ServerError) as error:
         WebsocketPolicy(server_url, api_key="wrong", task=task, connect_retries=0)
-    assert error.value.status == 403
+    assert error.value.status == 401 and "API key" in error.value.detail
 
 
 def test_chunk_executor_closed_loop(server_url: str, task: str) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import TEST_ENCODER, make_demo, observation_from
 from fastapi.testclient import TestClient
-from starlette.websockets import WebSocketDisconnect
+from starlette.testclient import WebSocketDenialResponse
 
 from client import schema
 from client.wire import packb, unpackb
@@ -127,11 +127,12 @@ def test_unknown_task_key_on_the_root_socket(taught: TestClient, demo: dict) -> 
 
 def test_unknown_task_in_url_refuses_the_handshake(taught: TestClient) -> None:
     with (
-        pytest.raises(WebSocketDisconnect) as refused,
+        pytest.raises(WebSocketDenialResponse) as refused,
         taught.websocket_connect("/infer?task=missing"),
     ):
         pass
-    assert refused.value.code == 1008
+    assert refused.value.status_code == 404
+    assert "unknown task 'missing'" in refused.value.json()["detail"]
 
 
 def test_oversized_messages(tmp_path: Path, demo: dict) -> None:
@@ -239,11 +240,11 @@ def test_api_keys(tmp_path: Path, demo: dict) -> None:
             response = client.get("/v1/tasks", headers=headers)
             assert response.status_code == 401 and "Api-Key" in response.json()["detail"]
             with (
-                pytest.raises(WebSocketDisconnect) as refused,
+                pytest.raises(WebSocketDenialResponse) as refused,
                 client.websocket_connect("/infer", headers=headers),
             ):
                 pass
-            assert refused.value.code == 1008
+            assert refused.value.status_code == 401
         assert client.get("/healthz").status_code == 200
         assert client.put("/v1/tasks/cube", json={"prompt": "p"}, headers=good).status_code == 200
         with client.websocket_connect("/infer?task=cube", headers=good) as ws:

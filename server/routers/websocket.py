@@ -10,16 +10,16 @@ import logging
 import time
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse
 
 from client.wire import packb
-from server.auth import key_is_valid
+from server.auth import AUTH_DETAIL, key_is_valid
 from server.errors import CLIENT_ERROR_TYPES, classify
 from server.routers.infer import answer
 from server.state import ServerState, get_ws_state
 
 log = logging.getLogger("ricl.server")
 router = APIRouter(tags=["websocket"])
-POLICY_VIOLATION = 1008
 
 
 async def _serve(websocket: WebSocket, state: ServerState, task: str | None) -> None:
@@ -53,16 +53,19 @@ async def _serve(websocket: WebSocket, state: ServerState, task: str | None) -> 
 
 
 async def policy_socket(websocket: WebSocket, task: str | None = None) -> None:
+    """Refusals happen at the handshake as plain HTTP (401 bad key, 404 unknown task)."""
     state = get_ws_state(websocket)
     if not key_is_valid(websocket.headers, state.api_keys):
         state.metrics.errors.labels("auth").inc()
-        await websocket.close(code=POLICY_VIOLATION, reason="missing or wrong API key")
+        await websocket.send_denial_response(JSONResponse({"detail": AUTH_DETAIL}, 401))
         return
     if task is not None:
         try:
             state.store.get(task)
         except CLIENT_ERROR_TYPES as exc:
-            await websocket.close(code=POLICY_VIOLATION, reason=str(exc)[:120])
+            status, kind = classify(exc)
+            state.metrics.errors.labels(kind).inc()
+            await websocket.send_denial_response(JSONResponse({"detail": str(exc)}, status))
             return
     await websocket.accept()
     state.metrics.connections.inc()
