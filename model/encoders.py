@@ -38,14 +38,12 @@ class EfficientNetLite0Encoder:
 
     @torch.inference_mode()
     def encode(self, images: np.ndarray, batch_size: int = 16) -> np.ndarray:
-        if images.ndim != 4 or images.shape[1:] != (self.image_size, self.image_size, 3):
-            raise ValueError(
-                f"expected (N, {self.image_size}, {self.image_size}, 3) uint8 images, "
-                f"got {images.shape}"
-            )
+        _check_batch(images, self.image_size)
         out = np.empty((len(images), self.tokens_per_image, self.token_dim), dtype=np.float32)
         for start in range(0, len(images), batch_size):
-            chunk = torch.from_numpy(np.array(images[start : start + batch_size]))  # a writable copy
+            chunk = torch.from_numpy(
+                np.array(images[start : start + batch_size])
+            )  # a writable copy
             # (x - 127) / 128 matched the weights better than ImageNet mean/std (offline-models.md).
             x = (chunk.permute(0, 3, 1, 2).float() - 127.0) / 128.0
             fmap = self._net.extract_features(x.contiguous(memory_format=torch.channels_last))
@@ -54,9 +52,86 @@ class EfficientNetLite0Encoder:
         return out
 
 
-def make_encoder(spec: str = DEFAULT_ENCODER) -> EfficientNetLite0Encoder:
-    """Build an encoder from its name, e.g. ``efficientnet-lite0`` or ``efficientnet-lite0@160``."""
-    name, _, size = spec.partition("@")
-    if name != "efficientnet-lite0":
-        raise ValueError(f"unknown image encoder {spec!r}; available: efficientnet-lite0[@SIZE]")
-    return EfficientNetLite0Encoder(image_size=int(size.split("/")[0]) if size else 224)
+class Dinov2Encoder:
+    """DINOv2 from a local Hugging Face-format directory (config.json + weights).
+
+    Nothing here downloads: the weights must already be on disk. Patch tokens are
+    average-pooled to grid x grid blocks (RICL pools 16x16 patches to 8x8 = 64).
+    Needs the optional dependency `transformers` (pip install 'ricl-serve[dinov2]').
+    """
+
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+
+    def __init__(self, path: str, image_size: int = 224, grid: int = 2) -> None:
+        try:
+            from transformers import Dinov2Model
+        except ImportError as exc:
+            raise RuntimeError(
+                "the dinov2 encoder needs `transformers`: pip install 'ricl-serve[dinov2]'"
+            ) from exc
+        self._net = Dinov2Model.from_pretrained(path, local_files_only=True).eval()
+        self._net.requires_grad_(False)
+        self.patch_size = self._net.config.patch_size
+        if image_size % self.patch_size:
+            raise ValueError(
+                f"image size {image_size} is not a multiple of the DINOv2 patch "
+                f"size {self.patch_size}"
+            )
+        self.image_size = image_size
+        self.grid = grid
+        self.tokens_per_image = grid * grid
+        self.token_dim = self._net.config.hidden_size
+        self.encoder_id = f"dinov2:{path}@{image_size}/pool{grid}x{grid}"
+
+    @torch.inference_mode()
+    def encode(self, images: np.ndarray, batch_size: int = 16) -> np.ndarray:
+        _check_batch(images, self.image_size)
+        side = self.image_size // self.patch_size
+        out = np.empty((len(images), self.tokens_per_image, self.token_dim), dtype=np.float32)
+        for start in range(0, len(images), batch_size):
+            chunk = torch.from_numpy(np.array(images[start : start + batch_size]))
+            x = (chunk.permute(0, 3, 1, 2).float() / 255.0 - self.mean) / self.std
+            patches = self._net(pixel_values=x).last_hidden_state[:, 1:]  # drop the CLS token
+            fmap = patches.transpose(1, 2).reshape(len(chunk), self.token_dim, side, side)
+            pooled = F.adaptive_avg_pool2d(fmap, self.grid)
+            out[start : start + len(chunk)] = pooled.flatten(2).transpose(1, 2).numpy()
+        return out
+
+
+def _check_batch(images: np.ndarray, size: int) -> None:
+    if images.ndim != 4 or images.shape[1:] != (size, size, 3):
+        raise ValueError(f"expected (N, {size}, {size}, 3) uint8 images, got {images.shape}")
+
+
+def parse_encoder_spec(spec: str) -> tuple[str, str | None, int, int]:
+    """'NAME[:PATH][@SIZE][/poolGxG]' -> (name, path, image size, grid)."""
+    head, _, tail = spec.partition("@")
+    size_text, _, pool_text = tail.partition("/") if tail else ("", "", "")
+    name, _, path = head.partition(":")
+    try:
+        size = int(size_text) if size_text else 224
+        grid = int(pool_text.removeprefix("pool").split("x")[0]) if pool_text else 2
+    except ValueError as exc:
+        raise ValueError(f"bad encoder spec {spec!r}; expected NAME[:PATH][@SIZE][/poolG]") from exc
+    return name, path or None, size, grid
+
+
+Encoder = EfficientNetLite0Encoder | Dinov2Encoder
+
+
+def make_encoder(spec: str = DEFAULT_ENCODER) -> Encoder:
+    """Build an encoder from its spec; every encoder_id is itself a valid spec.
+
+    ``efficientnet-lite0``, ``efficientnet-lite0@160/pool2x2``,
+    ``dinov2:/models/dinov2-base@224/pool8x8``.
+    """
+    name, path, size, grid = parse_encoder_spec(spec)
+    if name == "efficientnet-lite0" and path is None:
+        return EfficientNetLite0Encoder(image_size=size, grid=grid)
+    if name == "dinov2" and path:
+        return Dinov2Encoder(path, image_size=size, grid=grid)
+    raise ValueError(
+        f"unknown image encoder {spec!r}; available: efficientnet-lite0[@SIZE], "
+        "dinov2:LOCAL_DIR[@SIZE]"
+    )
