@@ -1,0 +1,101 @@
+"""One episode of a task: seeded reset, a loop of observe -> act -> step, progress.
+
+The same seeded initial conditions are used by every method: episode `i` of task
+`t` with seed `s` always samples its layout and the robot's start posture from
+`SeedSequence([s, crc32(t), i])`.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from client import schema
+from sim_client.env import FrankaEnv
+from sim_client.expert import ScriptedExpert
+from sim_client.goals import Progress
+from sim_client.tasks import Task
+
+EXPERT_HOLD_STEPS = 3  # steps recorded after the expert's plan ends
+
+
+def episode_rng(task: str, seed: int, episode: int) -> np.random.Generator:
+    key = zlib.crc32(task.encode())
+    return np.random.default_rng(np.random.SeedSequence([seed, key, episode]))
+
+
+def make_env(task: Task, render: bool = True) -> FrankaEnv:
+    return FrankaEnv(task.scene, prompt=task.prompt, render=render)
+
+
+def reset_episode(env: FrankaEnv, task: Task, seed: int, episode: int) -> tuple[dict, Progress]:
+    rng = episode_rng(task.name, seed, episode)
+    obs = env.reset(task.sample_layout(rng), rng)
+    progress = Progress(task.goal, env)
+    progress.update(env)
+    return obs, progress
+
+
+@dataclass
+class EpisodeResult:
+    task: str
+    seed: int
+    episode: int
+    success: bool
+    waypoints: dict[str, bool]
+    steps: int
+    observations: list[dict] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    info: dict = field(default_factory=dict)
+
+    def demo(self) -> dict[str, np.ndarray]:
+        """The episode in the server's demo upload format (see docs/DESIGN.md)."""
+        out = {
+            key: np.stack([o[key] for o in self.observations]).astype(np.uint8)
+            for key in schema.IMAGE_KEYS
+        }
+        out[schema.STATE] = np.stack([o[schema.STATE] for o in self.observations]).astype(
+            np.float32
+        )
+        out[schema.ACTIONS] = np.stack(self.actions).astype(np.float32)
+        out[schema.PROMPT] = np.array(self.observations[0][schema.PROMPT])
+        return out
+
+
+def run_expert_episode(
+    env: FrankaEnv,
+    task: Task,
+    seed: int,
+    episode: int,
+    record: bool = True,
+    on_step: Callable[[dict], None] | None = None,
+) -> EpisodeResult:
+    """Let the scripted expert do the task; obs[t] pairs with the action taken after it."""
+    obs, progress = reset_episode(env, task, seed, episode)
+    expert = ScriptedExpert(env, task.goal.plan())
+    observations, actions = [], []
+    hold = 0
+    while env.steps < task.max_steps and hold < EXPERT_HOLD_STEPS:
+        action = expert.act().astype(np.float32)
+        if record:
+            observations.append(obs)
+            actions.append(action)
+        if on_step is not None:
+            on_step(obs)
+        obs = env.step(action)
+        progress.update(env)
+        hold += int(expert.done)
+    return EpisodeResult(
+        task=task.name,
+        seed=seed,
+        episode=episode,
+        success=progress.success,
+        waypoints=dict(progress.reached),
+        steps=env.steps,
+        observations=observations,
+        actions=actions,
+        info={"timeouts": expert.timeouts, "first_step": progress.first_step},
+    )
