@@ -1,0 +1,191 @@
+"""Collect scripted-expert demos in the server's upload format, optionally uploading them.
+
+    python -m sim_client.collect --task put-red-block-in-bowl --demos 20 --out demos \
+        [--seed 0] [--workers 2] [--upload http://127.0.0.1:8000 [--api-key KEY]]
+
+Writes OUT/<task>/task.json and OUT/<task>/demo_0000.npz ... (np.savez_compressed;
+keys of client/schema.py). Only successful expert episodes become demos: episode
+indices 0, 1, 2, ... of the seed are tried in order and failures are skipped, so a
+command line always gives the same demos. `--task` may be repeated, or be
+`priming`, `held-out` or `all`. With `--upload`, each task is created on the server
+(its prompt and description) and its demos uploaded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from client.demos import demo_paths, save_demo, write_task_file
+from sim_client import tasks as task_lib
+from sim_client.episode import make_env, run_expert_episode
+
+MAX_ATTEMPTS_FACTOR = 2  # try at most this many episodes per wanted demo
+STAGING_PREFIX = ".episode_"
+
+
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    episode: int
+    success: bool
+    steps: int
+    path: str | None  # staged demo file when successful
+    seconds: float
+
+
+_ENVS: dict[str, object] = {}  # one env per task in each worker process
+
+
+def _collect_episode(task_name: str, seed: int, episode: int, out_dir: str) -> EpisodeOutcome:
+    """Worker: run one expert episode and stage its demo file if it succeeded."""
+    start = time.perf_counter()
+    task = task_lib.get_task(task_name)
+    env = _ENVS.get(task_name)
+    if env is None:
+        env = _ENVS[task_name] = make_env(task, render=True)
+    result = run_expert_episode(env, task, seed, episode, record=True)  # type: ignore[arg-type]
+    path = None
+    if result.success:
+        staged = Path(out_dir) / f"{STAGING_PREFIX}{episode:05d}.npz"
+        path = str(save_demo(staged, result.demo()))
+    return EpisodeOutcome(episode, result.success, result.steps, path, time.perf_counter() - start)
+
+
+def _remove_old_demos(task_dir: Path) -> None:
+    for old in [*demo_paths(task_dir), *task_dir.glob(f"{STAGING_PREFIX}*.npz")]:
+        old.unlink()
+
+
+def make_pool(workers: int) -> ProcessPoolExecutor | None:
+    """Worker processes (spawned: EGL contexts do not survive a fork); None = in-process."""
+    if workers <= 1:
+        return None
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+
+
+def collect_task(
+    task: task_lib.Task,
+    demos: int,
+    out: Path,
+    seed: int = 0,
+    pool: ProcessPoolExecutor | None = None,
+) -> list[Path]:
+    """Collect `demos` successful expert demos of `task` into OUT/<task>/."""
+    task_dir = out / task.name
+    task_dir.mkdir(parents=True, exist_ok=True)
+    _remove_old_demos(task_dir)
+    write_task_file(task_dir, task.name, task.prompt, task.description or None)
+    outcomes: list[EpisodeOutcome] = []
+    next_episode = 0
+    bar = tqdm(total=demos, desc=task.name, unit="demo", file=sys.stderr)
+    try:
+        while sum(o.success for o in outcomes) < demos:
+            missing = demos - sum(o.success for o in outcomes)
+            if next_episode + missing > demos * MAX_ATTEMPTS_FACTOR:
+                raise RuntimeError(f"{task.name}: the expert failed too often ({outcomes})")
+            batch = range(next_episode, next_episode + missing)
+            next_episode += missing
+            args = [(task.name, seed, i, str(task_dir)) for i in batch]
+            if pool is None:
+                results = (_collect_episode(*a) for a in args)
+            else:
+                results = (f.result() for f in [pool.submit(_collect_episode, *a) for a in args])
+            for outcome in results:
+                outcomes.append(outcome)
+                bar.update(int(outcome.success))
+    finally:
+        bar.close()
+    kept = sorted((o for o in outcomes if o.success), key=lambda o: o.episode)[:demos]
+    paths = []
+    for k, outcome in enumerate(kept):
+        final = task_dir / f"demo_{k:04d}.npz"
+        os.replace(outcome.path, final)  # type: ignore[arg-type]
+        paths.append(final)
+    for extra in task_dir.glob(f"{STAGING_PREFIX}*.npz"):
+        extra.unlink()
+    _write_manifest(task_dir, task, seed, outcomes, kept)
+    return paths
+
+
+def _write_manifest(task_dir: Path, task, seed: int, outcomes, kept) -> None:
+    """collect.json: how the demos were made (seed, episode indices, expert failures)."""
+    manifest = {
+        "task": task.name,
+        "seed": seed,
+        "demos": [
+            {"file": f"demo_{k:04d}.npz", "episode": o.episode, "steps": o.steps}
+            for k, o in enumerate(kept)
+        ],
+        "expert_failures": sorted(o.episode for o in outcomes if not o.success),
+        "seconds_per_episode": round(sum(o.seconds for o in outcomes) / len(outcomes), 3),
+    }
+    (task_dir / "collect.json").write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+def upload_task(url: str, task: task_lib.Task, paths: list[Path], api_key: str | None) -> None:
+    """Create the task on the server (prompt, description) and upload its demos."""
+    from client.rest import RestClient
+
+    with RestClient(url, api_key=api_key) as rest:
+        rest.put_task(task.name, task.prompt, task.description or None)
+        rest.upload_demos(task.name, paths, progress=True)
+
+
+def resolve_tasks(names: list[str]) -> list[task_lib.Task]:
+    """Task names, or the split names `priming`, `held-out`, `all`."""
+    chosen: list[task_lib.Task] = []
+    for name in names:
+        if name == "all":
+            chosen += list(task_lib.SUITE)
+        elif name in (task_lib.PRIMING, task_lib.HELD_OUT):
+            chosen += task_lib.tasks_in_split(name)
+        else:
+            chosen.append(task_lib.get_task(name))
+    unique = {t.name: t for t in chosen}
+    return list(unique.values())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--task", action="append", required=True, help="task name, split or 'all'")
+    p.add_argument("--demos", type=int, default=20, help="successful demos per task")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--upload", metavar="URL", help="server base URL, e.g. http://127.0.0.1:8000")
+    p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.demos < 1:
+        raise SystemExit("--demos must be >= 1")
+    start = time.perf_counter()
+    total = 0
+    pool = make_pool(args.workers)
+    try:
+        for task in resolve_tasks(args.task):
+            paths = collect_task(task, args.demos, args.out, seed=args.seed, pool=pool)
+            total += len(paths)
+            if args.upload:
+                upload_task(args.upload, task, paths, args.api_key)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    elapsed = time.perf_counter() - start
+    print(f"{total} demos in {elapsed:.1f} s ({total / elapsed:.2f} demos/s) -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
