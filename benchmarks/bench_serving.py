@@ -21,12 +21,12 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from live_server import running_server  # noqa: E402
+from live_server import running_server
 
-from client import schema  # noqa: E402
-from client.rest import RestClient  # noqa: E402
-from client.websocket_policy import WebsocketPolicy  # noqa: E402
-from server.settings import Settings  # noqa: E402
+from client import schema
+from client.rest import RestClient
+from client.websocket_policy import WebsocketPolicy
+from server.settings import Settings
 
 
 def synthetic_demo(steps: int, seed: int) -> dict[str, np.ndarray]:
@@ -37,8 +37,13 @@ def synthetic_demo(steps: int, seed: int) -> dict[str, np.ndarray]:
     frames = np.clip(base[None] + drift, 0, 255).astype(np.uint8)  # (T, 3, 224, 224, 3)
     state = np.cumsum(rng.normal(0, 0.02, (steps, 8)), axis=0).astype(np.float32)
     actions = np.clip(rng.normal(0, 0.3, (steps, 8)), -1, 1).astype(np.float32)
-    return {schema.TOP_IMAGE: frames[:, 0], schema.SIDE_IMAGE: frames[:, 1],
-            schema.WRIST_IMAGE: frames[:, 2], schema.STATE: state, schema.ACTIONS: actions}
+    return {
+        schema.TOP_IMAGE: frames[:, 0],
+        schema.SIDE_IMAGE: frames[:, 1],
+        schema.WRIST_IMAGE: frames[:, 2],
+        schema.STATE: state,
+        schema.ACTIONS: actions,
+    }
 
 
 def percentiles(values: list[float]) -> str:
@@ -46,18 +51,27 @@ def percentiles(values: list[float]) -> str:
     return f"p50 {p50:7.2f} ms   p99 {p99:7.2f} ms"
 
 
-def bench_faiss(rows: int, dim: int, queries: int = 2000) -> list[float]:
+def bench_index(rows: int, dim: int, exact: bool, queries: int = 1000) -> tuple[list[float], float]:
+    """k=4 search timings over smooth random-walk embeddings, and recall@4 vs brute force."""
     from retrieval_store.index import StepIndex
 
     rng = np.random.default_rng(0)
-    index = StepIndex([rng.normal(size=(rows, dim)).astype(np.float32)])
-    probe = rng.normal(size=(1, dim)).astype(np.float32)
-    timings = []
-    for _ in range(queries):
+    demos = 20
+    walk = np.cumsum(rng.normal(scale=0.05, size=(demos, rows // demos, dim)), axis=1)
+    embeddings = [d.astype(np.float32) for d in np.abs(rng.normal(size=(demos, 1, dim))) + walk]
+    index = StepIndex(embeddings, exact=exact)
+    all_rows = np.concatenate(embeddings)
+    probes = all_rows[rng.integers(0, len(all_rows), queries)]
+    probes = (probes + rng.normal(scale=0.05, size=probes.shape)).astype(np.float32)
+    timings, recalls = [], []
+    for probe in probes:
         start = time.perf_counter()
-        index.search(probe, 4)
+        hits = index.search(probe[None], 4)[0]
         timings.append(1e3 * (time.perf_counter() - start))
-    return timings
+        if len(recalls) < 100:
+            truth = np.argsort(np.linalg.norm(all_rows - probe, axis=1))[:4]
+            recalls.append(len({h.row for h in hits} & set(truth)) / 4)
+    return timings, float(np.mean(recalls))
 
 
 def main() -> None:
@@ -70,8 +84,7 @@ def main() -> None:
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as data_dir:
-        settings = Settings(data_dir=Path(data_dir), policy=args.policy,
-                            checkpoint=args.checkpoint)
+        settings = Settings(data_dir=Path(data_dir), policy=args.policy, checkpoint=args.checkpoint)
         with running_server(settings) as url:
             rest = RestClient(url)
             rest.put_task("bench", "pick up the cube")
@@ -98,16 +111,23 @@ def main() -> None:
                     overhead.append(total - timing["infer_ms"])
 
     rows = args.demos * args.steps
-    print(f"\npolicy {info['policy']}, encoder {info['encoder']}, {args.demos} demos x "
-          f"{args.steps} steps = {rows} indexed steps; {len(round_trips)} queries")
-    print(f"upload: {upload_s:.1f} s for {args.demos} demos "
-          f"({upload_s / args.demos:.2f} s/demo, embedding included)")
+    print(
+        f"\npolicy {info['policy']}, encoder {info['encoder']}, {args.demos} demos x "
+        f"{args.steps} steps = {rows} indexed steps; {len(round_trips)} queries"
+    )
+    print(
+        f"upload: {upload_s:.1f} s for {args.demos} demos "
+        f"({upload_s / args.demos:.2f} s/demo, embedding included)"
+    )
     print(f"round trip        {percentiles(round_trips)}")
     print(f"server infer_ms   {percentiles(infer)}")
     print(f"retrieval_ms      {percentiles(retrieval)}   (k-NN + gathering 4 neighbours)")
     print(f"overhead          {percentiles(overhead)}   (round trip - infer_ms)")
     dim = 4 * 1280
-    print(f"FAISS search only {percentiles(bench_faiss(rows, dim))}   ({rows} x {dim}, k=4)")
+    for exact in (False, True):
+        timings, recall = bench_index(rows, dim, exact)
+        name = "exhaustive L2    " if exact else "sketch + re-rank "
+        print(f"{name} {percentiles(timings)}   ({rows} x {dim}, k=4, recall@4 {recall:.3f})")
 
 
 if __name__ == "__main__":

@@ -67,6 +67,13 @@ def _check_vectors(name: str, values: np.ndarray, length: int, dim: int) -> np.n
     return values
 
 
+def _as_array(name: str, value: object) -> np.ndarray:
+    try:
+        return np.asarray(value)
+    except (ValueError, TypeError, OverflowError) as exc:  # ragged or nested lists
+        raise DemoError(f"{name} must be an array, not a ragged or nested list") from exc
+
+
 def validate_demo(
     top_image: np.ndarray,
     side_image: np.ndarray,
@@ -76,20 +83,21 @@ def validate_demo(
     max_length: int = 10_000,
 ) -> Demo:
     """Check shapes, dtypes and values; return a Demo or raise DemoError."""
-    actions = np.asarray(actions)
+    actions = _as_array("actions", actions)
     if actions.ndim < 1 or actions.shape[0] == 0:
         raise DemoError("the demo has no steps (T = 0); record at least one step")
     length = actions.shape[0]
     if length > max_length:
         raise DemoError(f"the demo has {length} steps; the limit is {max_length}")
     actions = _check_vectors("actions", actions, length, ACTION_DIM)
-    state = _check_vectors("observation/state", np.asarray(state), length, STATE_DIM)
+    state = _check_vectors(
+        "observation/state", _as_array("observation/state", state), length, STATE_DIM
+    )
     images = {"top": top_image, "side": side_image, "wrist": wrist_image}
     for camera, frames in images.items():
-        _check_images(f"observation/{camera}_image", np.asarray(frames), length)
-    return Demo(
-        np.asarray(top_image), np.asarray(side_image), np.asarray(wrist_image), state, actions
-    )
+        images[camera] = _as_array(f"observation/{camera}_image", frames)
+        _check_images(f"observation/{camera}_image", images[camera], length)
+    return Demo(images["top"], images["side"], images["wrist"], state, actions)
 
 
 def action_chunk(actions: np.ndarray, step: int, horizon: int) -> np.ndarray:

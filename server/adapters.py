@@ -85,7 +85,12 @@ def check_image(key: str, value: Any, max_side: int) -> np.ndarray:
 
 
 def check_vector(key: str, value: Any, size: int) -> np.ndarray:
-    array = np.asarray(value) if isinstance(value, list | tuple | np.ndarray) else None
+    array = None
+    if isinstance(value, list | tuple | np.ndarray):
+        try:
+            array = np.asarray(value)
+        except (ValueError, TypeError, OverflowError):  # ragged or nested lists
+            array = None
     if array is None or array.dtype.kind not in "fiub":
         raise ObservationError(f"{key} must be a numeric array of shape ({size},)")
     if array.shape != (size,):

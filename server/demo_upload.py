@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import zipfile
+import zlib
 from typing import Any
 
 import numpy as np
@@ -16,11 +17,55 @@ MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vn
 NPZ_TYPES = ("application/x-npz", "application/npz", "application/zip")
 
 
-def _read_npz(body: bytes) -> dict[str, Any]:
+# The most an .npz upload may inflate to: a 3000-step demo of three 224x224 cameras is ~1.4 GB.
+MAX_NPZ_UNCOMPRESSED_BYTES = 4 * 2**30
+
+
+def _check_npz_members(archive: zipfile.ZipFile, max_uncompressed: int) -> None:
+    """Refuse zip bombs and .npy headers that claim more data than their member holds.
+
+    np.load allocates the array a header describes before reading its data, so a
+    tiny member claiming shape (10**12,) would raise MemoryError (or eat the RAM).
+    """
+    total = sum(info.file_size for info in archive.infolist())
+    if total > max_uncompressed:
+        raise DemoError(f"the .npz inflates to {total} bytes; the limit is {max_uncompressed}")
+    for info in archive.infolist():
+        if not info.filename.endswith(".npy"):
+            continue
+        with archive.open(info) as member:
+            version = np.lib.format.read_magic(member)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+            elif version == (2, 0):
+                shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+            else:
+                raise DemoError(f"{info.filename}: unsupported .npy format version {version}")
+        needed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+        if needed > info.file_size:
+            raise DemoError(
+                f"{info.filename} claims shape {shape} ({needed} bytes) but holds "
+                f"{info.file_size} bytes"
+            )
+
+
+def _read_npz(body: bytes, max_uncompressed: int = MAX_NPZ_UNCOMPRESSED_BYTES) -> dict[str, Any]:
     try:
+        with zipfile.ZipFile(io.BytesIO(body)) as archive:
+            _check_npz_members(archive, max_uncompressed)
         with np.load(io.BytesIO(body), allow_pickle=False) as npz:
             return {key: npz[key] for key in npz.files}
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+    except DemoError:
+        raise
+    except (
+        ValueError,
+        OSError,
+        EOFError,
+        zipfile.BadZipFile,
+        zlib.error,  # corrupt deflate stream
+        NotImplementedError,  # compression method zipfile cannot read
+        RuntimeError,  # encrypted member
+    ) as exc:
         # allow_pickle=False makes object arrays fail here, as they should.
         raise DemoError(f"not a readable .npz file (np.savez, no object arrays): {exc}") from exc
 

@@ -11,6 +11,7 @@ from client.wire import WireError
 from retrieval_store.demo import DemoError
 from retrieval_store.store import DemoNotFound, InvalidTaskId, StoreFull, TaskNotFound
 from server.adapters import ObservationError
+from server.batching import ServerBusy
 from server.inference import TaskSelectionError
 
 log = logging.getLogger("ricl.server")
@@ -25,6 +26,7 @@ CLIENT_ERRORS: tuple[tuple[type[Exception], int, str], ...] = (
     (WireError, 400, "malformed_message"),
     (ObservationError, 422, "bad_observation"),
     (DemoError, 422, "bad_demo"),
+    (ServerBusy, 503, "busy"),
 )
 CLIENT_ERROR_TYPES = tuple(exc for exc, _, _ in CLIENT_ERRORS)
 

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import asyncio
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -14,12 +12,21 @@ from retrieval_store.encoder import ImageEncoder, retrieval_embedding
 from retrieval_store.images import resize_with_pad
 from retrieval_store.store import RetrievalStore, TaskBuffer
 from server.adapters import RICL_STYLE, Observation
+from server.batching import Batcher
 from server.metrics import Metrics
 from server.policies.base import Neighbour, Policy, Query
 
 
 class TaskSelectionError(LookupError):
     """No task, or more than one, fits the request."""
+
+
+@dataclass(frozen=True)
+class Job:
+    obs: Observation
+    buffer: TaskBuffer
+    transport: str
+    submitted: float
 
 
 @dataclass
@@ -30,12 +37,17 @@ class InferenceEngine:
     metrics: Metrics
     num_neighbours: int
     workers: int = 2
+    max_batch: int = 8
+    batch_window_s: float = 0.002
+    max_queue: int = 64
 
     def __post_init__(self) -> None:
-        self._pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="infer")
+        self.batcher: Batcher[Job, dict[str, Any]] = Batcher(
+            self.run_batch, self.max_batch, self.batch_window_s, self.max_queue, self.workers
+        )
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        self.batcher.close()
 
     def select_task(self, obs: Observation, task_param: str | None) -> TaskBuffer:
         """Task from ?task=, then the observation's `task` key, then its prompt."""
@@ -61,59 +73,80 @@ class InferenceEngine:
             f"prompt equal to a task's prompt. Tasks (id, prompt): {known[:20]}"
         )
 
-    async def infer(
-        self, obs: Observation, task_param: str | None, transport: str
-    ) -> dict[str, Any]:
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._pool, self.infer_sync, obs, task_param, transport)
-
-    def infer_sync(
-        self, obs: Observation, task_param: str | None, transport: str
-    ) -> dict[str, Any]:
-        start = time.perf_counter()
+    def prepare(self, obs: Observation, task_param: str | None, transport: str) -> Job:
+        """Everything that can refuse a request, done before it is queued."""
         buffer = self.select_task(obs, task_param)
-        size = self.encoder.image_size
-        images = np.stack([resize_with_pad(image, size) for image in obs.images()])
-        features = self.encoder.encode(images)  # (3, tokens, dim)
-        encoded = time.perf_counter()
-        neighbours = self._retrieve(buffer, features)
-        retrieved = time.perf_counter()
-        prompt = obs.prompt or buffer.info.prompt
-        query = Query(features=features, state=obs.state, prompt=prompt)
-        result = self.policy.infer_batch([query], [neighbours])[0]
-        done = time.perf_counter()
-        self.metrics.infer_seconds.labels(transport).observe(done - start)
-        self.metrics.retrieval_seconds.observe(retrieved - encoded)
-        return self._reply(
-            obs,
-            buffer,
-            result.actions,
-            result.info,
-            neighbours,
-            {
-                "infer_ms": 1e3 * (done - start),
-                "encode_ms": 1e3 * (encoded - start),
-                "retrieval_ms": 1e3 * (retrieved - encoded),
-                "policy_ms": 1e3 * (done - retrieved),
-            },
-        )
-
-    def _retrieve(self, buffer: TaskBuffer, features: np.ndarray) -> list[Neighbour]:
-        wanted = max(self.policy.num_neighbours, 0)
-        if wanted == 0:
-            return []
-        if not buffer.demos:
+        if self.policy.num_neighbours > 0 and not buffer.demos:
             raise TaskSelectionError(
                 f"task {buffer.info.task_id!r} has no demos yet; upload some with "
                 f"POST /v1/tasks/{buffer.info.task_id}/demos"
             )
-        k = max(wanted, self.num_neighbours)
-        return buffer.query(retrieval_embedding(features[:1]), k)[0][:k]
+        return Job(obs, buffer, transport, time.perf_counter())
+
+    async def infer(
+        self, obs: Observation, task_param: str | None, transport: str
+    ) -> dict[str, Any]:
+        return await self.batcher.submit(self.prepare(obs, task_param, transport))
+
+    def infer_sync(
+        self, obs: Observation, task_param: str | None, transport: str
+    ) -> dict[str, Any]:
+        outcome = self.run_batch([self.prepare(obs, task_param, transport)])[0]
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
+
+    def run_batch(self, jobs: list[Job]) -> list[dict[str, Any] | BaseException]:
+        """One encoder call for every image of the batch, one policy call for every query."""
+        start = time.perf_counter()
+        size = self.encoder.image_size
+        images = np.stack([resize_with_pad(im, size) for job in jobs for im in job.obs.images()])
+        features = self.encoder.encode(images).reshape(len(jobs), 3, *images_shape(self.encoder))
+        encoded = time.perf_counter()
+        neighbours, retrieval_ms = [], []
+        for job, job_features in zip(jobs, features, strict=True):
+            found_at = time.perf_counter()
+            neighbours.append(self._retrieve(job.buffer, job_features))
+            retrieval_ms.append(1e3 * (time.perf_counter() - found_at))
+        retrieved = time.perf_counter()
+        queries = [
+            Query(features=f, state=job.obs.state, prompt=job.obs.prompt or job.buffer.info.prompt)
+            for job, f in zip(jobs, features, strict=True)
+        ]
+        results = self.policy.infer_batch(queries, neighbours)
+        done = time.perf_counter()
+        self.metrics.batch_size.observe(len(jobs))
+        replies: list[dict[str, Any] | BaseException] = []
+        for job, result, found, ms in zip(jobs, results, neighbours, retrieval_ms, strict=True):
+            self.metrics.infer_seconds.labels(job.transport).observe(done - start)
+            self.metrics.retrieval_seconds.observe(ms / 1e3)
+            replies.append(
+                self._reply(
+                    job,
+                    result.actions,
+                    result.info,
+                    found,
+                    {
+                        "infer_ms": 1e3 * (done - start),
+                        "queue_ms": 1e3 * (start - job.submitted),
+                        "encode_ms": 1e3 * (encoded - start),
+                        "retrieval_ms": ms,
+                        "policy_ms": 1e3 * (done - retrieved),
+                        "batch_size": len(jobs),
+                    },
+                )
+            )
+        return replies
+
+    def _retrieve(self, buffer: TaskBuffer, features: np.ndarray) -> list[Neighbour]:
+        if self.policy.num_neighbours <= 0:
+            return []
+        k = max(self.policy.num_neighbours, self.num_neighbours)
+        return buffer.query(retrieval_embedding(features[:1]), k)[0]
 
     def _reply(
         self,
-        obs: Observation,
-        buffer: TaskBuffer,
+        job: Job,
         actions: np.ndarray,
         info: dict[str, Any],
         neighbours: list[Neighbour],
@@ -122,7 +155,7 @@ class InferenceEngine:
         actions = np.ascontiguousarray(actions, dtype=np.float32)
         reply: dict[str, Any] = {
             "actions": actions,
-            "task": buffer.info.task_id,
+            "task": job.buffer.info.task_id,
             "policy": self.policy.name,
             "neighbours": [
                 {"demo_id": n.demo_id, "step": n.step, "distance": n.distance} for n in neighbours
@@ -130,8 +163,12 @@ class InferenceEngine:
             "server_timing": timing,
             **info,
         }
-        if obs.style == RICL_STYLE:
+        if job.obs.style == RICL_STYLE:
             reply["query_actions"] = actions
-        if obs.warnings:
-            reply["warnings"] = list(obs.warnings)
+        if job.obs.warnings:
+            reply["warnings"] = list(job.obs.warnings)
         return reply
+
+
+def images_shape(encoder: ImageEncoder) -> tuple[int, int]:
+    return encoder.tokens_per_image, encoder.token_dim

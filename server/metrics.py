@@ -36,6 +36,12 @@ class Metrics:
             buckets=LATENCY_BUCKETS,
             registry=self.registry,
         )
+        self.batch_size = Histogram(
+            "ricl_batch_size",
+            "Queries per batched forward pass",
+            buckets=(1, 2, 3, 4, 6, 8, 12, 16, 32),
+            registry=self.registry,
+        )
         self.tasks = Gauge("ricl_tasks", "Tasks held", registry=self.registry)
         self.demos = Gauge("ricl_demos", "Demos held, all tasks", registry=self.registry)
         self.connections = Gauge(

@@ -30,7 +30,12 @@ class Settings(BaseSettings):
     )
     num_neighbours: int = Field(4, ge=1, le=16, description="k of the k-NN query (RICL uses 4)")
     horizon: int = Field(15, ge=1, le=64)
-    inference_workers: int = Field(2, ge=1, le=32, description="threads running inference")
+    inference_workers: int = Field(2, ge=1, le=32, description="batches running at once")
+    max_batch: int = Field(8, ge=1, le=256, description="most queries in one forward pass")
+    batch_window_ms: float = Field(
+        2.0, ge=0, le=100, description="under load, how long a batch waits to fill up"
+    )
+    max_queue: int = Field(64, ge=1, description="queued queries before 'server busy'")
     max_message_bytes: int = Field(16 * 2**20, description="largest websocket/HTTP infer body")
     max_demo_bytes: int = Field(512 * 2**20, description="largest demo upload body")
     max_demo_steps: int = Field(3000, description="longest demo accepted (steps)")
@@ -57,4 +62,6 @@ class Settings(BaseSettings):
             "max_demo_steps": self.max_demo_steps,
             "max_tasks": self.max_tasks,
             "max_image_side": self.max_image_side,
+            "max_batch": self.max_batch,
+            "max_queue": self.max_queue,
         }

@@ -66,7 +66,15 @@ def build_state(settings: Settings) -> ServerState:
     store.load()
     metrics = Metrics()
     engine = InferenceEngine(
-        policy, encoder, store, metrics, settings.num_neighbours, workers=settings.inference_workers
+        policy,
+        encoder,
+        store,
+        metrics,
+        settings.num_neighbours,
+        workers=settings.inference_workers,
+        max_batch=settings.max_batch,
+        batch_window_s=settings.batch_window_ms / 1e3,
+        max_queue=settings.max_queue,
     )
     state = ServerState(settings, encoder, store, policy, engine, metrics, settings.keys())
     state.refresh_gauges()

@@ -1,0 +1,125 @@
+"""Dynamic batching across connections, off the event loop, with back-pressure.
+
+Requests wait in a bounded queue. A batch is formed as soon as a worker is free:
+everything queued at that moment (up to ``max_batch``), plus, when other batches
+are already running (the server is under load), whatever arrives within
+``window_s``. An idle server therefore adds no waiting; a loaded one amortises
+one forward pass over several robots. At most ``workers`` batches run at once, so
+a slow batch does not hold up the next. A full queue refuses at once
+(``ServerBusy``) instead of growing without bound.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Generic, TypeVar
+
+Job = TypeVar("Job")
+Result = TypeVar("Result")
+
+
+class ServerBusy(RuntimeError):
+    """The inference queue is full; the client should back off and retry."""
+
+
+class Batcher(Generic[Job, Result]):
+    def __init__(
+        self,
+        run_batch: Callable[[list[Job]], list[Result | BaseException]],
+        max_batch: int = 8,
+        window_s: float = 0.002,
+        max_queue: int = 64,
+        workers: int = 2,
+    ) -> None:
+        self._run_batch = run_batch
+        self.max_batch = max_batch
+        self.window_s = window_s
+        self.max_queue = max_queue
+        self.workers = workers
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="infer")
+        self._queue: asyncio.Queue[tuple[Job, asyncio.Future[Result]]] | None = None
+        self._slots: asyncio.Semaphore | None = None
+        self._loop_task: asyncio.Task[None] | None = None
+        self.in_flight = 0
+        self.batch_sizes: list[int] = []  # recent batch sizes, for metrics and tests
+
+    def _start(self) -> None:
+        self._queue = asyncio.Queue(maxsize=self.max_queue)
+        self._slots = asyncio.Semaphore(self.workers)
+        self._loop_task = asyncio.get_running_loop().create_task(self._collect_forever())
+
+    async def submit(self, job: Job) -> Result:
+        if self._loop_task is None or self._loop_task.done():
+            self._start()
+        assert self._queue is not None
+        future: asyncio.Future[Result] = asyncio.get_running_loop().create_future()
+        try:
+            self._queue.put_nowait((job, future))
+        except asyncio.QueueFull:
+            raise ServerBusy(
+                f"server busy: {self.max_queue} requests already queued for inference; "
+                "retry after a short back-off"
+            ) from None
+        return await future
+
+    @property
+    def queued(self) -> int:
+        return self._queue.qsize() if self._queue is not None else 0
+
+    async def _collect_forever(self) -> None:
+        assert self._queue is not None and self._slots is not None
+        while True:
+            first = await self._queue.get()
+            await self._slots.acquire()
+            batch = [first]
+            self._drain_into(batch)
+            if self.in_flight > 0 and len(batch) < self.max_batch and self.window_s > 0:
+                await self._wait_for_more(batch)
+            self.in_flight += 1
+            asyncio.get_running_loop().create_task(self._run(batch))
+
+    def _drain_into(self, batch: list) -> None:
+        assert self._queue is not None
+        while len(batch) < self.max_batch and not self._queue.empty():
+            batch.append(self._queue.get_nowait())
+
+    async def _wait_for_more(self, batch: list) -> None:
+        assert self._queue is not None
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.window_s
+        while len(batch) < self.max_batch:
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                return
+            try:
+                batch.append(await asyncio.wait_for(self._queue.get(), remaining))
+            except TimeoutError:
+                return
+
+    async def _run(self, batch: list[tuple[Job, asyncio.Future[Result]]]) -> None:
+        assert self._slots is not None
+        jobs = [job for job, _ in batch]
+        try:
+            outcomes = await asyncio.get_running_loop().run_in_executor(
+                self._pool, self._run_batch, jobs
+            )
+        except BaseException as exc:  # the whole batch failed: every waiter hears why
+            outcomes = [exc] * len(batch)
+        finally:
+            self.in_flight -= 1
+            self._slots.release()
+        self.batch_sizes = [*self.batch_sizes[-999:], len(batch)]
+        for (_, future), outcome in zip(batch, outcomes, strict=True):
+            if future.done():  # the client went away
+                continue
+            if isinstance(outcome, BaseException):
+                future.set_exception(outcome)
+            else:
+                future.set_result(outcome)
+
+    def close(self) -> None:
+        if self._loop_task is not None:
+            self._loop_task.cancel()
+        self._pool.shutdown(wait=False, cancel_futures=True)

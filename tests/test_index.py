@@ -1,0 +1,52 @@
+"""The step index: exact distances, neighbour sets matching a brute-force scan."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from retrieval_store.index import StepIndex
+
+
+def trajectories(demos: int = 20, steps: int = 100, dim: int = 5120, seed: int = 0):
+    """Smooth random walks, like per-step image embeddings along demos."""
+    rng = np.random.default_rng(seed)
+    start = np.abs(rng.normal(size=(demos, 1, dim)))
+    walk = np.cumsum(rng.normal(scale=0.05, size=(demos, steps, dim)), axis=1)
+    return [d.astype(np.float32) for d in start + walk], rng
+
+
+def brute_force(rows: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
+    return np.argsort(np.linalg.norm(rows - query, axis=1), kind="stable")[:k]
+
+
+def test_sketched_search_matches_brute_force() -> None:
+    demos, rng = trajectories()
+    index = StepIndex(demos)
+    assert index.sketched
+    rows = np.concatenate(demos)
+    queries = rows[rng.integers(0, len(rows), 100)] + rng.normal(scale=0.05, size=(100, 5120))
+    found = index.search(queries.astype(np.float32), k=4)
+    recall = np.mean(
+        [
+            len({h.row for h in hits} & set(brute_force(rows, q, 4))) / 4
+            for q, hits in zip(queries, found, strict=True)
+        ]
+    )
+    assert recall >= 0.99
+    for q, hits in zip(queries[:10], found[:10], strict=True):
+        exact = [float(np.linalg.norm(rows[h.row] - q)) for h in hits]
+        np.testing.assert_allclose([h.distance for h in hits], exact, rtol=1e-4)
+        assert exact == sorted(exact)
+
+
+def test_exact_mode_and_demo_exclusion() -> None:
+    demos, _ = trajectories(demos=4, steps=30, dim=64)
+    index = StepIndex(demos, exact=True)
+    rows = np.concatenate(demos)
+    query = demos[2][7]
+    hits = index.search(query[None], k=3)[0]
+    assert (hits[0].demo, hits[0].step, hits[0].distance) == (2, 7, 0.0)
+    assert [h.row for h in hits] == list(brute_force(rows, query, 3))
+    others = index.search(query[None], k=3, exclude_demo=np.array([2]))[0]
+    assert len(others) == 3 and all(h.demo != 2 for h in others)
+    assert StepIndex([]).search(np.zeros((1, 0), np.float32), 4) == [[]]
