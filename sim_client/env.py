@@ -182,9 +182,8 @@ class FrankaEnv:
 
     def step(self, action: object) -> dict:
         """Execute one action for one control period; return the next observation."""
-        raw = np.asarray(action, dtype=np.float64) if not isinstance(action, np.ndarray) else action
-        act = check_action(raw)
-        if not np.array_equal(act, np.asarray(raw, np.float64)):
+        act = check_action(action)
+        if not np.array_equal(act, np.asarray(action, np.float64)):
             self.clipped_actions += 1
         self.data.ctrl[:7] = act[:7]
         self.data.ctrl[7] = 1.0 - act[schema.GRIPPER_INDEX]  # hand actuator: 1 = open

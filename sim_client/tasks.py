@@ -74,7 +74,7 @@ SQUEEGEE = ObjectSpec(
 BOWL = ReceptacleSpec("bowl", "bowl", "bowl", (0.085, 0.04), (0.9, 0.9, 0.88, 1))
 TRAY = ReceptacleSpec("tray", "tray", "tray", (0.1, 0.075, 0.03), (0.35, 0.45, 0.55, 1))
 
-MIN_GAP = 0.03  # between footprints at reset
+MIN_GAP = 0.05  # between footprints at reset: room for the open fingers (7.5 cm from the TCP)
 RECEPTACLE_REGION = ((0.36, 0.68), (-0.3, 0.3))
 
 

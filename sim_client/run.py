@@ -1,0 +1,251 @@
+"""The robot loop: run a server's policy on a sim task, record videos and episode JSON.
+
+    python -m sim_client.run --server http://127.0.0.1:8000 --task put-pink-egg-in-bowl \
+        --episodes 10 --out runs/egg [--seed 1] [--realtime] [--video gif|mp4|none]
+
+Each control step the observation (three 224x224 images, state, prompt) goes to a
+`client.chunking.ChunkExecutor` over a `client.websocket_policy.WebsocketPolicy`
+(`?task=<task>`): RICL's schedule, 3 of 15 actions per chunk, 8 once a chunk ends
+with the gripper closed; actions clipped to [-1, 1], gripper binarised. The episode
+ends at the task's step limit or a few steps after success. DIR gets
+`episode_0000.json` ({"success", "waypoints", "latency_ms" per query, ...}) and a
+video per episode, plus `summary.json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from client.chunking import ChunkExecutor, Policy
+from client.errors import ServerError, ServerUnreachable
+from client.schema import CONTROL_HZ
+from sim_client import tasks as task_lib
+from sim_client.env import FrankaEnv
+from sim_client.episode import make_env, reset_episode
+from sim_client.video import tile, with_status, write_video
+
+log = logging.getLogger(__name__)
+
+STEPS_AFTER_SUCCESS = 5  # keep running (and filming) briefly once the task is done
+
+
+@dataclass
+class PolicyEpisode:
+    """What one closed-loop episode did; `to_json` is the record written to disk."""
+
+    task: str
+    seed: int
+    episode: int
+    success: bool = False
+    waypoints: dict[str, bool] = field(default_factory=dict)
+    first_step: dict[str, int] = field(default_factory=dict)
+    steps: int = 0
+    queries: list[dict] = field(default_factory=list)
+    clipped_actions: int = 0
+    wall_s: float = 0.0
+    error: str | None = None
+    video: str | None = None
+    frames: list[np.ndarray] = field(default_factory=list, repr=False)
+
+    def to_json(self) -> dict:
+        latency = [q["latency_ms"] for q in self.queries]
+        return {
+            "task": self.task,
+            "seed": self.seed,
+            "episode": self.episode,
+            "success": self.success,
+            "waypoints": self.waypoints,
+            "waypoints_reached": [w for w, hit in self.waypoints.items() if hit],
+            "waypoint_first_step": self.first_step,
+            "steps": self.steps,
+            "num_queries": len(self.queries),
+            "latency_ms": latency,
+            "latency_ms_median": float(np.median(latency)) if latency else None,
+            "queries": self.queries,
+            "clipped_actions": self.clipped_actions,
+            "wall_s": round(self.wall_s, 3),
+            "error": self.error,
+            "video": self.video,
+        }
+
+
+def _query_record(query) -> dict:
+    """The loggable part of one ChunkQuery: when, how long, what the server said."""
+    timing = query.result.get("server_timing", {})
+    record = {
+        "step": query.step,
+        "latency_ms": round(float(query.latency_ms), 3),
+        "executed": query.executed,
+        "grasped": bool(query.grasped),
+    }
+    if isinstance(timing, dict):
+        record["server_timing"] = {k: _scalar(v) for k, v in timing.items()}
+    return record
+
+
+def _scalar(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    return value if isinstance(value, (int, float, str, bool)) or value is None else str(value)
+
+
+def run_policy_episode(
+    env: FrankaEnv,
+    task: task_lib.Task,
+    executor: ChunkExecutor,
+    seed: int,
+    episode: int,
+    realtime: bool = False,
+    film: bool = True,
+    max_steps: int | None = None,
+) -> PolicyEpisode:
+    """One closed-loop episode from the seeded initial conditions of (task, seed, episode)."""
+    obs, progress = reset_episode(env, task, seed, episode)
+    executor.reset()
+    record = PolicyEpisode(task=task.name, seed=seed, episode=episode)
+    limit = max_steps or task.max_steps
+    start = time.perf_counter()
+    after_success = 0
+    try:
+        while env.steps < limit and after_success < STEPS_AFTER_SUCCESS:
+            if film:
+                record.frames.append(with_status(tile(obs), list(progress.reached.values())))
+            action = executor.act(obs)
+            obs = env.step(action)
+            progress.update(env)
+            after_success += int(progress.success)
+            if realtime:
+                _pace(start, env.steps)
+    except (ServerError, ServerUnreachable, ValueError) as exc:
+        record.error = f"{type(exc).__name__}: {exc}"
+        log.warning("episode %d of %s stopped: %s", episode, task.name, record.error)
+    if film:
+        record.frames.append(with_status(tile(obs), list(progress.reached.values())))
+    record.wall_s = time.perf_counter() - start
+    record.success = progress.success
+    record.waypoints = dict(progress.reached)
+    record.first_step = dict(progress.first_step)
+    record.steps = env.steps
+    record.clipped_actions = env.clipped_actions
+    record.queries = [_query_record(q) for q in executor.queries]
+    return record
+
+
+def _pace(start: float, steps: int) -> None:
+    """Sleep so that step `steps` ends at start + steps / 15 s (real-time control)."""
+    delay = start + steps / CONTROL_HZ - time.perf_counter()
+    if delay > 0:
+        time.sleep(delay)
+
+
+def save_episode(record: PolicyEpisode, out: Path, video: str) -> dict:
+    """Write the episode's video (unless video == 'none') and JSON record into `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    name = f"episode_{record.episode:04d}"
+    if video != "none" and record.frames:
+        record.video = write_video(out / f"{name}.{video}", record.frames, fps=CONTROL_HZ).name
+    data = record.to_json()
+    (out / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
+    return data
+
+
+def summarise(records: list[dict]) -> dict:
+    """Successes and per-waypoint counts over episodes (the docs/results.json cell)."""
+    waypoints: dict[str, int] = {}
+    for r in records:
+        for name, hit in r["waypoints"].items():
+            waypoints[name] = waypoints.get(name, 0) + int(hit)
+    return {
+        "episodes": len(records),
+        "successes": sum(int(r["success"]) for r in records),
+        "waypoints": waypoints,
+    }
+
+
+def run_episodes(
+    policy: Policy,
+    task: task_lib.Task,
+    episodes: int,
+    out: Path,
+    seed: int = 0,
+    realtime: bool = False,
+    video: str = "mp4",
+    max_steps: int | None = None,
+    progress_bar: bool = True,
+) -> list[dict]:
+    """Run `episodes` closed-loop episodes of `task` with `policy`; write records to `out`."""
+    env = make_env(task, render=True)
+    executor = ChunkExecutor(policy)
+    records = []
+    try:
+        bar = tqdm(
+            range(episodes), desc=task.name, unit="ep", disable=not progress_bar, file=sys.stderr
+        )
+        for i in bar:
+            record = run_policy_episode(
+                env, task, executor, seed, i, realtime, film=video != "none", max_steps=max_steps
+            )
+            records.append(save_episode(record, out, video))
+            bar.set_postfix(success=sum(r["success"] for r in records))
+    finally:
+        env.close()
+    summary = {"task": task.name, "seed": seed, **summarise(records)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return records
+
+
+def connect(server: str, task: str, api_key: str | None, timeout_s: float = 60.0):
+    from client.websocket_policy import WebsocketPolicy
+
+    return WebsocketPolicy(server, api_key=api_key, timeout_s=timeout_s, task=task)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--server", required=True, help="e.g. http://127.0.0.1:8000 or ws://...")
+    p.add_argument("--task", required=True, help="task name (= the server's task id)")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=1, help="not the demos' seed (collect uses 0)")
+    p.add_argument("--realtime", action="store_true", help="pace the loop at 15 Hz")
+    p.add_argument("--video", choices=["mp4", "gif", "none"], default="mp4")
+    p.add_argument("--max-steps", type=int, default=None, help="override the task's limit")
+    p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    task = task_lib.get_task(args.task)
+    policy = connect(args.server, task.name, args.api_key)
+    try:
+        records = run_episodes(
+            policy,
+            task,
+            args.episodes,
+            args.out,
+            args.seed,
+            args.realtime,
+            args.video,
+            args.max_steps,
+        )
+    finally:
+        policy.close()
+    s = summarise(records)
+    print(f"{task.name}: {s['successes']}/{s['episodes']} successes; waypoints {s['waypoints']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
