@@ -1,0 +1,127 @@
+"""Demo collection and the closed-loop robot client against a real in-process server.
+
+The server (uvicorn on 127.0.0.1, a free port) serves the retrieve-and-play policy
+with the small test encoder; demos come from `sim_client.collect`, go up through
+`client.rest`, and `sim_client.run` / `sim_client.evaluate` drive the robot over the
+openpi websocket.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import TEST_ENCODER
+from live_server import running_server
+
+from client import schema
+from client.demos import load_demo, load_task_dir
+from server.settings import Settings
+from sim_client import collect, evaluate, run
+from sim_client import tasks as task_lib
+
+TASK = task_lib.get_task("put-red-block-in-bowl")
+MAX_STEPS = 45  # 3 s of control: enough to exercise the loop, short enough for CI
+
+
+@pytest.fixture(scope="module")
+def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("demos")
+    collect.main(["--task", TASK.name, "--demos", "2", "--out", str(out), "--workers", "1"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def server_url(tmp_path_factory: pytest.TempPathFactory, demo_root: Path) -> Iterator[str]:
+    data = tmp_path_factory.mktemp("server-data")
+    settings = Settings(data_dir=data, policy="retrieve-and-play", encoder=TEST_ENCODER)
+    with running_server(settings) as url:
+        collect.upload_task(url, TASK, sorted((demo_root / TASK.name).glob("demo_*.npz")), None)
+        yield url
+
+
+def test_collect_writes_the_upload_format(demo_root: Path) -> None:
+    task_dir = load_task_dir(demo_root / TASK.name)
+    assert task_dir.task_id == TASK.name and task_dir.prompt == TASK.prompt
+    assert [p.name for p in task_dir.demo_paths] == ["demo_0000.npz", "demo_0001.npz"]
+    with np.load(task_dir.demo_paths[0], allow_pickle=False) as raw:
+        assert set(raw.files) == {*schema.DEMO_KEYS, schema.PROMPT}
+        steps = raw[schema.ACTIONS].shape[0]
+        for key in schema.IMAGE_KEYS:
+            assert raw[key].shape == (steps, 224, 224, 3) and raw[key].dtype == np.uint8
+        assert raw[schema.STATE].shape == (steps, 8) and raw[schema.STATE].dtype == np.float32
+        assert raw[schema.ACTIONS].dtype == np.float32
+        assert str(raw[schema.PROMPT]) == TASK.prompt
+        actions, states = raw[schema.ACTIONS], raw[schema.STATE]
+    assert np.abs(actions).max() <= 1.0
+    # The action at step t is executed after observing step t: state[t+1] follows it.
+    dq = (states[1:, :7] - states[:-1, :7]) * schema.CONTROL_HZ
+    assert np.median(np.abs(dq - actions[:-1, :7])) < 0.02
+    load_demo(task_dir.demo_paths[1])  # the client's own validation accepts it
+    manifest = json.loads((demo_root / TASK.name / "collect.json").read_text())
+    assert [d["episode"] for d in manifest["demos"]] == [0, 1]
+
+
+def test_collect_is_reproducible(demo_root: Path, tmp_path: Path) -> None:
+    collect.main(["--task", TASK.name, "--demos", "1", "--out", str(tmp_path), "--workers", "1"])
+    with (
+        np.load(tmp_path / TASK.name / "demo_0000.npz", allow_pickle=False) as again,
+        np.load(demo_root / TASK.name / "demo_0000.npz", allow_pickle=False) as first,
+    ):
+        np.testing.assert_array_equal(again[schema.ACTIONS], first[schema.ACTIONS])
+        np.testing.assert_array_equal(again[schema.TOP_IMAGE], first[schema.TOP_IMAGE])
+
+
+def test_run_loop_completes_and_records_an_episode(server_url: str, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    code = run.main(
+        [
+            "--server", server_url, "--task", TASK.name, "--episodes", "1", "--out", str(out),
+            "--max-steps", str(MAX_STEPS), "--video", "gif", "--seed", "0",
+        ]
+    )  # fmt: skip
+    assert code == 0
+    record = json.loads((out / "episode_0000.json").read_text())
+    assert record["error"] is None
+    assert record["steps"] == MAX_STEPS or record["success"]
+    assert isinstance(record["success"], bool)
+    assert set(record["waypoints"]) == set(TASK.waypoints)
+    # Retrieve-and-play from the start of demo 0 (same initial conditions): it moves
+    # toward the block, so at least the first waypoint is reached within 3 s.
+    assert record["waypoints"]["reached"], record["waypoints"]
+    assert record["num_queries"] == len(record["latency_ms"]) >= MAX_STEPS // 8
+    assert all(ms > 0 for ms in record["latency_ms"])
+    assert record["queries"][0]["executed"] == 3  # RICL's schedule before the grasp
+    assert (out / record["video"]).stat().st_size > 10_000
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 1 and set(summary["waypoints"]) == set(TASK.waypoints)
+
+
+def test_evaluate_writes_results_in_the_docs_shape(server_url: str, tmp_path: Path) -> None:
+    code = evaluate.main(
+        [
+            "--method", f"retrieve-and-play={server_url}", "--tasks", TASK.name,
+            "--episodes", "1", "--seed", "3", "--max-steps", "15", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    assert code == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert list(results) == ["methods"]
+    cell = results["methods"]["retrieve-and-play"][TASK.name]
+    assert set(cell) == {"episodes", "successes", "waypoints"}
+    assert cell["episodes"] == 1 and cell["successes"] in (0, 1)
+    assert set(cell["waypoints"]) == set(TASK.waypoints)
+    assert (tmp_path / "results.png").stat().st_size > 5_000
+    assert "retrieve-and-play" in (tmp_path / "results.md").read_text()
+    config = json.loads((tmp_path / "evaluate.json").read_text())
+    assert config["seed"] == 3 and "--episodes 1" in config["command"]
+
+
+def test_stacked_fractions_are_monotone() -> None:
+    cell = {"episodes": 10, "successes": 2, "waypoints": {"a": 8, "b": 5, "c": 6, "d": 2}}
+    segments = evaluate.stacked_fractions(cell, ["a", "b", "c", "d"])
+    assert segments == pytest.approx([0.2, 0.4, 0.0, 0.2])
+    assert sum(segments) <= 1.0
