@@ -1,0 +1,113 @@
+"""Checkpoints: one directory, loadable with nothing but this file and model.py.
+
+    model.safetensors    network weights
+    config.json          {"model": RiclConfig, "d_max", "encoder_id", "encoder_spec", ...}
+    norm_stats.json      q01/q99 of state and actions
+    fast/                FAST tokenizer (bpe.json, fast.json)
+    prompt_words.json    word vocabulary (only for the "learned" prompt encoder)
+
+Written into a temporary sibling directory and renamed into place, so a crash
+mid-save leaves the previous checkpoint intact. No pickle.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from safetensors.torch import load_model, save_model
+
+from model.fast import FastTokenizer
+from model.model import RiclConfig, RiclTransformer
+from model.normalize import NormStats
+from model.text import WordVocabulary
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class CheckpointMeta:
+    d_max: float  # largest query-to-nearest-neighbour distance seen in priming
+    encoder_id: str  # e.g. efficientnet-lite0@224/pool2x2: features must come from this
+    encoder_spec: str  # what model.encoders.make_encoder builds it from
+    image_size: int
+    horizon: int
+    prompt_encoder_id: str  # "all-MiniLM-L6-v2" or "learned-words"
+    training: dict[str, Any] = field(default_factory=dict)  # how it was trained (informative)
+
+
+@dataclass
+class Checkpoint:
+    model: RiclTransformer
+    meta: CheckpointMeta
+    norm: NormStats
+    tokenizer: FastTokenizer
+    words: WordVocabulary | None
+    path: Path | None = None
+
+    @property
+    def config(self) -> RiclConfig:
+        return self.model.config
+
+
+def save_checkpoint(directory: str | Path, ckpt: Checkpoint) -> Path:
+    directory = Path(directory)
+    temporary = directory.with_name(f".{directory.name}.saving")
+    shutil.rmtree(temporary, ignore_errors=True)
+    temporary.mkdir(parents=True)
+    save_model(ckpt.model, str(temporary / "model.safetensors"))
+    config = {"format_version": FORMAT_VERSION, "model": asdict(ckpt.config), **asdict(ckpt.meta)}
+    (temporary / "config.json").write_text(json.dumps(config, indent=2))
+    ckpt.norm.save(temporary / "norm_stats.json")
+    ckpt.tokenizer.save(temporary / "fast")
+    if ckpt.words is not None:
+        (temporary / "prompt_words.json").write_text(json.dumps(ckpt.words.words))
+    old = directory.with_name(f".{directory.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    if directory.exists():
+        directory.rename(old)
+    temporary.rename(directory)
+    shutil.rmtree(old, ignore_errors=True)
+    return directory
+
+
+def load_checkpoint(directory: str | Path) -> Checkpoint:
+    directory = Path(directory)
+    if not (directory / "config.json").is_file():
+        raise FileNotFoundError(
+            f"{directory} is not a checkpoint (no config.json); train one "
+            "with `python -m model.train prime ...`"
+        )
+    raw = json.loads((directory / "config.json").read_text())
+    if raw.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{directory}: checkpoint format {raw.get('format_version')}, "
+            f"this code reads {FORMAT_VERSION}"
+        )
+    config = RiclConfig(**raw.pop("model"))
+    raw.pop("format_version")
+    meta = CheckpointMeta(**raw)
+    model = RiclTransformer(config)
+    load_model(model, str(directory / "model.safetensors"))
+    model.eval()
+    words_file = directory / "prompt_words.json"
+    words = WordVocabulary(json.loads(words_file.read_text())) if words_file.is_file() else None
+    return Checkpoint(
+        model,
+        meta,
+        NormStats.load(directory / "norm_stats.json"),
+        FastTokenizer.load(directory / "fast"),
+        words,
+        directory,
+    )
+
+
+def checkpoint_id(directory: str | Path) -> str:
+    """Directory name + the first 12 hex digits of the weights' sha256."""
+    directory = Path(directory)
+    digest = hashlib.sha256((directory / "model.safetensors").read_bytes()).hexdigest()[:12]
+    return f"{directory.name}@{digest}"
