@@ -17,7 +17,11 @@ def healthz() -> str:
     return "OK\n"
 
 
-@router.get("/metrics", dependencies=[Depends(require_api_key)])
+@router.get(
+    "/metrics",
+    dependencies=[Depends(require_api_key)],
+    response_class=PlainTextResponse,  # documents text/plain (Prometheus text format)
+)
 def metrics(state: StateDep) -> Response:
     state.refresh_gauges()
     return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
