@@ -39,7 +39,6 @@ from retrieval_store.encoder import ImageEncoder
 
 DEFAULT_CACHE_DIR = Path(".cache/ricl-features")
 HORIZON = 15
-ACTION_TOKEN_MARGIN = 4  # room above the longest priming sequence, for finetuning data
 
 
 @dataclass
@@ -226,7 +225,7 @@ def _new_checkpoint(
     config = dataclasses.replace(
         config,
         action_vocab=tokenizer.vocab_size,
-        max_action_tokens=longest + 1 + ACTION_TOKEN_MARGIN,
+        max_action_tokens=longest + 1 + max(4, longest // 4),  # room for new tasks' chunks
         image_tokens=encoder.tokens_per_image,
         image_token_dim=encoder.token_dim,
         prompt_vocab=len(words) if words else 0,

@@ -1,0 +1,98 @@
+"""The RICL-VLA and its base VLA behind the Policy contract: a thin adapter over model/."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from model.checkpoint import checkpoint_id, load_checkpoint
+from model.inference import Predictor
+from server.policies.base import Neighbour, PolicyResult, Query
+
+
+class RiclPolicy:
+    """Retrieval + in-context transformer + action interpolation (``num_neighbours`` = 4)."""
+
+    name = "ricl"
+
+    def __init__(self, predictor: Predictor, checkpoint: Path) -> None:
+        self.predictor = predictor
+        self.checkpoint = Path(checkpoint)
+        self.checkpoint_id = checkpoint_id(checkpoint)
+        meta = predictor.ckpt.meta
+        self.num_neighbours = predictor.config.num_neighbours
+        self.horizon = meta.horizon
+        self.encoder_spec = meta.encoder_spec  # for model.encoders.make_encoder
+        self.encoder_id = meta.encoder_id
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path) -> RiclPolicy:
+        return cls(Predictor.from_checkpoint(path), Path(path))
+
+    def metadata(self) -> dict[str, Any]:
+        cfg, meta = self.predictor.config, self.predictor.ckpt.meta
+        return {
+            "policy": self.name,
+            "horizon": self.horizon,
+            "num_neighbours": self.num_neighbours,
+            "checkpoint": self.checkpoint_id,
+            "encoder": self.encoder_id,
+            "encoder_spec": self.encoder_spec,
+            "image_size": meta.image_size,
+            "prompt_encoder": meta.prompt_encoder_id,
+            "model": {
+                "parameters": self.predictor.model.num_parameters(),
+                "d_model": cfg.d_model,
+                "n_layers": cfg.n_layers,
+                "max_action_tokens": cfg.max_action_tokens,
+                "action_vocab": cfg.action_vocab,
+            },
+            "interpolation": bool(cfg.interpolation and cfg.num_neighbours),
+            "interpolation_lambda": cfg.interpolation_lambda,
+            "d_max": meta.d_max,
+        }
+
+    def infer_batch(
+        self,
+        queries: list[Query],
+        neighbours: list[list[Neighbour]],
+    ) -> list[PolicyResult]:
+        predictions = self.predictor.predict(queries, neighbours)
+        results = []
+        for prediction, found in zip(predictions, neighbours, strict=True):
+            info: dict[str, Any] = {
+                "interpolation_weight": prediction.interpolation_weight,
+                "decode_ok": prediction.decode_ok,
+                "action_tokens": len(prediction.tokens),
+                "neighbours_used": min(len(found), self.num_neighbours),
+            }
+            if not prediction.decode_ok:
+                info["decode_problem"] = prediction.decode_problem
+            results.append(PolicyResult(actions=prediction.actions, info=info))
+        return results
+
+
+class BasePolicy(RiclPolicy):
+    """The same network trained with no retrieved context: never looks at a task's demos."""
+
+    name = "base"
+
+
+def load_policy(kind: str, checkpoint: str | Path) -> RiclPolicy:
+    """``kind`` "ricl" or "base"; the checkpoint must have been trained as that kind."""
+    classes = {"ricl": RiclPolicy, "base": BasePolicy}
+    if kind not in classes:
+        raise ValueError(f"unknown policy {kind!r}; this module serves 'ricl' and 'base'")
+    predictor = Predictor(load_checkpoint(checkpoint))
+    trained_with = predictor.config.num_neighbours
+    if kind == "ricl" and trained_with == 0:
+        raise ValueError(
+            f"{checkpoint} is a base VLA (trained with no retrieved groups); "
+            "serve it with RICL_POLICY=base or point RICL_CHECKPOINT at a RICL one"
+        )
+    if kind == "base" and trained_with > 0:
+        raise ValueError(
+            f"{checkpoint} is a RICL-VLA ({trained_with} retrieved groups); "
+            "the base policy needs a checkpoint from `model.train prime --base`"
+        )
+    return classes[kind](predictor, Path(checkpoint))

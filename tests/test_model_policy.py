@@ -1,0 +1,171 @@
+"""server/policies/ricl.py: the RICL and base policies from tiny checkpoints, through the server."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import TEST_ENCODER, make_demo, observation_from
+from fastapi.testclient import TestClient
+
+from client import schema
+from client.wire import packb, unpackb
+from model.checkpoint import load_checkpoint
+from model.encoders import make_encoder
+from model.model import RiclConfig
+from model.testing import synthetic_actions, write_synthetic_demos
+from model.train import TrainConfig, prime
+from retrieval_store.demo import action_chunk
+from server.app import create_app
+from server.policies.base import Neighbour, Query
+from server.policies.ricl import BasePolicy, RiclPolicy, load_policy
+from server.settings import Settings
+
+MSGPACK = {"content-type": "application/msgpack"}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _train(root: Path, name: str, base: bool) -> Path:
+    demos = root / "demos"
+    if not demos.exists():
+        write_synthetic_demos(demos, tasks=2, demos_per_task=2, steps=10)
+    config = RiclConfig(
+        num_neighbours=0 if base else 4,
+        interpolation=not base,
+        d_model=32,
+        n_layers=1,
+        n_heads=2,
+        prompt_encoder="minilm",
+    )
+    prime(
+        demos,
+        root / name,
+        make_encoder(TEST_ENCODER),
+        TEST_ENCODER,
+        config,
+        TrainConfig(epochs=1, batch_size=4, warmup_steps=1, max_steps=3),
+        fast_vocab=256,
+        fast_scale=2.0,
+        cache_dir=root / "cache",
+        progress=False,
+    )
+    return root / name
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("policy")
+    return {"ricl": _train(root, "ricl", base=False), "base": _train(root, "base", base=True)}
+
+
+def _query_and_neighbours(k: int) -> tuple[Query, list[Neighbour]]:
+    rng = np.random.default_rng(0)
+    features = rng.normal(size=(3, 4, 1280)).astype(np.float32)
+    query = Query(features=features, state=rng.normal(size=8).astype(np.float32), prompt="move")
+    neighbours = [
+        Neighbour(
+            demo_id=f"demo-{i:06d}",
+            step=i,
+            distance=float(i),
+            actions=rng.uniform(-0.5, 0.5, (15, 8)).astype(np.float32),
+            state=rng.normal(size=8).astype(np.float32),
+            features=features + i,
+            prompt="move",
+        )
+        for i in range(k)
+    ]
+    return query, neighbours
+
+
+def test_load_policy_kinds(checkpoints: dict[str, Path]) -> None:
+    ricl = load_policy("ricl", checkpoints["ricl"])
+    base = load_policy("base", checkpoints["base"])
+    assert isinstance(ricl, RiclPolicy) and ricl.name == "ricl" and ricl.num_neighbours == 4
+    assert isinstance(base, BasePolicy) and base.name == "base" and base.num_neighbours == 0
+    assert ricl.encoder_spec == TEST_ENCODER and ricl.encoder_id == f"{TEST_ENCODER}/pool2x2"
+    assert make_encoder(ricl.encoder_spec).encoder_id == ricl.encoder_id
+    with pytest.raises(ValueError, match="base VLA"):
+        load_policy("ricl", checkpoints["base"])
+    with pytest.raises(ValueError, match="RICL-VLA"):
+        load_policy("base", checkpoints["ricl"])
+    meta = ricl.metadata()
+    assert meta["policy"] == "ricl" and meta["interpolation"] is True and meta["d_max"] > 0
+    assert base.metadata()["interpolation"] is False
+
+
+def test_infer_batch_results_are_wire_safe(checkpoints: dict[str, Path]) -> None:
+    policy = load_policy("ricl", checkpoints["ricl"])
+    query, neighbours = _query_and_neighbours(4)
+    results = policy.infer_batch([query, query], [neighbours, neighbours[:2]])
+    for result, used in zip(results, [4, 2], strict=True):
+        assert result.actions.shape == (15, 8) and result.actions.dtype == np.float32
+        assert np.isfinite(result.actions).all()
+        assert 0.0 <= result.info["interpolation_weight"] <= 1.0
+        assert isinstance(result.info["decode_ok"], bool)
+        assert result.info["neighbours_used"] == used
+        assert all(not isinstance(v, np.ndarray) for v in result.info.values())
+    with pytest.raises(ValueError, match="at least one demo step"):
+        policy.infer_batch([query], [[]])
+    base = load_policy("base", checkpoints["base"])
+    (result,) = base.infer_batch([query], [[]])
+    assert result.actions.shape == (15, 8) and result.info["interpolation_weight"] == 0.0
+
+
+def test_infer_through_the_server(checkpoints: dict[str, Path], tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path / "data", policy="ricl", checkpoint=checkpoints["ricl"])
+    demos = [make_demo(steps=10, seed=seed) for seed in range(3)]
+    for seed, demo in enumerate(demos):  # smooth actions, like the priming data's
+        demo[schema.ACTIONS] = synthetic_actions(0, 10, np.random.default_rng(seed))
+    with TestClient(create_app(settings)) as client:
+        info = client.get("/v1/info").json()
+        assert info["policy"] == "ricl" and info["checkpoint"].startswith("ricl@")
+        assert info["encoder"] == f"{TEST_ENCODER}/pool2x2" and info["num_neighbours"] == 4
+        client.put("/v1/tasks/pick", json={"prompt": "pick up the cube"})
+        for demo in demos:
+            response = client.post("/v1/tasks/pick/demos", content=packb(demo), headers=MSGPACK)
+            assert response.status_code == 201, response.text
+        # a query identical to a stored step: d ~ 0 (the store keeps float16 features), w ~ 1,
+        # so the interpolation layer hands back the neighbour's chunk (through FAST)
+        obs = observation_from(demos[1], 3, prompt="pick up the cube")
+        response = client.post("/v1/tasks/pick/infer", content=packb(obs), headers=MSGPACK)
+        assert response.status_code == 200, response.text
+        reply = unpackb(response.content)
+        assert reply["interpolation_weight"] > 0.99
+        assert reply["decode_ok"] is True and reply["neighbours"][0]["step"] == 3
+        ckpt = load_checkpoint(checkpoints["ricl"])
+        chunk = action_chunk(demos[1][schema.ACTIONS], 3, 15)
+        tokens = ckpt.tokenizer.encode(ckpt.norm.actions.normalize(chunk))
+        expected = ckpt.norm.actions.unnormalize(
+            np.clip(ckpt.tokenizer.decode(tokens).chunk, -1, 1)
+        )
+        np.testing.assert_allclose(reply["actions"], expected, rtol=1e-5, atol=1e-5)
+        with client.websocket_connect("/infer?task=pick") as ws:
+            metadata = unpackb(ws.receive_bytes())
+            assert metadata["policy"] == "ricl" and metadata["d_max"] > 0
+            ws.send_bytes(packb(observation_from(demos[0], 5)))
+            reply = unpackb(ws.receive_bytes())
+            assert np.asarray(reply["actions"]).shape == (15, 8)
+            assert 0.0 <= reply["interpolation_weight"] <= 1.0
+
+
+def test_base_policy_through_the_server(checkpoints: dict[str, Path], tmp_path: Path) -> None:
+    settings = Settings(data_dir=tmp_path / "data", policy="base", checkpoint=checkpoints["base"])
+    with TestClient(create_app(settings)) as client:
+        assert client.get("/v1/info").json()["policy"] == "base"
+        client.put("/v1/tasks/pick", json={"prompt": "pick up the cube"})
+        demo = make_demo(steps=6, seed=0)
+        client.post("/v1/tasks/pick/demos", content=packb(demo), headers=MSGPACK)
+        response = client.post(
+            "/v1/tasks/pick/infer", content=packb(observation_from(demo, 2)), headers=MSGPACK
+        )
+        assert response.status_code == 200, response.text
+        assert np.asarray(unpackb(response.content)["actions"]).shape == (15, 8)
