@@ -78,7 +78,20 @@ class Context:
     query_actions: torch.Tensor  # (B, Lq) long: BOS, tokens so far (PAD past the end)
 
 
-KVCache = list[tuple[torch.Tensor, torch.Tensor]]
+class LayerCache:
+    """Keys and values of one layer, preallocated for the whole decode (no re-concatenation)."""
+
+    def __init__(self, batch: int, heads: int, capacity: int, head_dim: int) -> None:
+        self.k = torch.empty(batch, heads, capacity, head_dim)
+        self.v = torch.empty(batch, heads, capacity, head_dim)
+        self.length = 0
+
+    def append(self, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        end = self.length + k.shape[2]
+        self.k[:, :, self.length : end] = k
+        self.v[:, :, self.length : end] = v
+        self.length = end
+        return self.k[:, :, :end], self.v[:, :, :end]
 
 
 class SelfAttention(nn.Module):
@@ -89,18 +102,17 @@ class SelfAttention(nn.Module):
         self.proj = nn.Linear(config.d_model, config.d_model)
 
     def forward(
-        self,
-        x: torch.Tensor,
-        allowed: torch.Tensor,
-        cache: tuple[torch.Tensor, torch.Tensor] | None = None,
-    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        self, x: torch.Tensor, allowed: torch.Tensor | None, cache: LayerCache | None = None
+    ) -> torch.Tensor:
+        """allowed: (B, L, T) attention mask, or None to attend to every key."""
         batch, length, width = x.shape
         q, k, v = self.qkv(x).split(width, dim=2)
         q, k, v = (t.view(batch, length, self.n_heads, -1).transpose(1, 2) for t in (q, k, v))
         if cache is not None:
-            k, v = torch.cat([cache[0], k], dim=2), torch.cat([cache[1], v], dim=2)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None])
-        return self.proj(y.transpose(1, 2).reshape(batch, length, width)), (k, v)
+            k, v = cache.append(k, v)
+        mask = None if allowed is None else allowed[:, None]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.proj(y.transpose(1, 2).reshape(batch, length, width))
 
 
 class Block(nn.Module):
@@ -115,14 +127,10 @@ class Block(nn.Module):
         )
 
     def forward(
-        self,
-        x: torch.Tensor,
-        allowed: torch.Tensor,
-        cache: tuple[torch.Tensor, torch.Tensor] | None = None,
-    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        a, new_cache = self.attn(self.ln_1(x), allowed, cache)
-        x = x + a
-        return x + self.mlp(self.ln_2(x)), new_cache
+        self, x: torch.Tensor, allowed: torch.Tensor | None, cache: LayerCache | None = None
+    ) -> torch.Tensor:
+        x = x + self.attn(self.ln_1(x), allowed, cache)
+        return x + self.mlp(self.ln_2(x))
 
 
 class RiclTransformer(nn.Module):
@@ -235,13 +243,11 @@ class RiclTransformer(nn.Module):
     # --- forward / decoding ------------------------------------------------------
 
     def _run(
-        self, x: torch.Tensor, allowed: torch.Tensor, cache: KVCache | None = None
-    ) -> tuple[torch.Tensor, KVCache]:
-        new_cache = []
+        self, x: torch.Tensor, allowed: torch.Tensor | None, cache: list[LayerCache] | None = None
+    ) -> torch.Tensor:
         for i, block in enumerate(self.blocks):
-            x, layer_cache = block(x, allowed, cache[i] if cache else None)
-            new_cache.append(layer_cache)
-        return self.ln_f(x), new_cache
+            x = block(x, allowed, cache[i] if cache else None)
+        return self.ln_f(x)
 
     def logits_of(self, hidden: torch.Tensor) -> torch.Tensor:
         return self.head(hidden) + self.never_predicted
@@ -249,7 +255,7 @@ class RiclTransformer(nn.Module):
     def forward(self, ctx: Context) -> torch.Tensor:
         """Logits (B, Lq, vocab) for the query's next action tokens (one per query input)."""
         x, valid, group, slot = self.embed(ctx)
-        hidden, _ = self._run(x, self.attention_mask(valid, group, slot))
+        hidden = self._run(x, self.attention_mask(valid, group, slot))
         query_len = ctx.query_actions.shape[-1]
         return self.logits_of(hidden[:, -query_len:])
 
@@ -268,12 +274,18 @@ class RiclTransformer(nn.Module):
         """
         cfg = self.config
         x, valid, group, slot = self.embed(ctx)
-        hidden, cache = self._run(x, self.attention_mask(valid, group, slot))
-        last = hidden[:, -1:]
-        out = torch.full(
-            (x.shape[0], cfg.max_action_tokens), cfg.eos_id, dtype=torch.long, device=x.device
-        )
-        finished = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+        batch = x.shape[0]
+        if batch == 1:  # one context: drop its padding, then decoding needs no mask at all
+            keep = valid[0]
+            x, valid, group, slot = x[:, keep], valid[:, keep], group[keep], slot[keep]
+        head_dim = cfg.d_model // cfg.n_heads
+        cache = [
+            LayerCache(batch, cfg.n_heads, x.shape[1] + cfg.max_action_tokens, head_dim)
+            for _ in self.blocks
+        ]
+        last = self._run(x, self.attention_mask(valid, group, slot), cache)[:, -1:]
+        out = torch.full((batch, cfg.max_action_tokens), cfg.eos_id, dtype=torch.long)
+        finished = torch.zeros(batch, dtype=torch.bool)
         query_slot = PREFIX_SLOTS + 1  # the BOS is at slot PREFIX_SLOTS
         query_group = self.group_emb.weight[cfg.num_neighbours]
         for t in range(cfg.max_action_tokens):
@@ -290,7 +302,8 @@ class RiclTransformer(nn.Module):
                 break
             step = self.token_emb(token) + self.slot_emb.weight[query_slot + t] + query_group
             valid = torch.cat([valid, torch.ones_like(valid[:, :1])], dim=1)
-            last, cache = self._run(step[:, None], valid[:, None, :], cache)
+            allowed = None if batch == 1 else valid[:, None, :]
+            last = self._run(step[:, None], allowed, cache)
         return out
 
 

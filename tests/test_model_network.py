@@ -91,6 +91,8 @@ def test_kv_cache_decoding_matches_the_full_forward(model: RiclTransformer) -> N
     samples = [random_sample(rng) for _ in range(2)]
     generated = model.generate(collate(samples, CONFIG, training=False).context)
     for sample, row in zip(samples, generated.tolist(), strict=True):
+        alone = model.generate(collate([sample], CONFIG, training=False).context)  # no padding
+        assert alone[0].tolist() == row
         tokens = row[: row.index(CONFIG.eos_id)] if CONFIG.eos_id in row else row[:-1]
         sample.query_tokens = tokens
         batch = collate([sample], CONFIG, training=True)

@@ -1,0 +1,135 @@
+"""Server-side infer latency of the RICL-VLA vs its base VLA, through the real server.
+
+    python -m benchmarks.bench_model_latency --ricl CKPT --base CKPT --task-demos DIR/<task> \
+        [--queries 200] [--threads 2]
+
+For each checkpoint: start the FastAPI app in-process (TestClient), create the
+task, upload its demos (the store computes their features), then send one query
+at a time (three 224x224 images, state, prompt: steps of the task's first demo)
+over POST /v1/tasks/<task>/infer and read the server's own timing
+(``server_timing``: encoder, retrieval, policy; ``infer_ms`` is their total).
+Prints p50/p99 per stage, the action tokens decoded, and RICL / base.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from client.wire import packb, unpackb
+from model.data import IMAGE_KEYS, STATE_KEY, read_task
+
+MSGPACK = {"content-type": "application/msgpack"}
+
+
+def run(kind: str, checkpoint: Path, task_dir: Path, queries: int, warmup: int) -> dict:
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    task_id, prompt, paths = read_task(task_dir)
+    demos = []
+    for path in paths:
+        with np.load(path, allow_pickle=False) as npz:
+            demos.append({k: npz[k] for k in npz.files})
+    with tempfile.TemporaryDirectory() as data_dir:
+        settings = Settings(
+            data_dir=Path(data_dir),
+            policy=kind,
+            checkpoint=checkpoint,
+            inference_workers=1,
+            batch_window_ms=0.0,
+        )
+        with TestClient(create_app(settings)) as client:
+            client.put(f"/v1/tasks/{task_id}", json={"prompt": prompt})
+            for demo in demos[1:]:  # demo 0 is the query stream, the rest the buffer
+                response = client.post(
+                    f"/v1/tasks/{task_id}/demos", content=packb(demo), headers=MSGPACK
+                )
+                response.raise_for_status()
+            stream = demos[0]
+            timings, tokens, weights = [], [], []
+            for i in range(warmup + queries):
+                step = i % len(stream[STATE_KEY])
+                obs = {key: stream[key][step] for key in IMAGE_KEYS}
+                obs[STATE_KEY] = stream[STATE_KEY][step]
+                obs["prompt"] = prompt
+                response = client.post(
+                    f"/v1/tasks/{task_id}/infer", content=packb(obs), headers=MSGPACK
+                )
+                response.raise_for_status()
+                reply = unpackb(response.content)
+                if i >= warmup:
+                    timings.append(reply["server_timing"])
+                    tokens.append(reply.get("action_tokens", 0))
+                    weights.append(reply.get("interpolation_weight", 0.0))
+            info = client.get("/v1/info").json()
+
+    def pct(key: str) -> dict[str, float]:
+        values = np.array([t[key] for t in timings])
+        return {
+            "p50": round(float(np.percentile(values, 50)), 2),
+            "p99": round(float(np.percentile(values, 99)), 2),
+        }
+
+    return {
+        "policy": kind,
+        "checkpoint": info.get("checkpoint"),
+        "parameters": info.get("model", {}).get("parameters"),
+        "buffer_demos": len(demos) - 1,
+        "queries": queries,
+        "infer_ms": pct("infer_ms"),
+        "encode_ms": pct("encode_ms"),
+        "retrieval_ms": pct("retrieval_ms"),
+        "policy_ms": pct("policy_ms"),
+        "action_tokens_mean": float(np.mean(tokens)),
+        "interpolation_weight_mean": float(np.mean(weights)),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--ricl", type=Path, required=True)
+    parser.add_argument("--base", type=Path, required=True)
+    parser.add_argument("--task-demos", type=Path, required=True)
+    parser.add_argument("--queries", type=int, default=200)
+    parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    began = time.time()
+    results = [
+        run("ricl", args.ricl, args.task_demos, args.queries, args.warmup),
+        run("base", args.base, args.task_demos, args.queries, args.warmup),
+    ]
+    ricl, base = results
+    print(
+        json.dumps(
+            {
+                "torch_threads": torch.get_num_threads(),
+                "load_average_1min": os.getloadavg()[0],
+                "results": results,
+                "ricl_over_base_p50": round(ricl["infer_ms"]["p50"] / base["infer_ms"]["p50"], 3),
+                "ricl_over_base_policy_p50": round(
+                    ricl["policy_ms"]["p50"] / base["policy_ms"]["p50"], 3
+                ),
+                "wall_s": round(time.time() - began, 1),
+            },
+            indent=2,
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
