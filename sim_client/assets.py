@@ -155,7 +155,12 @@ def visual_parts() -> dict[str, list[VisualPart]]:
     """Simplified single-colour visual parts per mesh name, generated on first use."""
     target = cache_root()
     if not (target / "index.json").exists():
-        _generate(target)
+        try:
+            _generate(target)
+        except OSError:  # a read-only home (e.g. in a container): use the temp folder
+            target = Path(tempfile.gettempdir()) / "ricl-serve" / target.name
+            if not (target / "index.json").exists():
+                _generate(target)
     index = json.loads((target / "index.json").read_text())
     return {
         name: [VisualPart(target / p["file"], tuple(p["rgba"])) for p in parts]
