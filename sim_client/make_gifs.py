@@ -69,7 +69,30 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(f"{path}  {task.name}  success={success}")
     (args.out / "gifs.json").write_text(json.dumps(index, indent=2) + "\n")
+    (args.out / "README.md").write_text(gallery(index))
     return 0
+
+
+def gallery(index: list[dict]) -> str:
+    """docs/sim/README.md: the gifs with their tasks, prompts and waypoints."""
+    lines = [
+        "# Scripted expert demos, one per task family",
+        "",
+        "Made with `python -m sim_client.make_gifs --out docs/sim` (seed 0, episode 0; every 2nd",
+        "control step at half resolution). Left to right: top (exterior), side, wrist camera.",
+        "The strip under the frames has one cell per waypoint, green once reached.",
+        "",
+    ]
+    for e in index:
+        lines += [
+            f"## {e['family']}: `{e['task']}`",
+            "",
+            f'"{e["prompt"]}" — waypoints: ' + " → ".join(e["waypoints"]),
+            "",
+            f"![{e['task']}]({e['gif']})",
+            "",
+        ]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
