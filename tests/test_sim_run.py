@@ -19,6 +19,7 @@ from live_server import running_server
 
 from client import schema
 from client.demos import load_demo, load_task_dir
+from client.rest import RestClient
 from server.settings import Settings
 from sim_client import collect, evaluate, run
 from sim_client import tasks as task_lib
@@ -28,19 +29,29 @@ MAX_STEPS = 45  # 3 s of control: enough to exercise the loop, short enough for 
 
 
 @pytest.fixture(scope="module")
-def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("demos")
-    collect.main(["--task", TASK.name, "--demos", "2", "--out", str(out), "--workers", "1"])
-    return out
-
-
-@pytest.fixture(scope="module")
-def server_url(tmp_path_factory: pytest.TempPathFactory, demo_root: Path) -> Iterator[str]:
+def server_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     data = tmp_path_factory.mktemp("server-data")
     settings = Settings(data_dir=data, policy="retrieve-and-play", encoder=TEST_ENCODER)
     with running_server(settings) as url:
-        collect.upload_task(url, TASK, sorted((demo_root / TASK.name).glob("demo_*.npz")), None)
         yield url
+
+
+@pytest.fixture(scope="module")
+def demo_root(tmp_path_factory: pytest.TempPathFactory, server_url: str) -> Path:
+    """Two expert demos collected and uploaded by the collect CLI."""
+    out = tmp_path_factory.mktemp("demos")
+    collect.main(
+        ["--task", TASK.name, "--demos", "2", "--out", str(out), "--workers", "1",
+         "--upload", server_url]
+    )  # fmt: skip
+    return out
+
+
+def test_collect_uploads_the_task_and_its_demos(server_url: str, demo_root: Path) -> None:
+    with RestClient(server_url) as rest:
+        task = rest.get_task(TASK.name)
+        assert task["prompt"] == TASK.prompt
+        assert len(rest.list_demos(TASK.name)) == 2
 
 
 def test_collect_writes_the_upload_format(demo_root: Path) -> None:
@@ -75,7 +86,9 @@ def test_collect_is_reproducible(demo_root: Path, tmp_path: Path) -> None:
         np.testing.assert_array_equal(again[schema.TOP_IMAGE], first[schema.TOP_IMAGE])
 
 
-def test_run_loop_completes_and_records_an_episode(server_url: str, tmp_path: Path) -> None:
+def test_run_loop_completes_and_records_an_episode(
+    server_url: str, demo_root: Path, tmp_path: Path
+) -> None:
     out = tmp_path / "run"
     code = run.main(
         [
@@ -100,7 +113,9 @@ def test_run_loop_completes_and_records_an_episode(server_url: str, tmp_path: Pa
     assert summary["episodes"] == 1 and set(summary["waypoints"]) == set(TASK.waypoints)
 
 
-def test_evaluate_writes_results_in_the_docs_shape(server_url: str, tmp_path: Path) -> None:
+def test_evaluate_writes_results_in_the_docs_shape(
+    server_url: str, demo_root: Path, tmp_path: Path
+) -> None:
     code = evaluate.main(
         [
             "--method", f"retrieve-and-play={server_url}", "--tasks", TASK.name,
