@@ -16,6 +16,7 @@ import shutil
 import threading
 import time
 import uuid
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,6 +34,9 @@ TASK_ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 DEMO_ID_RE = re.compile(r"^demo-(\d{6})$")
 STAGING_PREFIX = ".staging-"
 TRASH_PREFIX = ".trash-"
+CORRUPT_PREFIX = ".corrupt-"  # unreadable tasks/demos moved aside at start-up, never loaded
+# What reading a damaged task.json, meta.json, demo.npz or features.npy raises.
+_LOAD_ERRORS = (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile)
 
 
 class StoreError(Exception):
@@ -201,9 +205,12 @@ class RetrievalStore:
             if not entry.is_dir() or not TASK_ID_RE.match(entry.name):
                 continue
             if not (entry / "task.json").exists():
-                log.warning("skipping %s: no task.json", entry)
+                _quarantine(entry, "no task.json")
                 continue
-            self._buffers[entry.name] = self._load_task(entry)
+            try:
+                self._buffers[entry.name] = self._load_task(entry)
+            except _LOAD_ERRORS as exc:
+                _quarantine(entry, f"unreadable task.json ({exc})")
         log.info("loaded %d tasks from %s", len(self._buffers), self.tasks_dir)
 
     def _load_task(self, task_dir: Path) -> TaskBuffer:
@@ -219,15 +226,20 @@ class RetrievalStore:
             shutil.rmtree(leftover, ignore_errors=True)
         demos = []
         for demo_dir in sorted(p for p in demos_dir.iterdir() if DEMO_ID_RE.match(p.name)):
-            stored = self._load_demo(demo_dir)
-            if stored is not None:
+            try:
+                stored = self._load_demo(demo_dir)
+            except _LOAD_ERRORS as exc:
+                _quarantine(demo_dir, f"unreadable demo ({exc})")
+                continue
+            if stored is None:
+                _quarantine(demo_dir, "incomplete (no meta.json)")
+            else:
                 demos.append(stored)
         return _build_buffer(info, tuple(demos), self.horizon)
 
     def _load_demo(self, demo_dir: Path) -> StoredDemo | None:
         meta_path = demo_dir / "meta.json"
         if not meta_path.exists():
-            log.warning("skipping %s: incomplete (no meta.json)", demo_dir)
             return None
         meta = json.loads(meta_path.read_text())
         with np.load(demo_dir / "demo.npz", allow_pickle=False) as npz:
@@ -237,6 +249,8 @@ class RetrievalStore:
                 features = self._embed({c: npz[f"{c}_image"] for c in CAMERAS}, demo_dir.name)
                 self._replace_features(demo_dir, features, meta)
         features = np.load(demo_dir / "features.npy", mmap_mode="r", allow_pickle=False)
+        if features.shape[:2] != (len(actions), len(CAMERAS)) or len(state) != len(actions):
+            raise ValueError(f"features {features.shape} do not fit {len(actions)} steps")
         return StoredDemo(demo_dir.name, meta.get("created_at", 0.0), state, actions, features)
 
     def _replace_features(self, demo_dir: Path, features: np.ndarray, meta: dict) -> None:
@@ -410,6 +424,14 @@ class RetrievalStore:
         meta = {"steps": demo.length, "encoder_id": self.encoder.encoder_id, "created_at": created}
         _write_file(staging / "meta.json", json.dumps(meta).encode())
         _fsync_dir(staging)
+
+
+def _quarantine(path: Path, reason: str) -> None:
+    """Move a damaged task or demo out of the way (kept for inspection), so start-up goes on
+    and its id can be used again without renaming onto a non-empty directory."""
+    target = path.with_name(f"{CORRUPT_PREFIX}{path.name}-{uuid.uuid4().hex[:8]}")
+    log.error("%s: %s; moved to %s and not loaded", path, reason, target.name)
+    os.rename(path, target)
 
 
 def _next_demo_id(buffer: TaskBuffer) -> str:
