@@ -217,3 +217,42 @@ def test_sigkill_during_uploads_loses_nothing_acknowledged(tmp_path: Path) -> No
 @pytest.mark.slow
 def test_sigkill_during_uploads_many_times(tmp_path: Path) -> None:
     run_kills(tmp_path, kills=10, seed=7)
+
+
+def test_damaged_files_do_not_stop_start_up(tmp_path: Path) -> None:
+    """A corrupt features.npy, a garbage task.json, a demo dir without meta.json: the server
+    starts, serves everything else, moves the damage aside, and the ids work again."""
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    settings = Settings(data_dir=tmp_path, policy="retrieve-and-play", encoder=TEST_ENCODER)
+    demo = packb(make_demo(STEPS, SIZE, seed=1))
+    with TestClient(create_app(settings)) as client:
+        for task in ("cube", "other", "broken"):
+            client.put(f"/v1/tasks/{task}", json={"prompt": task})
+        for task in ("cube", "cube", "other"):
+            assert client.post(f"/v1/tasks/{task}/demos", content=demo, headers=MSGPACK).is_success
+    tasks = tmp_path / "tasks"
+    (tasks / "cube/demos/demo-000002/features.npy").write_bytes(b"\x93NUMPY garbage")
+    (tasks / "broken/task.json").write_text("{not json")
+    (tasks / "other/demos/demo-000002").mkdir()  # incomplete: no meta.json
+    (tasks / "other/demos/demo-000002/demo.npz").write_bytes(b"partial")
+
+    with TestClient(create_app(settings)) as client:
+        assert client.get("/healthz").status_code == 200
+        listed = {t["task_id"]: t["num_demos"] for t in client.get("/v1/tasks").json()["tasks"]}
+        assert listed == {"cube": 1, "other": 1}
+        # The damaged ids are usable again: no rename onto a leftover directory.
+        for task in ("cube", "other"):
+            response = client.post(f"/v1/tasks/{task}/demos", content=demo, headers=MSGPACK)
+            assert response.status_code == 201, response.text
+            assert response.json()["demo_id"] == "demo-000002"
+        assert client.put("/v1/tasks/broken", json={"prompt": "again"}).status_code == 200
+        obs = packb(observation_from(make_demo(STEPS, SIZE, seed=1), 2))
+        assert client.post("/v1/tasks/cube/infer", content=obs, headers=MSGPACK).is_success
+    # Kept for inspection, outside anything the server loads.
+    assert len(list(tasks.glob(".corrupt-broken-*"))) == 1
+    assert len(list((tasks / "cube/demos").glob(".corrupt-demo-000002-*"))) == 1
+    assert len(list((tasks / "other/demos").glob(".corrupt-demo-000002-*"))) == 1
