@@ -141,7 +141,7 @@ def plot_results(results: Results, path: Path) -> Path:
     methods = list(results)
     task_names = list(dict.fromkeys(t for m in methods for t in results[m]))
     fig, axes = plt.subplots(
-        1, len(task_names), figsize=(2.2 * len(task_names) + 1, 3.4), sharey=True, squeeze=False
+        1, len(task_names), figsize=(2.2 * len(task_names) + 1, 4.4), sharey=True, squeeze=False
     )
     cmap = plt.get_cmap("Blues")
     for ax, t in zip(axes[0], task_names, strict=True):
@@ -161,9 +161,9 @@ def plot_results(results: Results, path: Path) -> Path:
         ax.set_title(t, fontsize=7)
         ax.set_xticks(range(len(methods)), methods, rotation=45, ha="right", fontsize=7)
         ax.set_ylim(0, 1)
-        ax.legend(fontsize=5, loc="upper right", framealpha=0.6)
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.4), frameon=False)
     axes[0][0].set_ylabel("fraction of episodes")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.06, right=0.99, top=0.9, bottom=0.42, wspace=0.15)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=150)
     plt.close(fig)
