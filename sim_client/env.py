@@ -11,10 +11,6 @@ control period (33 physics steps) after observing step t.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import logging
 from dataclasses import dataclass, field
 
@@ -23,7 +19,7 @@ import numpy as np
 
 from client import schema
 from sim_client import scene as scene_lib
-from sim_client.objects import ObjectSpec, ReceptacleSpec
+from sim_client.objects import ObjectSpec
 
 log = logging.getLogger(__name__)
 
@@ -213,4 +209,4 @@ class FrankaEnv:
             self._renderer = None
 
 
-__all__ = ["ActionError", "FrankaEnv", "Layout", "ReceptacleSpec", "check_action"]
+__all__ = ["ActionError", "FrankaEnv", "Layout", "check_action"]
