@@ -35,7 +35,7 @@ class Demo:
         return getattr(self, f"{camera}_image")
 
 
-def _check_images(name: str, images: np.ndarray, length: int) -> None:
+def _check_images(name: str, images: np.ndarray, length: int, max_side: int) -> None:
     if images.dtype != np.uint8:
         raise DemoError(
             f"{name} must be uint8 (0-255), got {images.dtype}; convert with "
@@ -48,8 +48,11 @@ def _check_images(name: str, images: np.ndarray, length: int) -> None:
             f"{name} has {images.shape[0]} steps but actions has {length}; "
             "every key needs the same number of steps T"
         )
-    if min(images.shape[1:3]) < 8:
-        raise DemoError(f"{name} frames are {images.shape[1]}x{images.shape[2]}; need >= 8x8")
+    if min(images.shape[1:3]) < 8 or max(images.shape[1:3]) > max_side:
+        raise DemoError(
+            f"{name} frames are {images.shape[1]}x{images.shape[2]}; sides must be between 8 "
+            f"and {max_side} pixels"
+        )
 
 
 def _check_vectors(name: str, values: np.ndarray, length: int, dim: int) -> np.ndarray:
@@ -81,6 +84,7 @@ def validate_demo(
     state: np.ndarray,
     actions: np.ndarray,
     max_length: int = 10_000,
+    max_image_side: int = 2048,
 ) -> Demo:
     """Check shapes, dtypes and values; return a Demo or raise DemoError."""
     actions = _as_array("actions", actions)
@@ -96,7 +100,7 @@ def validate_demo(
     images = {"top": top_image, "side": side_image, "wrist": wrist_image}
     for camera, frames in images.items():
         images[camera] = _as_array(f"observation/{camera}_image", frames)
-        _check_images(f"observation/{camera}_image", images[camera], length)
+        _check_images(f"observation/{camera}_image", images[camera], length, max_image_side)
     return Demo(images["top"], images["side"], images["wrist"], state, actions)
 
 

@@ -67,6 +67,7 @@ class TaskInfo:
     prompt: str
     description: str
     created_at: float
+    next_demo: int = 1  # demo ids are never reused, even after a delete
 
 
 @dataclass(frozen=True)
@@ -224,7 +225,7 @@ class RetrievalStore:
             shutil.rmtree(leftover, ignore_errors=True)
         for leftover in demos_dir.glob(f"{TRASH_PREFIX}*"):
             shutil.rmtree(leftover, ignore_errors=True)
-        demos = []
+        demos: list[StoredDemo] = []
         for demo_dir in sorted(p for p in demos_dir.iterdir() if DEMO_ID_RE.match(p.name)):
             try:
                 stored = self._load_demo(demo_dir)
@@ -235,6 +236,9 @@ class RetrievalStore:
                 _quarantine(demo_dir, "incomplete (no meta.json)")
             else:
                 demos.append(stored)
+        # A crash between a demo's rename and the counter's update leaves the counter behind.
+        newest = max((_demo_number(d.demo_id) for d in demos), default=0)
+        info = replace(info, next_demo=max(int(meta.get("next_demo", 1)), newest + 1))
         return _build_buffer(info, tuple(demos), self.horizon)
 
     def _load_demo(self, demo_dir: Path) -> StoredDemo | None:
@@ -307,7 +311,8 @@ class RetrievalStore:
                     "delete one or raise RICL_MAX_TASKS"
                 )
             created = existing.info.created_at if existing else time.time()
-            info = TaskInfo(task_id, prompt, description, created)
+            next_demo = existing.info.next_demo if existing else 1
+            info = TaskInfo(task_id, prompt, description, created, next_demo)
             task_dir = self.tasks_dir / task_id
             if existing is None:
                 staging = self.tasks_dir / f"{STAGING_PREFIX}{uuid.uuid4().hex}"
@@ -345,10 +350,12 @@ class RetrievalStore:
             self._write_demo(staging, images, demo, features, created)
             with self._lock(task_id):
                 buffer = self.get(task_id)  # the task may have been deleted meanwhile
-                demo_id = _next_demo_id(buffer)
+                demo_id = f"demo-{buffer.info.next_demo:06d}"
                 final = task_dir / "demos" / demo_id
                 os.rename(staging, final)
                 _fsync_dir(final.parent)
+                info = replace(buffer.info, next_demo=buffer.info.next_demo + 1)
+                _write_json_atomic(task_dir / "task.json", _task_json(info))
                 stored = StoredDemo(
                     demo_id,
                     created,
@@ -356,9 +363,7 @@ class RetrievalStore:
                     demo.actions,
                     np.load(final / "features.npy", mmap_mode="r"),
                 )
-                self._buffers[task_id] = _build_buffer(
-                    buffer.info, (*buffer.demos, stored), self.horizon
-                )
+                self._buffers[task_id] = _build_buffer(info, (*buffer.demos, stored), self.horizon)
         except FileNotFoundError as exc:
             shutil.rmtree(staging, ignore_errors=True)
             if task_id not in self._buffers or not task_dir.exists():
@@ -434,9 +439,9 @@ def _quarantine(path: Path, reason: str) -> None:
     os.rename(path, target)
 
 
-def _next_demo_id(buffer: TaskBuffer) -> str:
-    numbers = [int(DEMO_ID_RE.match(d.demo_id).group(1)) for d in buffer.demos]
-    return f"demo-{max(numbers, default=0) + 1:06d}"
+def _demo_number(demo_id: str) -> int:
+    match = DEMO_ID_RE.match(demo_id)
+    return int(match.group(1)) if match else 0
 
 
 def _task_json(info: TaskInfo) -> dict:
@@ -445,6 +450,7 @@ def _task_json(info: TaskInfo) -> dict:
         "prompt": info.prompt,
         "description": info.description,
         "created_at": info.created_at,
+        "next_demo": info.next_demo,
     }
 
 

@@ -13,7 +13,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
 
-from server.errors import install_handlers
+from server.errors import ERROR_RESPONSES, install_handlers
 from server.routers import demos, health, infer, tasks, websocket
 from server.settings import Settings
 from server.state import VERSION, build_state
@@ -32,6 +32,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=VERSION,
         lifespan=lifespan,
         description="Policy server for a retrieval-augmented in-context-learning VLA",
+        responses=ERROR_RESPONSES,
     )
     for module in (health, tasks, demos, infer, websocket):
         app.include_router(module.router)
@@ -40,15 +41,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.middleware("http")
     async def count_requests(request: Request, call_next):  # type: ignore[no-untyped-def]
         started = time.perf_counter()
-        response = await call_next(request)
-        route = getattr(request.scope.get("route"), "path", "unmatched")
-        state = getattr(request.app.state, "ricl", None)
-        if state is not None:
-            state.metrics.requests.labels(
-                f"{request.method} {route}", str(response.status_code)
-            ).inc()
-            state.metrics.request_seconds.labels(route).observe(time.perf_counter() - started)
-        return response
+        status = 500  # unless call_next returns: an unhandled error becomes a 500 outside
+        try:
+            response = await call_next(request)
+            status = response.status_code
+            return response
+        finally:
+            route = getattr(request.scope.get("route"), "path", "unmatched")
+            state = getattr(request.app.state, "ricl", None)
+            if state is not None:
+                state.metrics.requests.labels(f"{request.method} {route}", str(status)).inc()
+                state.metrics.request_seconds.labels(route).observe(time.perf_counter() - started)
 
     return app
 

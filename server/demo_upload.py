@@ -80,7 +80,9 @@ def _read_msgpack(body: bytes) -> dict[str, Any]:
     return payload
 
 
-def parse_demo_body(body: bytes, content_type: str, max_steps: int) -> tuple[Demo, str | None]:
+def parse_demo_body(
+    body: bytes, content_type: str, max_steps: int, max_image_side: int = 2048
+) -> tuple[Demo, str | None]:
     """Decode and validate; returns the demo and its optional prompt."""
     kind = content_type.split(";")[0].strip().lower()
     if kind in MSGPACK_TYPES:
@@ -105,6 +107,7 @@ def parse_demo_body(body: bytes, content_type: str, max_steps: int) -> tuple[Dem
         state=payload[schema.STATE],
         actions=payload[schema.ACTIONS],
         max_length=max_steps,
+        max_image_side=max_image_side,
     )
     prompt = payload.get(schema.PROMPT)
     if isinstance(prompt, np.ndarray) and prompt.dtype.kind == "U" and prompt.size == 1:

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 
 from client.wire import WireError
 from retrieval_store.demo import DemoError
@@ -29,6 +31,29 @@ CLIENT_ERRORS: tuple[tuple[type[Exception], int, str], ...] = (
     (ServerBusy, 503, "busy"),
 )
 CLIENT_ERROR_TYPES = tuple(exc for exc, _, _ in CLIENT_ERRORS)
+
+
+class ErrorBody(BaseModel):
+    """Every error: a message saying what is wrong and how to fix it.
+
+    FastAPI's own request validation gives a list of problems instead of a string.
+    """
+
+    detail: str | list[dict[str, Any]]
+
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    status: {"model": ErrorBody, "description": text}
+    for status, text in [
+        (400, "malformed body"),
+        (401, "missing or wrong API key"),
+        (404, "unknown task or demo"),
+        (409, "the server is at its task limit"),
+        (413, "body over the size limit"),
+        (422, "invalid task id, observation or demo"),
+        (503, "inference queue full: retry after a back-off"),
+    ]
+}
 
 
 def classify(exc: Exception) -> tuple[int, str]:

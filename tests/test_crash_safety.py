@@ -244,11 +244,12 @@ def test_damaged_files_do_not_stop_start_up(tmp_path: Path) -> None:
         assert client.get("/healthz").status_code == 200
         listed = {t["task_id"]: t["num_demos"] for t in client.get("/v1/tasks").json()["tasks"]}
         assert listed == {"cube": 1, "other": 1}
-        # The damaged ids are usable again: no rename onto a leftover directory.
-        for task in ("cube", "other"):
+        # Uploads go on with no rename onto a leftover directory. Ids the server handed out
+        # are never reused (cube's demo-000002 was acknowledged); other's was never issued.
+        for task, expected in (("cube", "demo-000003"), ("other", "demo-000002")):
             response = client.post(f"/v1/tasks/{task}/demos", content=demo, headers=MSGPACK)
             assert response.status_code == 201, response.text
-            assert response.json()["demo_id"] == "demo-000002"
+            assert response.json()["demo_id"] == expected
         assert client.put("/v1/tasks/broken", json={"prompt": "again"}).status_code == 200
         obs = packb(observation_from(make_demo(STEPS, SIZE, seed=1), 2))
         assert client.post("/v1/tasks/cube/infer", content=obs, headers=MSGPACK).is_success

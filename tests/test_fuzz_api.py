@@ -25,6 +25,7 @@ from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
     response_schema_conformance,
+    status_code_conformance,
 )
 from test_fuzz_wire import structures
 
@@ -32,21 +33,13 @@ from client import schema
 from client.wire import packb
 from server.settings import Settings
 
-
-def schema_conformance_but_422(ctx: Any, response: Any, case: Any) -> bool | None:
-    """Response-schema conformance, except 422 bodies (see the known mismatch below).
-
-    Known spec mismatch, reported: the spec says every 422 body is FastAPI's
-    HTTPValidationError (detail: list), but the app's own client errors (invalid task id,
-    bad observation, bad demo) answer 422 with detail: str. 422 bodies are checked by
-    `check_error_body` instead: JSON with a `detail` string or list.
-    """
-    if response.status_code == 422:
-        return None
-    return response_schema_conformance(ctx, response, case)
-
-
-CHECKS = [not_a_server_error, schema_conformance_but_422, content_type_conformance]
+# Every error status the app answers is documented with its body (server/errors.py).
+CHECKS = [
+    not_a_server_error,
+    response_schema_conformance,
+    status_code_conformance,
+    content_type_conformance,
+]
 MSGPACK_CT = "application/msgpack"
 MSGPACK = {"content-type": MSGPACK_CT}
 TASK = "cube"

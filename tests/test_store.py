@@ -160,3 +160,24 @@ def test_resize_with_pad_keeps_aspect() -> None:
     assert out.shape == (32, 32, 3)
     assert (out[:8] == 0).all() and (out[-8:] == 0).all()  # letterbox bars
     assert (out[9:23] == 200).all()
+
+
+def test_demo_ids_are_never_reused(tmp_path: Path) -> None:
+    store = RetrievalStore(tmp_path, MeanColourEncoder())
+    store.load()
+    store.put_task("t", "p")
+    for _ in range(2):
+        store.add_demo("t", as_demo(make_demo(steps=3, size=32)))
+    store.delete_demo("t", "demo-000002")
+    assert store.add_demo("t", as_demo(make_demo(steps=3, size=32))).demo_id == "demo-000003"
+    store.put_task("t", "new prompt")  # an update keeps the counter
+    again = RetrievalStore(tmp_path, MeanColourEncoder())
+    again.load()
+    assert again.add_demo("t", as_demo(make_demo(steps=3, size=32))).demo_id == "demo-000004"
+
+    # A crash after a demo's rename but before the counter's update: the counter catches up.
+    task_json = tmp_path / "tasks" / "t" / "task.json"
+    task_json.write_text(task_json.read_text().replace('"next_demo": 5', '"next_demo": 1'))
+    third = RetrievalStore(tmp_path, MeanColourEncoder())
+    third.load()
+    assert third.add_demo("t", as_demo(make_demo(steps=3, size=32))).demo_id == "demo-000005"

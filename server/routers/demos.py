@@ -23,7 +23,10 @@ async def upload_demo(task_id: str, request: Request, state: StateDep) -> dict[s
     state.store.get(task_id)  # 404 before reading a large body
     body = await read_body(request, state.settings.max_demo_bytes, "demo upload")
     demo, _prompt = parse_demo_body(
-        body, request.headers.get("content-type", ""), state.settings.max_demo_steps
+        body,
+        request.headers.get("content-type", ""),
+        state.settings.max_demo_steps,
+        state.settings.max_image_side,
     )
     stored = await run_in_threadpool(state.store.add_demo, task_id, demo)
     state.refresh_gauges()
