@@ -15,6 +15,17 @@ import msgpack
 import numpy as np
 
 _REFUSED_KINDS = frozenset("VOc")
+# What `data` of a numpy scalar may be, by dtype kind (what `.item()` gives when packing).
+_SCALAR_DATA: dict[str, tuple[type, ...]] = {
+    "b": (bool,),
+    "i": (int,),
+    "u": (int,),
+    "f": (float, int),
+    "U": (str,),
+    "S": (bytes,),
+    "M": (int,),
+    "m": (int,),
+}
 
 
 class WireError(ValueError):
@@ -74,8 +85,11 @@ def _decode_hook(obj: dict) -> Any:
         return _decode_ndarray(obj)
     if b"__npgeneric__" in obj:
         dtype = _parse_dtype(obj.get(b"dtype"))
+        data = obj.get(b"data")
+        if not isinstance(data, _SCALAR_DATA.get(dtype.kind, ())):
+            raise WireError(f"numpy scalar of dtype {dtype.str} cannot hold {type(data).__name__}")
         try:
-            return dtype.type(obj.get(b"data"))
+            return dtype.type(data)
         except (TypeError, ValueError, OverflowError) as exc:
             raise WireError(f"bad numpy scalar of dtype {dtype.str}") from exc
     return obj
