@@ -55,53 +55,56 @@ def running_server(settings: Settings, startup_timeout_s: float = 60.0) -> Itera
 
 @contextmanager
 def server_process(
-    env: dict[str, str], startup_timeout_s: float = 120.0, log_path: str | None = None
+    env: dict[str, str], startup_timeout_s: float = 120.0, log_path: Path | None = None
 ) -> Iterator[tuple[str, subprocess.Popen]]:
     """`uvicorn server.app:app` as a child process (RICL_* settings in `env`).
 
     Yields (base URL, process). The process is killed on exit if still running.
+    Its output goes to `log_path` (appended), whose tail start-up errors quote.
     """
     port = free_port()
-    log = open(log_path, "ab") if log_path else subprocess.DEVNULL  # noqa: SIM115
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            "server.app:app",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-        ],
-        env={**os.environ, **env},
-        cwd=REPO_ROOT,
-        stdout=log,
-        stderr=log,
-    )
+    command = [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "server.app:app",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--log-level",
+        "warning",
+    ]
+    with open(log_path or os.devnull, "ab") as log:
+        process = subprocess.Popen(
+            command, env={**os.environ, **env}, cwd=REPO_ROOT, stdout=log, stderr=subprocess.STDOUT
+        )
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_healthy(url, process, startup_timeout_s)
+        wait_healthy(url, process, startup_timeout_s, log_path)
         yield url, process
     finally:
         if process.poll() is None:
             process.kill()
         process.wait(timeout=30)
-        if log_path:
-            log.close()
 
 
-def wait_healthy(url: str, process: subprocess.Popen, timeout_s: float) -> None:
+def wait_healthy(
+    url: str, process: subprocess.Popen, timeout_s: float, log_path: Path | None = None
+) -> None:
+    def log_tail() -> str:
+        return log_path.read_text()[-3000:] if log_path and log_path.exists() else ""
+
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process.poll() is not None:
-            raise RuntimeError(f"server exited with {process.returncode} during start-up")
+            raise RuntimeError(
+                f"server exited with {process.returncode} during start-up:\n{log_tail()}"
+            )
         try:
             if httpx.get(f"{url}/healthz", timeout=1.0).status_code == 200:
                 return
         except httpx.HTTPError:
             pass
         time.sleep(0.1)
-    raise RuntimeError(f"server at {url} not healthy after {timeout_s:.0f} s")
+    raise RuntimeError(f"server at {url} not healthy after {timeout_s:.0f} s:\n{log_tail()}")

@@ -17,21 +17,18 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 import re
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 from conftest import TEST_ENCODER, make_demo, observation_from
-from live_server import free_port
+from live_server import server_process
 
 from client import schema
 from client.wire import packb, unpackb
@@ -44,47 +41,18 @@ UVICORN = [sys.executable, "-m", "uvicorn", "server.app:app", "--host", "127.0.0
 DEMO_DIR_RE = re.compile(r"^demo-\d{6}$")
 
 
-@contextmanager
-def server_process(data_dir: Path, log: Path) -> Iterator[tuple[str, subprocess.Popen]]:
-    port = free_port()
-    env = {
-        **os.environ,
-        "RICL_DATA_DIR": str(data_dir),
-        "RICL_POLICY": "retrieve-and-play",
-        "RICL_ENCODER": TEST_ENCODER,
-        "RICL_API_KEYS": "",
-        "OMP_NUM_THREADS": "1",  # two shared cores: keep torch to one thread
-    }
-    with open(log, "ab") as log_file:
-        process = subprocess.Popen(
-            [*UVICORN, "--port", str(port), "--log-level", "warning"],
-            cwd=REPO_ROOT,
-            env=env,
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-        )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        wait_healthy(url, process, log)
-        yield url, process
-    finally:
-        if process.poll() is None:
-            process.kill()
-        process.wait(timeout=30)
-
-
-def wait_healthy(url: str, process: subprocess.Popen, log: Path, timeout_s: float = 90) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise RuntimeError(f"server exited during start-up:\n{log.read_text()[-3000:]}")
-        try:
-            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.1)
-    raise RuntimeError(f"server not healthy after {timeout_s} s:\n{log.read_text()[-3000:]}")
+def crash_server(data_dir: Path, log: Path):
+    return server_process(
+        {
+            "RICL_DATA_DIR": str(data_dir),
+            "RICL_POLICY": "retrieve-and-play",
+            "RICL_ENCODER": TEST_ENCODER,
+            "RICL_API_KEYS": "",
+            "OMP_NUM_THREADS": "1",  # two shared cores: keep torch to one thread
+        },
+        startup_timeout_s=90,
+        log_path=log,
+    )
 
 
 class Uploads:
@@ -194,12 +162,12 @@ def run_kills(tmp_path: Path, kills: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     data_dir, log = tmp_path / "data", tmp_path / "server.log"
     uploads = Uploads()
-    with server_process(data_dir, log) as (url, process):
+    with crash_server(data_dir, log) as (url, process):
         response = httpx.put(f"{url}/v1/tasks/{TASK}", json={"prompt": "survive the crash"})
         assert response.status_code == 200
         upload_and_kill(url, process, uploads, delay_s=float(rng.uniform(0.3, 1.5)))
     for round_ in range(1, kills + 1):
-        with server_process(data_dir, log) as (url, process):
+        with crash_server(data_dir, log) as (url, process):
             stored = check_store(url, data_dir, uploads)
             if round_ < kills:
                 upload_and_kill(url, process, uploads, delay_s=float(rng.uniform(0.05, 1.5)))
