@@ -29,7 +29,9 @@ from model.data import IMAGE_KEYS, STATE_KEY, read_task
 MSGPACK = {"content-type": "application/msgpack"}
 
 
-def run(kind: str, checkpoint: Path, task_dir: Path, queries: int, warmup: int) -> dict:
+def run(
+    kind: str, checkpoint: Path, task_dir: Path, queries: int, warmup: int, buffer_demos: int
+) -> dict:
     from fastapi.testclient import TestClient
 
     from server.app import create_app
@@ -37,7 +39,7 @@ def run(kind: str, checkpoint: Path, task_dir: Path, queries: int, warmup: int) 
 
     task_id, prompt, paths = read_task(task_dir)
     demos = []
-    for path in paths:
+    for path in paths[: buffer_demos + 1]:
         with np.load(path, allow_pickle=False) as npz:
             demos.append({k: npz[k] for k in npz.files})
     with tempfile.TemporaryDirectory() as data_dir:
@@ -104,14 +106,15 @@ def main() -> None:
     parser.add_argument("--task-demos", type=Path, required=True)
     parser.add_argument("--queries", type=int, default=200)
     parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--buffer-demos", type=int, default=19, help="demos in the task")
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     began = time.time()
     results = [
-        run("ricl", args.ricl, args.task_demos, args.queries, args.warmup),
-        run("base", args.base, args.task_demos, args.queries, args.warmup),
+        run(kind, path, args.task_demos, args.queries, args.warmup, args.buffer_demos)
+        for kind, path in (("ricl", args.ricl), ("base", args.base))
     ]
     ricl, base = results
     print(

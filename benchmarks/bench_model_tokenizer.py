@@ -1,11 +1,11 @@
 """FAST tokenizer on real priming actions: compression and round-trip error.
 
-    python -m benchmarks.bench_model_tokenizer --demos DIR [--scale 10] [--vocab 1024]
+    python -m benchmarks.bench_model_tokenizer --demos DIR [--held-out DIR] [--scale 10]
 
 Every step's 15-step chunk (padded as RICL pads), quantile-normalised with the
-statistics of all demos; the tokenizer is fitted on the chunks of 80 % of the
-demos of each task and measured both on those (fit) and on the rest (held out).
-No images are read, so it takes seconds.
+statistics of the fitting demos; the tokenizer is fitted on the chunks of 80 %
+of the demos of each task (all of them with ``--held-out DIR``) and measured on
+those (fit) and on the rest, or on DIR's tasks (held out). Reads no images.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def measure(tokenizer: FastTokenizer, stats: QuantileStats, raw: np.ndarray) -> 
         "tokens_max": int(lengths_arr.max()),
         "compression_x": float(HORIZON * tokenizer.dim / lengths_arr.mean()),
         "max_abs_error_normalised": float(np.max(errors)),
-        "mean_abs_error_normalised": float(np.mean([e for e in errors])),
+        "chunk_max_abs_error_normalised_mean": float(np.mean(errors)),
         "max_abs_error_raw_per_dim": raw_err.max(axis=(0, 1)).round(4).tolist(),
         "mean_abs_error_raw": float(raw_err.mean()),
         "decode_failures": failures,
@@ -63,17 +63,20 @@ def measure(tokenizer: FastTokenizer, stats: QuantileStats, raw: np.ndarray) -> 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--demos", type=Path, required=True)
+    parser.add_argument("--held-out", type=Path, help="measure on these tasks' demos instead")
     parser.add_argument("--scale", type=float, default=10.0)
     parser.add_argument("--vocab", type=int, default=1024)
     args = parser.parse_args()
     fit_paths, held_paths = [], []
     for task_dir in task_dirs(args.demos):
         _, _, paths = read_task(task_dir)
-        cut = max(1, round(0.8 * len(paths)))
+        cut = len(paths) if args.held_out else max(1, round(0.8 * len(paths)))
         fit_paths += paths[:cut]
         held_paths += paths[cut:]
+    if args.held_out:
+        held_paths = [p for d in task_dirs(args.held_out) for p in read_task(d)[2]]
     fit_chunks, held_chunks = chunks_of(fit_paths), chunks_of(held_paths)
-    all_actions = np.concatenate([c[:, 0] for c in fit_chunks + held_chunks])
+    all_actions = np.concatenate([c[:, 0] for c in fit_chunks])
     stats = QuantileStats.fit(all_actions)
     fit_raw = np.concatenate(fit_chunks)
     tokenizer = FastTokenizer.fit(stats.normalize(fit_raw), scale=args.scale, vocab_size=args.vocab)

@@ -365,7 +365,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--n-heads", type=int, default=RiclConfig.n_heads)
     p.add_argument("--fast-scale", type=float, default=10.0)
     p.add_argument("--fast-vocab", type=int, default=1024)
-    _add_train_args(p, epochs=3.0, lr=3e-4, warmup=300)
+    _add_train_args(p, epochs=1.0, lr=3e-4, warmup=300)  # ~50 min for 400 demos here
     f = sub.add_parser("finetune", help="finetune a checkpoint on one task's demos")
     f.add_argument("--task-demos", required=True, type=Path, help="DIR with task.json + demos")
     f.add_argument("--from", dest="from_checkpoint", required=True, type=Path)
