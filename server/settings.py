@@ -31,6 +31,12 @@ class Settings(BaseSettings):
     num_neighbours: int = Field(4, ge=1, le=16, description="k of the k-NN query (RICL uses 4)")
     horizon: int = Field(15, ge=1, le=64)
     inference_workers: int = Field(2, ge=1, le=32, description="batches running at once")
+    torch_threads: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="torch intra-op threads (per worker; workers x threads <= cores)",
+    )
     max_batch: int = Field(8, ge=1, le=256, description="most queries in one forward pass")
     batch_window_ms: float = Field(
         2.0, ge=0, le=100, description="under load, how long a batch waits to fill up"

@@ -6,6 +6,7 @@ import logging
 from dataclasses import dataclass
 from typing import Annotated, Any
 
+import torch
 from fastapi import Depends, Request, WebSocket
 
 from model.encoders import make_encoder
@@ -58,6 +59,9 @@ class ServerState:
 
 
 def build_state(settings: Settings) -> ServerState:
+    # Each inference worker runs its own forward pass; on 2 cores, 2 workers x 1 thread
+    # measured 2-100x faster under load than torch's default of one thread per core each.
+    torch.set_num_threads(settings.torch_threads)
     policy, encoder_spec = make_policy(settings)
     encoder = make_encoder(encoder_spec)
     store = RetrievalStore(
