@@ -176,3 +176,18 @@ def test_healthz_metrics_and_openapi(taught: TestClient) -> None:
     )
     paths = taught.get("/openapi.json").json()["paths"]
     assert {"/v1/info", "/v1/tasks/{task_id}", "/v1/tasks/{task_id}/demos"} <= set(paths)
+
+
+def test_task_changes_while_a_robot_is_connected(taught: TestClient, demos: list[dict]) -> None:
+    """Queries see the old or the new buffer; a deleted task is refused cleanly."""
+    with taught.websocket_connect("/infer?task=pick-cube") as ws:
+        ws.receive_bytes()
+        ws.send_bytes(packb(observation_from(demos[0], 0)))
+        assert unpackb(ws.receive_bytes())["neighbours"][0]["demo_id"] == "demo-000001"
+        upload(taught, "pick-cube", make_demo(steps=10, seed=99))  # a new demo, mid-session
+        extra = make_demo(steps=10, seed=99)
+        ws.send_bytes(packb(observation_from(extra, 5)))
+        assert unpackb(ws.receive_bytes())["neighbours"][0]["demo_id"] == "demo-000021"
+        assert taught.delete("/v1/tasks/pick-cube").status_code == 200
+        ws.send_bytes(packb(observation_from(demos[0], 0)))
+        assert "unknown task 'pick-cube'" in ws.receive_text()
