@@ -176,6 +176,7 @@ def save_demo(path: str | os.PathLike, demo: Mapping[str, Any]) -> Path:
     with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".npz.tmp", delete=False) as file:
         np.savez_compressed(file, **checked)
         tmp = Path(file.name)
+    tmp.chmod(0o644)  # NamedTemporaryFile makes 0600; demo folders are shared (volumes, teams)
     os.replace(tmp, path)
     return path
 

@@ -39,21 +39,18 @@ services:
     image: ricl-serve:sim
     environment:
       MUJOCO_GL: osmesa  # software rendering: no GPU needed in the sim container
+      RICL_SIM_TASK: ${RICL_SIM_TASK:-put-pink-egg-in-bowl}
       RICL_API_KEY: ${RICL_API_KEY:-}
+    # Teach the task first (20 scripted demos, uploaded; skipped when already there), then
+    # run one rollout against the server.
     command:
-      - python
-      - -m
-      - sim_client.run
-      - --server
-      - http://server:8000
-      - --task
-      - ${RICL_SIM_TASK:-put-pink-egg-in-bowl}
-      - --episodes
-      - "1"
-      - --video
-      - none
-      - --out
-      - /runs/sim
+      - sh
+      - -c
+      - >-
+        python -m sim_client.collect --task $${RICL_SIM_TASK} --demos 20 --out /runs/demos
+        --upload http://server:8000 &&
+        python -m sim_client.run --server http://server:8000 --task $${RICL_SIM_TASK}
+        --episodes 1 --video none --out /runs/sim
     volumes:
       - ricl-runs:/runs
     depends_on:

@@ -180,13 +180,19 @@ def test_compose_server_health_volume_and_port() -> None:
 def test_compose_sim_client_waits_for_a_healthy_server() -> None:
     sim = compose()["services"]["sim-client"]
     assert sim["depends_on"]["server"]["condition"] == "service_healthy"
-    command = sim["command"]
-    assert command[:3] == ["python", "-m", "sim_client.run"]
-    assert command[command.index("--server") + 1] == f"http://server:{PORT}"
-    module = REPO_ROOT / "sim_client" / "run.py"
-    assert module.exists(), "compose runs sim_client.run: the module must exist"
-    source = module.read_text()
-    for flag in (c for c in command if c.startswith("--")):
-        assert f'"{flag}"' in source, f"sim_client.run has no {flag} option"
+    shell, flag, script = sim["command"]
+    assert (shell, flag) == ("sh", "-c")
+    collect, run = (shlex.split(part) for part in script.split("&&"))
+    assert collect[:3] == ["python", "-m", "sim_client.collect"], "teach the task first"
+    assert collect[collect.index("--upload") + 1] == f"http://server:{PORT}"
+    assert run[:3] == ["python", "-m", "sim_client.run"]
+    assert run[run.index("--server") + 1] == f"http://server:{PORT}"
+    assert collect[collect.index("--task") + 1] == run[run.index("--task") + 1]
+    for command in (collect, run):
+        module = REPO_ROOT / "sim_client" / f"{command[2].split('.')[1]}.py"
+        assert module.exists(), f"compose runs {command[2]}: the module must exist"
+        source = module.read_text()
+        for option in (c for c in command if c.startswith("--")):
+            assert f'"{option}"' in source, f"{command[2]} has no {option} option"
     assert sim["build"]["args"]["EXTRAS"] == "sim"
     assert "sim" in pyproject()["project"]["optional-dependencies"]
