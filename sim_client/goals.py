@@ -261,33 +261,43 @@ class MoveSide(Goal):
 
 
 @dataclass
-class Push(Goal):
-    """Push `obj` along the table to the left or right with the closed gripper."""
+class AlongTable(Goal):
+    """Shared by the goals that move `obj` sideways while keeping it on the table."""
 
     obj: ObjectSpec = None  # type: ignore[assignment]
     direction: str = "right"
-
-    def __post_init__(self) -> None:
-        self.waypoints = ("reached", "touched", "pushed_halfway", "pushed")
+    side_reach = 0.2  # how far from the centre line the object may start (m)
 
     def primary_region(self):
         sign = DIRECTIONS[self.direction][1]
-        y = (-0.2, -0.02) if sign > 0 else (0.02, 0.2)
+        y = (-self.side_reach, -0.02) if sign > 0 else (0.02, self.side_reach)
         return (0.42, 0.62), y
-
-    def reserved(self, primary_xy: np.ndarray) -> list[np.ndarray]:
-        d = DIRECTIONS[self.direction]
-        return [primary_xy + k * PUSH_DIST / 2 * d for k in (-1, 1, 2)]
 
     def begin(self, env: FrankaEnv) -> None:
         self.start["pos"] = env.body_pos(self.obj.body)
         self.start["lifted"] = np.array(False)
 
-    def check(self, env: FrankaEnv) -> dict[str, bool]:
+    def moved_along(self, env: FrankaEnv) -> float:
+        """Distance moved in the asked direction; latches `lifted` if it left the table."""
         pos = env.body_pos(self.obj.body)
         if pos[2] > self.start["pos"][2] + 0.02:
-            self.start["lifted"] = np.array(True)  # pushing, not carrying
-        moved = float((pos[:2] - self.start["pos"][:2]) @ DIRECTIONS[self.direction])
+            self.start["lifted"] = np.array(True)
+        return float((pos[:2] - self.start["pos"][:2]) @ DIRECTIONS[self.direction])
+
+
+@dataclass
+class Push(AlongTable):
+    """Push `obj` along the table to the left or right with the closed gripper."""
+
+    def __post_init__(self) -> None:
+        self.waypoints = ("reached", "touched", "pushed_halfway", "pushed")
+
+    def reserved(self, primary_xy: np.ndarray) -> list[np.ndarray]:
+        d = DIRECTIONS[self.direction]
+        return [primary_xy + k * PUSH_DIST / 2 * d for k in (-1, 1, 2)]
+
+    def check(self, env: FrankaEnv) -> dict[str, bool]:
+        moved = self.moved_along(env)  # pushing, not carrying
         touching = env.in_contact("panda_link0", self.obj.body)
         return {
             "reached": finger_distance(env, self.obj) < REACH_DIST,
@@ -324,33 +334,20 @@ class Push(Goal):
 
 
 @dataclass
-class Drag(Goal):
+class Drag(AlongTable):
     """Grasp `obj` by its handle and drag it along the table (kept on the table)."""
 
-    obj: ObjectSpec = None  # type: ignore[assignment]
-    direction: str = "right"
+    side_reach = 0.22
 
     def __post_init__(self) -> None:
         self.waypoints = ("reached", "grasped", "dragged_halfway", "dragged")
-
-    def primary_region(self):
-        sign = DIRECTIONS[self.direction][1]
-        y = (-0.22, -0.02) if sign > 0 else (0.02, 0.22)
-        return (0.42, 0.62), y
 
     def reserved(self, primary_xy: np.ndarray) -> list[np.ndarray]:
         d = DIRECTIONS[self.direction]
         return [primary_xy + PUSH_DIST / 2 * d, primary_xy + PUSH_DIST * d]
 
-    def begin(self, env: FrankaEnv) -> None:
-        self.start["pos"] = env.body_pos(self.obj.body)
-        self.start["lifted"] = np.array(False)
-
     def check(self, env: FrankaEnv) -> dict[str, bool]:
-        pos = env.body_pos(self.obj.body)
-        if pos[2] > self.start["pos"][2] + 0.02:
-            self.start["lifted"] = np.array(True)  # dragged, not carried
-        moved = float((pos[:2] - self.start["pos"][:2]) @ DIRECTIONS[self.direction])
+        moved = self.moved_along(env)  # dragged, not carried
         return {
             "reached": finger_distance(env, self.obj) < REACH_DIST,
             "grasped": grasped(env, self.obj),
