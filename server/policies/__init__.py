@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import logging
+
 from server.policies.base import Neighbour, Policy, PolicyResult, Query
 from server.policies.retrieve_and_play import RetrieveAndPlay
-from server.settings import Settings
+from server.settings import SHIPPED_CHECKPOINT, Settings
+
+log = logging.getLogger("ricl.server")
 
 __all__ = ["Neighbour", "Policy", "PolicyResult", "Query", "RetrieveAndPlay", "make_policy"]
 
@@ -17,6 +21,12 @@ def make_policy(settings: Settings) -> tuple[Policy, str]:
     """The policy the settings name, and the image-encoder spec it needs."""
     kind = settings.resolved_policy()
     if kind == "retrieve-and-play":
+        if settings.policy is None:
+            log.warning(
+                "no RICL-VLA checkpoint at %s and RICL_POLICY unset: serving the "
+                "retrieve-and-play baseline (set RICL_CHECKPOINT to serve a RICL-VLA)",
+                SHIPPED_CHECKPOINT,
+            )
         return RetrieveAndPlay(settings.horizon), settings.encoder
     checkpoint = settings.resolved_checkpoint()
     if checkpoint is None:
