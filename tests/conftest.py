@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from hypothesis import HealthCheck
+from hypothesis import settings as hypothesis_settings
 
 from client import schema
 from server.app import create_app
@@ -15,6 +17,20 @@ from server.settings import Settings
 
 # The real EfficientNet-Lite0 at a small input size keeps tests fast.
 TEST_ENCODER = "efficientnet-lite0@64"
+
+
+def fuzz_settings(
+    max_examples: int,
+    suppress: tuple[HealthCheck, ...] = (HealthCheck.too_slow, HealthCheck.data_too_large),
+) -> hypothesis_settings:
+    """Bounded, reproducible hypothesis runs: the same examples on every machine."""
+    return hypothesis_settings(
+        max_examples=max_examples,
+        deadline=None,
+        derandomize=True,
+        database=None,
+        suppress_health_check=list(suppress),
+    )
 
 
 def make_demo(steps: int = 12, size: int = 48, seed: int = 0) -> dict[str, np.ndarray]:

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import requests
 import schemathesis
-from conftest import TEST_ENCODER, make_demo, observation_from
-from hypothesis import HealthCheck, given, settings
+from conftest import TEST_ENCODER, fuzz_settings, make_demo, observation_from
+from hypothesis import HealthCheck, given
 from hypothesis import strategies as st
 from live_server import running_server
 from schemathesis.checks import not_a_server_error
@@ -43,16 +43,6 @@ CHECKS = [
 MSGPACK_CT = "application/msgpack"
 MSGPACK = {"content-type": MSGPACK_CT}
 TASK = "cube"
-
-
-def _settings(examples: int) -> settings:
-    return settings(
-        max_examples=examples,
-        deadline=None,
-        derandomize=True,
-        database=None,
-        suppress_health_check=list(HealthCheck),
-    )
 
 
 class Api:
@@ -93,7 +83,7 @@ def run_schemathesis(api: Api, examples: int) -> list[str]:
     tested = []
     for operation in operations(api):
 
-        @_settings(examples)
+        @fuzz_settings(examples, suppress=tuple(HealthCheck))
         @given(case=operation.as_strategy(), known_id=st.booleans())
         def fuzz(case: Any, known_id: bool) -> None:
             if known_id and "task_id" in (case.path_parameters or {}):
@@ -173,7 +163,7 @@ def check_client_error_or_ok(response: httpx.Response) -> None:
 
 
 def test_fuzzed_observations_over_http(api: Api) -> None:
-    @_settings(40)
+    @fuzz_settings(40, suppress=tuple(HealthCheck))
     @given(body=_obs_bodies(api))
     def fuzz(body: bytes) -> None:
         response = _post(api, f"/v1/tasks/{TASK}/infer", body, "application/msgpack")
@@ -197,7 +187,7 @@ def test_fuzzed_demo_uploads_over_http(api: Api) -> None:
         st.binary(min_size=1, max_size=200).map(lambda b: b"PK\x03\x04" + b),
     )
 
-    @_settings(25)
+    @fuzz_settings(25, suppress=tuple(HealthCheck))
     @given(body=bodies, content_type=st.sampled_from([MSGPACK_CT, "application/x-npz", ""]))
     def fuzz(body: bytes, content_type: str) -> None:
         response = _post(api, f"/v1/tasks/{TASK}/demos", body, content_type)

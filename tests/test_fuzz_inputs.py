@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import make_demo
-from hypothesis import HealthCheck, given, settings
+from conftest import fuzz_settings, make_demo
+from hypothesis import given
 from hypothesis import strategies as st
 
 from client import schema
@@ -30,18 +30,8 @@ from server.adapters import (
 )
 from server.demo_upload import _read_npz, parse_demo_body
 
-FAST = settings(
-    max_examples=120,
-    deadline=None,
-    derandomize=True,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-)
-LONG = settings(
-    max_examples=2000,
-    deadline=None,
-    derandomize=True,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-)
+FAST = fuzz_settings(120)
+LONG = fuzz_settings(2000)
 MAX_SIDE = 40  # a small image limit, so generated images straddle it
 MAX_STEPS = 6
 
