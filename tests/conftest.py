@@ -59,6 +59,17 @@ def observation_from(demo: dict[str, np.ndarray], step: int, prompt: str = "") -
 
 
 @pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """Torch on one thread for the test: the CPUs are shared, oversubscription costs 5x here."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def settings(tmp_path: Path) -> Settings:
     return Settings(data_dir=tmp_path / "data", policy="retrieve-and-play", encoder=TEST_ENCODER)
 

@@ -30,12 +30,7 @@ CONFIG = RiclConfig(
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the CPUs are shared: oversubscription costs 5x here
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def random_sample(rng: np.random.Generator, query_len: int = 5, k: int = K) -> Sample:

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from conftest import TEST_ENCODER, make_demo, observation_from
 from fastapi.testclient import TestClient
 
@@ -26,12 +25,7 @@ from server.settings import Settings
 MSGPACK = {"content-type": "application/msgpack"}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _train(root: Path, name: str, base: bool) -> Path:

@@ -21,12 +21,7 @@ TINY = RiclConfig(d_model=32, n_layers=2, n_heads=2, prompt_encoder="learned")
 FAST = {"fast_vocab": 256, "fast_scale": 2.0}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the CPUs are shared: oversubscription costs 5x here
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
