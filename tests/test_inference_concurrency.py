@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 from conftest import make_demo
-from test_store import MeanColourEncoder, as_demo
+from test_store import CountingEncoder, as_demo
 
 from retrieval_store.store import RetrievalStore
 from server.adapters import parse_observation
@@ -43,7 +43,7 @@ def observation(slow: bool) -> dict:
 
 
 def test_second_robot_is_not_held_behind_the_first(tmp_path: Path) -> None:
-    store = RetrievalStore(tmp_path, MeanColourEncoder())
+    store = RetrievalStore(tmp_path, CountingEncoder())
     store.load()
     store.put_task("t", "p")
     store.add_demo("t", as_demo(make_demo(steps=5, size=32)))

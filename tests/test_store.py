@@ -10,6 +10,7 @@ import pytest
 from conftest import make_demo
 
 from client import schema
+from model.testing import TinyEncoder
 from retrieval_store.demo import DemoError, action_chunk, validate_demo
 from retrieval_store.images import resize_with_pad
 from retrieval_store.store import (
@@ -20,22 +21,20 @@ from retrieval_store.store import (
 )
 
 
-class MeanColourEncoder:
-    """A cheap deterministic encoder: per-quadrant mean colour (4 tokens x 3)."""
+class CountingEncoder(TinyEncoder):
+    """model.testing's cheap deterministic encoder (4 tokens x 8), named, counting its calls."""
 
-    image_size = 32
-    tokens_per_image = 4
-    token_dim = 3
-
-    def __init__(self, name: str = "mean-colour") -> None:
+    def __init__(self, name: str = "counting") -> None:
+        super().__init__(image_size=32)
         self.encoder_id = name
         self.calls = 0
 
     def encode(self, images: np.ndarray) -> np.ndarray:
         self.calls += 1
-        h = self.image_size // 2
-        quads = [images[:, :h, :h], images[:, :h, h:], images[:, h:, :h], images[:, h:, h:]]
-        return np.stack([q.mean(axis=(1, 2)) for q in quads], axis=1).astype(np.float32)
+        return super().encode(images)
+
+
+QUERY_DIM = 4 * 8
 
 
 def as_demo(raw: dict):
@@ -50,7 +49,7 @@ def as_demo(raw: dict):
 
 @pytest.fixture
 def store(tmp_path: Path) -> RetrievalStore:
-    store = RetrievalStore(tmp_path, MeanColourEncoder())
+    store = RetrievalStore(tmp_path, CountingEncoder())
     store.load()
     store.put_task("t", "do it")
     return store
@@ -64,16 +63,16 @@ def test_query_returns_nearest_first_with_padded_chunks(store: RetrievalStore) -
     query = encoder.encode(raws[1][schema.TOP_IMAGE][5:6]).reshape(1, -1)
     found = store.get("t").query(query, k=4)[0]
     assert (found[0].demo_id, found[0].step) == ("demo-000002", 5)
-    assert found[0].distance == pytest.approx(0.0, abs=0.5)  # features stored as float16
+    assert found[0].distance == pytest.approx(0.0, abs=0.01)  # features stored as float16
     assert [n.distance for n in found] == sorted(n.distance for n in found)
     np.testing.assert_array_equal(found[0].actions, action_chunk(raws[1][schema.ACTIONS], 5, 15))
     assert found[0].actions[1:, :7].sum() == 0  # past the end: zero joint velocity
     assert (found[0].actions[1:, 7] == raws[1][schema.ACTIONS][-1, 7]).all()
-    assert found[0].features.shape == (3, 4, 3)
+    assert found[0].features.shape == (3, 4, 8)
 
 
 def test_reload_after_restart_and_leftovers_ignored(tmp_path: Path) -> None:
-    store = RetrievalStore(tmp_path, MeanColourEncoder())
+    store = RetrievalStore(tmp_path, CountingEncoder())
     store.load()
     store.put_task("t", "do it")
     store.add_demo("t", as_demo(make_demo(steps=5, size=32)))
@@ -83,7 +82,7 @@ def test_reload_after_restart_and_leftovers_ignored(tmp_path: Path) -> None:
     half.mkdir()
     (tmp_path / "tasks" / f"{STAGING_PREFIX}newtask").mkdir()
 
-    again = RetrievalStore(tmp_path, MeanColourEncoder())
+    again = RetrievalStore(tmp_path, CountingEncoder())
     again.load()
     assert again.task_ids() == ["t"]
     assert [d.demo_id for d in again.get("t").demos] == ["demo-000001"]
@@ -91,15 +90,15 @@ def test_reload_after_restart_and_leftovers_ignored(tmp_path: Path) -> None:
 
 
 def test_encoder_change_reembeds_from_stored_images(tmp_path: Path) -> None:
-    store = RetrievalStore(tmp_path, MeanColourEncoder("old"))
+    store = RetrievalStore(tmp_path, CountingEncoder("old"))
     store.load()
     store.put_task("t", "p")
     store.add_demo("t", as_demo(make_demo(steps=4, size=32)))
-    new_encoder = MeanColourEncoder("new")
+    new_encoder = CountingEncoder("new")
     again = RetrievalStore(tmp_path, new_encoder)
     again.load()
     assert new_encoder.calls > 0
-    third = MeanColourEncoder("new")
+    third = CountingEncoder("new")
     RetrievalStore(tmp_path, third).load()
     assert third.calls == 0  # features were rewritten for "new"
 
@@ -108,7 +107,7 @@ def test_concurrent_uploads_and_queries(store: RetrievalStore) -> None:
     raws = [make_demo(steps=5, size=32, seed=s) for s in range(8)]
     errors: list[BaseException] = []
     stop = threading.Event()
-    query = np.zeros((1, 12), np.float32)
+    query = np.zeros((1, QUERY_DIM), np.float32)
 
     def upload(raw: dict) -> None:
         try:
@@ -141,7 +140,7 @@ def test_task_deleted_while_querying_keeps_old_buffer_usable(store: RetrievalSto
     store.add_demo("t", as_demo(make_demo(steps=5, size=32)))
     held = store.get("t")
     store.delete_task("t")
-    assert len(held.query(np.zeros((1, 12), np.float32), k=2)[0]) == 2
+    assert len(held.query(np.zeros((1, QUERY_DIM), np.float32), k=2)[0]) == 2
     with pytest.raises(TaskNotFound):
         store.get("t")
 
@@ -151,7 +150,7 @@ def test_validation_messages() -> None:
     with pytest.raises(DemoError, match="T = 0"):
         validate_demo(*(raw[k][:0] for k in schema.DEMO_KEYS))
     with pytest.raises(InvalidTaskId, match="no slashes"):
-        RetrievalStore(Path("/nonexistent"), MeanColourEncoder()).put_task("../x", "p")
+        RetrievalStore(Path("/nonexistent"), CountingEncoder()).put_task("../x", "p")
 
 
 def test_resize_with_pad_keeps_aspect() -> None:
@@ -163,7 +162,7 @@ def test_resize_with_pad_keeps_aspect() -> None:
 
 
 def test_demo_ids_are_never_reused(tmp_path: Path) -> None:
-    store = RetrievalStore(tmp_path, MeanColourEncoder())
+    store = RetrievalStore(tmp_path, CountingEncoder())
     store.load()
     store.put_task("t", "p")
     for _ in range(2):
@@ -171,13 +170,13 @@ def test_demo_ids_are_never_reused(tmp_path: Path) -> None:
     store.delete_demo("t", "demo-000002")
     assert store.add_demo("t", as_demo(make_demo(steps=3, size=32))).demo_id == "demo-000003"
     store.put_task("t", "new prompt")  # an update keeps the counter
-    again = RetrievalStore(tmp_path, MeanColourEncoder())
+    again = RetrievalStore(tmp_path, CountingEncoder())
     again.load()
     assert again.add_demo("t", as_demo(make_demo(steps=3, size=32))).demo_id == "demo-000004"
 
     # A crash after a demo's rename but before the counter's update: the counter catches up.
     task_json = tmp_path / "tasks" / "t" / "task.json"
     task_json.write_text(task_json.read_text().replace('"next_demo": 5', '"next_demo": 1'))
-    third = RetrievalStore(tmp_path, MeanColourEncoder())
+    third = RetrievalStore(tmp_path, CountingEncoder())
     third.load()
     assert third.add_demo("t", as_demo(make_demo(steps=3, size=32))).demo_id == "demo-000005"
