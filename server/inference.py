@@ -101,7 +101,8 @@ class InferenceEngine:
         start = time.perf_counter()
         size = self.encoder.image_size
         images = np.stack([resize_with_pad(im, size) for job in jobs for im in job.obs.images()])
-        features = self.encoder.encode(images).reshape(len(jobs), 3, *images_shape(self.encoder))
+        per_image = self.encoder.encode(images)  # (jobs x 3 cameras, tokens, dim)
+        features = per_image.reshape(len(jobs), 3, *per_image.shape[1:])
         encoded = time.perf_counter()
         neighbours, retrieval_ms = [], []
         for job, job_features in zip(jobs, features, strict=True):
@@ -168,7 +169,3 @@ class InferenceEngine:
         if job.obs.warnings:
             reply["warnings"] = list(job.obs.warnings)
         return reply
-
-
-def images_shape(encoder: ImageEncoder) -> tuple[int, int]:
-    return encoder.tokens_per_image, encoder.token_dim
