@@ -9,6 +9,7 @@ from typing import Annotated, Any
 import torch
 from fastapi import Depends, Request, WebSocket
 
+from client import schema
 from model.encoders import make_encoder
 from retrieval_store.encoder import ImageEncoder
 from retrieval_store.store import RetrievalStore
@@ -38,10 +39,10 @@ class ServerState:
             "version": VERSION,
             **self.policy.metadata(),
             "policy": self.policy.name,
-            "cameras": ["top", "side", "wrist"],
+            "cameras": list(schema.CAMERAS),
             "image_size": self.encoder.image_size,
-            "state_dim": 8,
-            "action_dim": 8,
+            "state_dim": schema.STATE_DIM,
+            "action_dim": schema.ACTION_DIM,
             "horizon": self.policy.horizon,
             "num_neighbours": self.policy.num_neighbours,
             "encoder": self.encoder.encoder_id,
