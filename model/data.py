@@ -135,16 +135,27 @@ def load_demo(
     return DemoRecord(task_id, prompt, path, features, demo.state, demo.actions)
 
 
-def load_demos(
-    demos_dir: str | Path,
-    encoder: ImageEncoder,
-    cache_dir: str | Path,
-) -> list[DemoRecord]:
-    """Every demo of every task under ``demos_dir``, features from the cache or the encoder."""
+def _demo_jobs(demos_dir: str | Path) -> list[tuple[Path, str, str]]:
     jobs = []
     for task_dir in task_dirs(demos_dir):
         task_id, prompt, paths = read_task(task_dir)
         jobs += [(path, task_id, prompt) for path in paths]
+    return jobs
+
+
+def load_demos(
+    demos_dir: str | Path,
+    encoder: ImageEncoder,
+    cache_dir: str | Path,
+    shard: tuple[int, int] = (0, 1),
+) -> list[DemoRecord]:
+    """Every demo of every task under ``demos_dir``, features from the cache or the encoder.
+
+    ``shard=(i, n)`` keeps every n-th demo starting at i, so n processes can fill the
+    cache side by side (``python -m model.train features --shard i/n``).
+    """
+    index, count = shard
+    jobs = _demo_jobs(demos_dir)[index::count]
     return [
         load_demo(path, task_id, prompt, encoder, Path(cache_dir))
         for path, task_id, prompt in tqdm(jobs, desc="demo features", unit="demo")

@@ -346,6 +346,17 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
+def parse_shard(text: str) -> tuple[int, int]:
+    index, sep, count = text.partition("/")
+    try:
+        shard = int(index), int(count)
+    except ValueError:
+        shard = (-1, 0)
+    if not sep or not 0 <= shard[0] < shard[1]:
+        raise argparse.ArgumentTypeError(f"--shard takes I/N with 0 <= I < N, got {text!r}")
+    return shard
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m model.train",
@@ -370,12 +381,22 @@ def main(argv: list[str] | None = None) -> None:
     f.add_argument("--task-demos", required=True, type=Path, help="DIR with task.json + demos")
     f.add_argument("--from", dest="from_checkpoint", required=True, type=Path)
     _add_train_args(f, epochs=10.0, lr=1e-4, warmup=50)
+    c = sub.add_parser("features", help="fill the image-feature cache (no training)")
+    c.add_argument("--demos", required=True, type=Path, help="DIR/<task_id>/demo_*.npz")
+    c.add_argument("--encoder", default="efficientnet-lite0", help="model.encoders spec")
+    c.add_argument("--shard", type=parse_shard, default=(0, 1), help="I/N: every N-th demo from I")
+    c.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
+    c.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
 
     from model.encoders import make_encoder
 
+    if args.command == "features":
+        demos = load_demos(args.demos, make_encoder(args.encoder), args.cache_dir, args.shard)
+        print(json.dumps({"demos": len(demos), "steps": sum(d.length for d in demos)}))
+        return
     if args.command == "prime":
         config = RiclConfig(
             num_neighbours=0 if args.base else args.num_neighbours,

@@ -14,6 +14,8 @@ Writes into OUT:
   evaluate.json  the command line and settings
   episodes/METHOD/TASK/episode_0000.json (+ videos with --video)
 `--replot` rebuilds results.md and results.png from an existing results.json.
+`--merge` adds this run's cells to an existing results.json (for methods that need
+one server per task, e.g. a policy finetuned on that task) instead of replacing it.
 Use a seed different from the demos' collection seed (collect's default is 0).
 """
 
@@ -170,6 +172,19 @@ def plot_results(results: Results, path: Path) -> Path:
     return path
 
 
+def read_results(out: Path) -> Results:
+    path = out / "results.json"
+    return json.loads(path.read_text())["methods"] if path.is_file() else {}
+
+
+def merge_results(old: Results, new: Results) -> Results:
+    """``old`` with ``new``'s cells added (a cell for the same method and task is replaced)."""
+    merged = {method: dict(cells) for method, cells in old.items()}
+    for method, cells in new.items():
+        merged.setdefault(method, {}).update(cells)
+    return merged
+
+
 def write_reports(results: Results, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps({"methods": results}, indent=2) + "\n")
@@ -195,14 +210,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
     p.add_argument("--replot", action="store_true", help="only redraw from OUT/results.json")
+    p.add_argument("--merge", action="store_true", help="add to OUT/results.json, keep its cells")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.replot:
-        results = json.loads((args.out / "results.json").read_text())["methods"]
-        write_reports(results, args.out)
+        write_reports(read_results(args.out), args.out)
         return 0
     if not args.method:
         raise SystemExit("give at least one --method NAME=URL")
@@ -218,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
         args.max_steps,
         args.api_key,
     )
+    if args.merge:
+        results = merge_results(read_results(args.out), results)
     write_reports(results, args.out)
     command = "python -m sim_client.evaluate " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
@@ -230,7 +247,13 @@ def main(argv: list[str] | None = None) -> int:
         "methods": dict(args.method),
         "max_steps": args.max_steps,
     }
-    (args.out / "evaluate.json").write_text(json.dumps(config, indent=2) + "\n")
+    runs_path = args.out / "evaluate.json"
+    runs = (
+        json.loads(runs_path.read_text()).get("runs", [])
+        if args.merge and runs_path.is_file()
+        else []
+    )
+    runs_path.write_text(json.dumps({"runs": [*runs, config]}, indent=2) + "\n")
     print((args.out / "results.md").read_text())
     return 0
 

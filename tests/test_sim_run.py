@@ -131,8 +131,22 @@ def test_evaluate_writes_results_in_the_docs_shape(
     assert set(cell["waypoints"]) == set(TASK.waypoints)
     assert (tmp_path / "results.png").stat().st_size > 5_000
     assert "retrieve-and-play" in (tmp_path / "results.md").read_text()
-    config = json.loads((tmp_path / "evaluate.json").read_text())
+    [config] = json.loads((tmp_path / "evaluate.json").read_text())["runs"]
     assert config["seed"] == 3 and "--episodes 1" in config["command"]
+
+
+def test_merge_adds_cells_and_replaces_only_the_same_method_and_task() -> None:
+    old = {"ricl": {"a": {"episodes": 10, "successes": 1, "waypoints": {}}}}
+    new = {
+        "ricl": {"b": {"episodes": 10, "successes": 2, "waypoints": {}}},
+        "base": {"a": {"episodes": 10, "successes": 0, "waypoints": {}}},
+    }
+    merged = evaluate.merge_results(old, new)
+    assert merged["ricl"]["a"]["successes"] == 1 and merged["ricl"]["b"]["successes"] == 2
+    assert merged["base"]["a"]["successes"] == 0
+    assert list(old["ricl"]) == ["a"]  # the inputs are not modified
+    again = evaluate.merge_results(merged, {"ricl": {"a": {"episodes": 10, "successes": 7}}})
+    assert again["ricl"]["a"]["successes"] == 7
 
 
 def test_stacked_fractions_are_monotone() -> None:

@@ -1,0 +1,242 @@
+"""What docs/RESULTS.md shows, drawn from the evaluation outputs under data/eval.
+
+docs/results.json                 the five methods x held-out tasks (issue format)
+docs/results/tables.md            per-task and aggregate tables, ablation, no-loss
+docs/results/success.png          stacked waypoint bars per task and method
+docs/results/aggregate.png        aggregate full-task success and waypoint rates
+docs/results/ablation.png         RICL success vs number of retrieval demos
+docs/results/retrieval.png        query top images and their 4 retrieved neighbours
+docs/results/rollout-TASK.gif     base | RICL, the same initial condition
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import imageio.v3 as iio
+import matplotlib
+import numpy as np
+
+from sim_client import evaluate
+from sim_client import tasks as task_lib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+METHOD_ORDER = ("base", "retrieve-and-play", "ricl", "base-finetuned", "ricl-finetuned")
+
+
+def load(out: Path) -> evaluate.Results:
+    return evaluate.read_results(out)
+
+
+def ordered(results: evaluate.Results) -> evaluate.Results:
+    return {m: results[m] for m in METHOD_ORDER if m in results} | {
+        m: c for m, c in results.items() if m not in METHOD_ORDER
+    }
+
+
+def rates(cells: dict[str, dict]) -> tuple[float, float, int]:
+    """(full-task success rate, mean waypoint rate, episodes) over a method's tasks."""
+    episodes = sum(c["episodes"] for c in cells.values())
+    successes = sum(c["successes"] for c in cells.values())
+    waypoint_rates = [
+        np.mean([count / c["episodes"] for count in c["waypoints"].values()])
+        for c in cells.values()
+        if c["episodes"] and c["waypoints"]
+    ]
+    return successes / max(episodes, 1), float(np.mean(waypoint_rates or [0.0])), episodes
+
+
+def aggregate_table(results: evaluate.Results) -> str:
+    lines = [
+        "| method | full-task success | mean waypoint rate | episodes |",
+        "|---|---|---|---|",
+    ]
+    for method, cells in results.items():
+        success, waypoints, n = rates(cells)
+        lines.append(f"| {method} | {100 * success:.1f} % | {100 * waypoints:.1f} % | {n} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_aggregate(results: evaluate.Results, path: Path) -> None:
+    methods = list(results)
+    success, waypoints = zip(*[rates(results[m])[:2] for m in methods], strict=True)
+    x = np.arange(len(methods))
+    fig, ax = plt.subplots(figsize=(6.5, 3.4))
+    ax.bar(x - 0.2, 100 * np.array(waypoints), 0.4, label="mean waypoint rate", color="#9ecae1")
+    ax.bar(x + 0.2, 100 * np.array(success), 0.4, label="full-task success", color="#08519c")
+    ax.set_xticks(x, methods, rotation=15)
+    ax.set_ylabel("% of episodes")
+    ax.set_ylim(0, 100)
+    ax.legend(frameon=False)
+    ax.set_title("held-out tasks, aggregate")
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
+def ablation_points(
+    main: evaluate.Results, ablation: evaluate.Results, task: str
+) -> list[tuple[int, dict]]:
+    points = [
+        (int(m.removeprefix("ricl-").removesuffix("demos")), c[task]) for m, c in ablation.items()
+    ]
+    if task in main.get("ricl", {}):
+        points.append((20, main["ricl"][task]))
+    return sorted(points, key=lambda p: p[0])
+
+
+def plot_ablation(points: list[tuple[int, dict]], task: str, path: Path) -> None:
+    counts = [n for n, _ in points]
+    fig, ax = plt.subplots(figsize=(4.2, 3.2))
+    success = [100 * c["successes"] / c["episodes"] for _, c in points]
+    ax.plot(counts, success, "o-", color="#08519c", label="full-task success")
+    for name in task_lib.get_task(task).waypoints:
+        ax.plot(
+            counts,
+            [100 * c["waypoints"].get(name, 0) / c["episodes"] for _, c in points],
+            "s--",
+            alpha=0.6,
+            label=f"waypoint: {name}",
+        )
+    ax.set_xticks(counts)
+    ax.set_xlabel("retrieval demos uploaded")
+    ax.set_ylabel("% of episodes")
+    ax.set_ylim(-5, 105)
+    ax.set_title(f"RICL, {task}", fontsize=9)
+    ax.legend(fontsize=7, frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
+# --- side-by-side rollouts -------------------------------------------------------------
+def _label(frames: np.ndarray, text: str) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    labelled = []
+    for frame in frames:
+        image = Image.fromarray(frame)
+        ImageDraw.Draw(image).text((4, 2), text, fill=(255, 255, 0))
+        labelled.append(np.asarray(image))
+    return np.stack(labelled)
+
+
+def side_by_side(left: Path, right: Path, labels: tuple[str, str], path: Path) -> None:
+    """Two episode gifs stacked vertically, frame by frame; the shorter holds its last frame."""
+    a, b = (iio.imread(p, index=None)[..., :3] for p in (left, right))
+    length = max(len(a), len(b))
+    a, b = (np.concatenate([x, np.repeat(x[-1:], length - len(x), 0)]) for x in (a, b))
+    a, b = _label(a, labels[0]), _label(b, labels[1])
+    frames = np.concatenate([a, b], axis=1)[::2, ::2, ::2]  # every other frame, half size
+    iio.imwrite(path, frames, duration=1000 * 2 / 15, loop=0)
+
+
+def pick_episode(main: Path, task: str) -> int:
+    """An episode RICL solved and the base VLA did not, else one RICL got furthest in."""
+
+    def record(method: str, i: int) -> dict:
+        return json.loads((main / "episodes" / method / task / f"episode_{i:04d}.json").read_text())
+
+    episodes = sorted((main / "episodes" / "ricl" / task).glob("episode_*.json"))
+    scored = []
+    for i in range(len(episodes)):
+        ricl, base = record("ricl", i), record("base", i)
+        scored.append(
+            (ricl["success"] and not base["success"], sum(ricl["waypoints"].values()), -i)
+        )
+    return -max(scored)[2]
+
+
+# --- retrieval figure ------------------------------------------------------------------
+def retrieval_figure(
+    data_dir: Path, encoder_spec: str, tasks: list[str], seed: int, path: Path
+) -> None:
+    """Row per task: the query's top image (initial condition `seed`, episode 0), then its
+    4 nearest demo steps in the server's buffer, with the L2 distance."""
+    from model.encoders import make_encoder
+    from retrieval_store.encoder import retrieval_embedding
+    from retrieval_store.images import resize_batch_with_pad
+    from retrieval_store.store import RetrievalStore
+    from sim_client.episode import make_env, reset_episode
+
+    encoder = make_encoder(encoder_spec)
+    store = RetrievalStore(data_dir, encoder)
+    store.load()
+    fig, axes = plt.subplots(len(tasks), 5, figsize=(10, 2.2 * len(tasks)), squeeze=False)
+    for row, task_name in zip(axes, tasks, strict=True):
+        task = task_lib.get_task(task_name)
+        env = make_env(task)
+        obs, _ = reset_episode(env, task, seed, 0)
+        env.close()
+        top = obs["observation/top_image"]
+        features = encoder.encode(resize_batch_with_pad(top[None], encoder.image_size))
+        neighbours = store.get(task_name).query(retrieval_embedding(features), 4)[0]
+        row[0].imshow(top)
+        row[0].set_title(f"query: {task_name}", fontsize=7)
+        for ax, n in zip(row[1:], neighbours, strict=True):
+            ax.imshow(store.demo_images(task_name, n.demo_id, "top")[n.step])
+            ax.set_title(f"{n.demo_id} step {n.step}, d={n.distance:.1f}", fontsize=7)
+        for ax in row:
+            ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def no_loss_table(results: evaluate.Results) -> str:
+    return evaluate.markdown_table(results)
+
+
+def make_all(
+    main: Path,
+    ablation: Path,
+    no_loss: Path,
+    ablation_task: str,
+    docs: Path,
+    server_data_dir: Path,
+    encoder_spec: str,
+    eval_seed: int,
+) -> None:
+    out = docs / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    results = ordered(load(main))
+    (docs / "results.json").write_text(json.dumps({"methods": results}, indent=2) + "\n")
+    evaluate.plot_results(results, out / "success.png")
+    plot_aggregate(results, out / "aggregate.png")
+    sections = [
+        "## Held-out tasks, aggregate\n\n" + aggregate_table(results),
+        "## Held-out tasks, per task\n\n" + evaluate.markdown_table(results),
+    ]
+    ablation_results = load(ablation)
+    if ablation_results:
+        points = ablation_points(results, ablation_results, ablation_task)
+        plot_ablation(points, ablation_task, out / "ablation.png")
+        sections.append(
+            f"## Ablation: retrieval demos for {ablation_task}\n\n"
+            + evaluate.markdown_table({f"ricl-{n}demos": {ablation_task: c} for n, c in points})
+        )
+    no_loss_results = load(no_loss)
+    if no_loss_results:
+        sections.append(
+            "## No loss of capabilities (priming tasks)\n\n" + no_loss_table(no_loss_results)
+        )
+    (out / "tables.md").write_text("\n".join(sections))
+    for task in results.get("ricl", {}):
+        if (main / "episodes" / "base" / task).is_dir():
+            i = pick_episode(main, task)
+            side_by_side(
+                main / "episodes" / "base" / task / f"episode_{i:04d}.gif",
+                main / "episodes" / "ricl" / task / f"episode_{i:04d}.gif",
+                ("base VLA", "RICL-VLA"),
+                out / f"rollout-{task}.gif",
+            )
+    retrieval_figure(
+        server_data_dir,
+        encoder_spec,
+        list(results.get("ricl", {}))[:3],
+        eval_seed,
+        out / "retrieval.png",
+    )

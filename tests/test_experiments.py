@@ -1,0 +1,91 @@
+"""The experiment driver's bookkeeping and the results figures (no training, no servers)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from experiments import figures, reproduce
+
+
+def cell(episodes: int, successes: int, **waypoints: int) -> dict:
+    return {"episodes": episodes, "successes": successes, "waypoints": waypoints}
+
+
+def test_every_method_of_the_issue_is_evaluated_on_every_held_out_task() -> None:
+    main = [e for e in reproduce.evaluations() if e.out == reproduce.MAIN]
+    methods = {e.method for e in main}
+    assert methods == {"base", "retrieve-and-play", "ricl", "ricl-finetuned", "base-finetuned"}
+    for method in methods:
+        covered = sorted(t for e in main if e.method == method for t in e.tasks)
+        assert covered == sorted(reproduce.held_out())
+
+
+def test_finetuned_runs_serve_their_own_task_checkpoint() -> None:
+    for e in reproduce.selected(["ricl-finetuned"]):
+        (task,) = e.tasks
+        assert e.settings["checkpoint"].endswith(f"ricl-ft/{task}")
+        assert e.settings["policy"] == "ricl"
+    assert not reproduce.selected(["nothing-is-called-this"])
+
+
+def test_done_needs_every_task_at_the_asked_episode_count(tmp_path: Path) -> None:
+    run = reproduce.Evaluation("x", "ricl", tmp_path, ("a", "b"), "held-out", {})
+    assert not reproduce.done(run, 10)
+    (tmp_path / "results.json").write_text(json.dumps({"methods": {"ricl": {"a": cell(10, 1)}}}))
+    assert not reproduce.done(run, 10)
+    cells = {"a": cell(10, 1), "b": cell(10, 0)}
+    (tmp_path / "results.json").write_text(json.dumps({"methods": {"ricl": cells}}))
+    assert reproduce.done(run, 10)
+    assert not reproduce.done(run, 20)
+
+
+def test_unrelated_demos_never_come_from_the_task_itself(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(reproduce, "WORK", tmp_path)
+    monkeypatch.setattr(reproduce, "DEMOS", tmp_path / "demos")
+    for name in reproduce.priming()[:4]:
+        folder = tmp_path / "demos" / "priming" / name
+        folder.mkdir(parents=True)
+        for i in range(3):
+            (folder / f"demo_{i:04d}.npz").write_bytes(name.encode())
+    task = reproduce.priming()[0]
+    folder = reproduce.unrelated_demos(task, 5)
+    chosen = json.loads((folder / "sources.json").read_text())
+    assert len(chosen) == 5 and all(f"/{task}/" not in p for p in chosen)
+    assert len(list(folder.glob("demo_*.npz"))) == 5
+    again = json.loads((reproduce.unrelated_demos(task, 5) / "sources.json").read_text())
+    assert again == chosen  # seeded
+
+
+def test_rates_pool_episodes_and_average_waypoints() -> None:
+    cells = {"a": cell(10, 2, reach=10, grasp=4), "b": cell(10, 0, reach=5, grasp=0)}
+    success, waypoints, episodes = figures.rates(cells)
+    assert success == pytest.approx(0.1)
+    assert waypoints == pytest.approx(np.mean([0.7, 0.25]))
+    assert episodes == 20
+
+
+def test_ablation_points_add_the_main_run_as_20_demos() -> None:
+    main = {"ricl": {"t": cell(10, 6)}}
+    ablation = {"ricl-10demos": {"t": cell(10, 4)}, "ricl-5demos": {"t": cell(10, 1)}}
+    points = figures.ablation_points(main, ablation, "t")
+    assert [n for n, _ in points] == [5, 10, 20]
+    assert [c["successes"] for _, c in points] == [1, 4, 6]
+
+
+def test_side_by_side_stacks_two_rollouts_and_holds_the_shorter(tmp_path: Path) -> None:
+    # frames differ (GIF writers merge identical consecutive frames)
+    short = np.stack([np.full((16, 24, 3), 10 * i, np.uint8) for i in range(4)])
+    long = np.stack([np.full((16, 24, 3), 160 + 10 * i, np.uint8) for i in range(8)])
+    iio.imwrite(tmp_path / "a.gif", short, duration=60, loop=0)
+    iio.imwrite(tmp_path / "b.gif", long, duration=60, loop=0)
+    figures.side_by_side(tmp_path / "a.gif", tmp_path / "b.gif", ("A", "B"), tmp_path / "ab.gif")
+    frames = iio.imread(tmp_path / "ab.gif", index=None)
+    assert frames.shape[:3] == (4, 16, 12)  # every other frame of 8, half of (16+16, 24)
+    assert frames[..., 8:, :, :3].mean() > 150  # bottom half: the second rollout
