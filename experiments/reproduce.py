@@ -8,7 +8,7 @@ Stages (each skips work already done, so an interrupted run can be restarted):
   features   model.train features: the image-feature cache, two processes
   train      model.train prime: the RICL-VLA and the base VLA, side by side
   finetune   model.train finetune: both, on each held-out task's 20 demos
-  upload     retrieval buffers, through a RICL server's REST API with the `ricl` CLI:
+  upload     retrieval buffers, through a server's REST API with the `ricl` CLI:
              every held-out task's 20 demos; copies keeping 5 / 10 demos of one task
              (ablation); 20 random priming demos of other tasks (no-loss check)
   evaluate   sim_client.evaluate over the websocket, seed 1, one server per entry of
@@ -250,6 +250,9 @@ class Evaluation:
 MAIN, ABLATION, NO_LOSS = EVAL / "main", EVAL / "ablation", EVAL / "no-loss"
 
 
+RETRIEVE_AND_PLAY = {"policy": "retrieve-and-play", "encoder": ENCODER}
+
+
 def ricl_settings(checkpoint: Path = CKPTS / "ricl") -> dict[str, str]:
     return {"checkpoint": str(checkpoint), "policy": "ricl"}
 
@@ -263,8 +266,7 @@ def evaluations() -> list[Evaluation]:
     runs = [
         Evaluation("base", "base", MAIN, tasks, "tasks-only", base_settings(), "gif"),
         Evaluation(
-            "retrieve-and-play", "retrieve-and-play", MAIN, tasks, "held-out",
-            {"policy": "retrieve-and-play", "encoder": ENCODER},
+            "retrieve-and-play", "retrieve-and-play", MAIN, tasks, "held-out", RETRIEVE_AND_PLAY
         ),
         Evaluation("ricl", "ricl", MAIN, tasks, "held-out", ricl_settings(), "gif"),
     ]  # fmt: skip
@@ -342,8 +344,10 @@ def build_buffers(name: str) -> None:
         clone_data_dir("held-out", name)
     else:
         shutil.rmtree(data_dir(name), ignore_errors=True)
-    settings = base_settings() if name == "tasks-only" else ricl_settings()
-    with server(f"build-{name}", data_dir=str(data_dir(name)), **settings) as url:
+    # Any server with the RICL-VLA's encoder builds the same buffers (features are the
+    # encoder's); the retrieve-and-play one needs no checkpoint, so this can run while
+    # the RICL-VLA still trains. The RICL servers load the result from disk.
+    with server(f"build-{name}", data_dir=str(data_dir(name)), **RETRIEVE_AND_PLAY) as url:
         with RestClient(url) as rest:
             if name == "tasks-only":
                 for task in held_out():

@@ -22,11 +22,14 @@ Use a seed different from the demos' collection seed (collect's default is 0).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import itertools
 import json
 import os
 import shlex
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from sim_client import tasks as task_lib
@@ -185,6 +188,18 @@ def merge_results(old: Results, new: Results) -> Results:
     return merged
 
 
+@contextlib.contextmanager
+def locked(out: Path) -> Iterator[None]:
+    """An exclusive lock on OUT (a lock file), so concurrent merges do not lose cells."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def write_reports(results: Results, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps({"methods": results}, indent=2) + "\n")
@@ -233,9 +248,6 @@ def main(argv: list[str] | None = None) -> int:
         args.max_steps,
         args.api_key,
     )
-    if args.merge:
-        results = merge_results(read_results(args.out), results)
-    write_reports(results, args.out)
     command = "python -m sim_client.evaluate " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
     )
@@ -247,13 +259,15 @@ def main(argv: list[str] | None = None) -> int:
         "methods": dict(args.method),
         "max_steps": args.max_steps,
     }
-    runs_path = args.out / "evaluate.json"
-    runs = (
-        json.loads(runs_path.read_text()).get("runs", [])
-        if args.merge and runs_path.is_file()
-        else []
-    )
-    runs_path.write_text(json.dumps({"runs": [*runs, config]}, indent=2) + "\n")
+    with locked(args.out):  # several --merge runs may share OUT
+        if args.merge:
+            results = merge_results(read_results(args.out), results)
+        write_reports(results, args.out)
+        runs_path = args.out / "evaluate.json"
+        runs = []
+        if args.merge and runs_path.is_file():
+            runs = json.loads(runs_path.read_text()).get("runs", [])
+        runs_path.write_text(json.dumps({"runs": [*runs, config]}, indent=2) + "\n")
     print((args.out / "results.md").read_text())
     return 0
 
