@@ -90,6 +90,14 @@ def _query_record(query) -> dict:
     }
     if isinstance(timing, dict):
         record["server_timing"] = {k: _scalar(v) for k, v in timing.items()}
+    # What the RICL diagnostics need: how close retrieval got, how much the
+    # interpolation layer leaned on the neighbour, whether the tokens decoded.
+    for key in ("interpolation_weight", "decode_ok", "decode_problem"):
+        if key in query.result:
+            record[key] = _scalar(query.result[key])
+    neighbours = query.result.get("neighbours") or []
+    if neighbours and isinstance(neighbours[0], dict):
+        record["nearest"] = {k: _scalar(v) for k, v in neighbours[0].items()}
     return record
 
 

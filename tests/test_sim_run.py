@@ -108,6 +108,8 @@ def test_run_loop_completes_and_records_an_episode(
     assert record["num_queries"] == len(record["latency_ms"]) >= MAX_STEPS // 8
     assert all(ms > 0 for ms in record["latency_ms"])
     assert record["queries"][0]["executed"] == 3  # RICL's schedule before the grasp
+    nearest = record["queries"][0]["nearest"]  # the retrieved step, for diagnostics
+    assert nearest["demo_id"].startswith("demo-") and nearest["distance"] >= 0
     assert (out / record["video"]).stat().st_size > 10_000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 1 and set(summary["waypoints"]) == set(TASK.waypoints)
