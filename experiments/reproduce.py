@@ -34,6 +34,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from fnmatch import fnmatch
 from pathlib import Path
 
 import httpx
@@ -223,12 +224,16 @@ def finetune_command(kind: str, task: str) -> list[str]:
             "--threads", "1", *resume]  # fmt: skip
 
 
-def stage_finetune() -> None:
+def stage_finetune(only: list[str] | None) -> None:
+    wanted = {e.name for e in selected(only)}
+    for kind in ("ricl", "base"):
+        if any(w.startswith(f"{kind}-finetuned-") for w in wanted) and not trained(CKPTS / kind):
+            raise SystemExit(f"{CKPTS / kind} is not a finished priming run; run the train stage")
     for task in held_out():
         jobs = [
             (finetune_command(kind, task), f"finetune-{kind}-{task}")
             for kind in ("ricl", "base")
-            if not trained(CKPTS / f"{kind}-ft" / task)
+            if f"{kind}-finetuned-{task}" in wanted and not trained(CKPTS / f"{kind}-ft" / task)
         ]
         if jobs:
             run_side_by_side(jobs)
@@ -294,7 +299,8 @@ def evaluations() -> list[Evaluation]:
 
 
 def selected(only: list[str] | None) -> list[Evaluation]:
-    return [e for e in evaluations() if not only or any(e.name.startswith(o) for o in only)]
+    """The evaluations named by ``only`` (shell-style patterns), or all of them."""
+    return [e for e in evaluations() if not only or any(fnmatch(e.name, o) for o in only)]
 
 
 def upload(url: str, task: str, directory: Path, prompt: str | None = None) -> None:
@@ -431,7 +437,7 @@ RUNNERS: dict[str, Callable[[argparse.Namespace], None]] = {
     "demos": lambda _: stage_demos(),
     "features": lambda _: stage_features(),
     "train": lambda _: stage_train(),
-    "finetune": lambda _: stage_finetune(),
+    "finetune": lambda args: stage_finetune(args.only),
     "upload": lambda args: stage_upload(args.only),
     "evaluate": lambda args: stage_evaluate(args.episodes, args.only),
     "ship": lambda _: stage_ship(),
@@ -446,8 +452,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--only",
         nargs="+",
-        help="evaluations whose name starts with one of these (base, retrieve-and-play, ricl, "
-        "ricl-5demos, no-loss, ricl-finetuned, base-finetuned-TASK, ...)",
+        help="only these evaluations (and their finetuning), shell patterns: base, "
+        "retrieve-and-play, ricl, ricl-5demos, ricl-10demos, no-loss-ricl, no-loss-base, "
+        "ricl-finetuned-TASK, base-finetuned-TASK ('ricl-finetuned-*')",
     )
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")

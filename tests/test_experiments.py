@@ -26,7 +26,9 @@ def test_every_method_of_the_issue_is_evaluated_on_every_held_out_task() -> None
 
 
 def test_finetuned_runs_serve_their_own_task_checkpoint() -> None:
-    for e in reproduce.selected(["ricl-finetuned"]):
+    assert len(reproduce.selected(["ricl-finetuned-*"])) == len(reproduce.held_out())
+    assert [e.name for e in reproduce.selected(["ricl"])] == ["ricl"]  # exact unless a pattern
+    for e in reproduce.selected(["ricl-finetuned-*"]):
         (task,) = e.tasks
         assert e.settings["checkpoint"].endswith(f"ricl-ft/{task}")
         assert e.settings["policy"] == "ricl"
