@@ -186,8 +186,41 @@ def retrieval_figure(
     plt.close(fig)
 
 
-def no_loss_table(results: evaluate.Results) -> str:
-    return evaluate.markdown_table(results)
+def query_records(main: Path, method: str, task: str) -> list[dict]:
+    queries = []
+    for path in sorted((main / "episodes" / method / task).glob("episode_*.json")):
+        queries += json.loads(path.read_text())["queries"]
+    return queries
+
+
+def diagnostics_table(main: Path, methods: list[str], tasks: list[str]) -> str:
+    """Per method and task, over every query of every episode: how near the nearest demo
+    step was, how much the interpolation layer leaned on it, and how decoding went."""
+    lines = [
+        "| method | task | queries | nearest distance p10 / p50 / p90 | interpolation weight "
+        "p50 / p90 | decode failures | server infer_ms p50 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for method in methods:
+        for task in tasks:
+            queries = query_records(main, method, task)
+            if not queries:
+                continue
+            distance = [q["nearest"]["distance"] for q in queries if "nearest" in q]
+            weight = [q["interpolation_weight"] for q in queries if "interpolation_weight" in q]
+            failures = sum(1 for q in queries if q.get("decode_ok") is False)
+            infer = [q["server_timing"]["infer_ms"] for q in queries if "server_timing" in q]
+
+            def pct(values: list[float], *qs: int) -> str:
+                if not values:
+                    return "-"
+                return " / ".join(f"{np.percentile(values, q):.2f}" for q in qs)
+
+            lines.append(
+                f"| {method} | {task} | {len(queries)} | {pct(distance, 10, 50, 90)} | "
+                f"{pct(weight, 50, 90)} | {failures} | {pct(infer, 50)} |"
+            )
+    return "\n".join(lines) + "\n"
 
 
 def make_all(
@@ -221,8 +254,14 @@ def make_all(
     no_loss_results = load(no_loss)
     if no_loss_results:
         sections.append(
-            "## No loss of capabilities (priming tasks)\n\n" + no_loss_table(no_loss_results)
+            "## No loss of capabilities (priming tasks)\n\n"
+            + evaluate.markdown_table(no_loss_results)
         )
+    methods = [m for m in ("retrieve-and-play", "ricl", "ricl-finetuned") if m in results]
+    sections.append(
+        "## Retrieval and decoding during the rollouts\n\n"
+        + diagnostics_table(main, methods, list(results.get("ricl", {})))
+    )
     (out / "tables.md").write_text("\n".join(sections))
     for task in results.get("ricl", {}):
         if (main / "episodes" / "base" / task).is_dir():

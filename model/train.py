@@ -194,7 +194,7 @@ def prime(
             train_config.seed,
         )
         shutil.rmtree(state_dir(out), ignore_errors=True)
-    data = _training_set(demos, ckpt)
+    data = training_set(demos, ckpt)
     if not resume:
         _record_data(ckpt, data, demos_dir, "prime")
     return train(ckpt, data, out, train_config, resume=resume, progress=progress)
@@ -248,7 +248,7 @@ def _new_checkpoint(
     return Checkpoint(RiclTransformer(config), meta, norm, tokenizer, words)
 
 
-def _training_set(demos: list, ckpt: Checkpoint) -> TrainingSet:
+def training_set(demos: list, ckpt: Checkpoint) -> TrainingSet:
     k = ckpt.config.num_neighbours
     neighbours = training_neighbours(demos, k) if k else None
     prompts = sorted({d.prompt for d in demos})
@@ -306,7 +306,7 @@ def finetune(
     if source != out:
         shutil.rmtree(state_dir(out), ignore_errors=True)
     demos = load_demos(task_demos, encoder, cache_dir)
-    data = _training_set(demos, ckpt)
+    data = training_set(demos, ckpt)
     if source != out:
         _record_data(ckpt, data, task_demos, "finetune")
     return train(ckpt, data, out, train_config, resume=resume, progress=progress)

@@ -120,10 +120,10 @@ def test_tiny_model_overfits(tmp_path: Path) -> None:
     )
     assert ckpt.meta.training["loss_last_50"] < 0.1
     # teacher-forced token accuracy on the training queries
-    from model.train import _training_set
+    from model.train import training_set
 
     demos = load_demos(demos_dir, encoder, tmp_path / "cache")
-    data = _training_set(demos, ckpt)
+    data = training_set(demos, ckpt)
     batch = collate([data.sample(r) for r in range(len(data))], ckpt.config, training=True)
     with torch.no_grad():
         predicted = ckpt.model(batch.context).argmax(-1)

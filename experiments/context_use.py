@@ -1,0 +1,147 @@
+"""Does the RICL-VLA use its retrieved context? Teacher-forced measurements on demos.
+
+    python -m experiments.context_use --ricl CKPT --base CKPT --demos DIR [--batches 40]
+        [--out docs/results/context_use.json]
+
+Every step of every demo under DIR is a query whose 4 neighbours come from the other
+demos of its task (exactly as in training). Over a seeded sample of queries, per
+condition: the mean NLL per action token and greedy token accuracy.
+
+  base                the base VLA (no context)
+  ricl                RICL-VLA, retrieved context + interpolation layer (as deployed)
+  ricl, no interp.    the same network's own output, interpolation layer removed
+  ricl, wrong context neighbours taken from another task's queries (the context is a
+                      plausible but unrelated one), no interpolation
+  1-NN tokens         the nearest neighbour's tokens copied (what retrieve-and-play plays)
+
+Also reported: the interpolation weight of the sampled queries (p10 / p50 / p90).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from model.batch import Batch, collate
+from model.checkpoint import Checkpoint, load_checkpoint
+from model.data import load_demos
+from model.dataset import TrainingSet
+from model.encoders import make_encoder
+from model.interpolation import interpolated_probs, interpolation_weight_torch
+from model.train import DEFAULT_CACHE_DIR, training_set
+
+BATCH = 16
+
+
+def token_scores(
+    probs: torch.Tensor, targets: torch.Tensor, ignore: torch.Tensor
+) -> tuple[float, float, int]:
+    """(summed NLL, correct greedy tokens, counted tokens) over the unignored positions."""
+    safe = targets.masked_fill(ignore, 0)
+    picked = probs.gather(-1, safe.unsqueeze(-1)).squeeze(-1).clamp_min(1e-9)
+    keep = ~ignore
+    nll = float((-picked.log() * keep).sum())
+    correct = int(((probs.argmax(-1) == safe) & keep).sum())
+    return nll, correct, int(keep.sum())
+
+
+def copy_scores(batch: Batch) -> tuple[float, float, int]:
+    """Scores of playing the nearest neighbour's tokens back (a one-hot distribution)."""
+    keep = ~batch.ignore
+    correct = int(((batch.copy_tokens == batch.targets) & keep).sum())
+    return float("nan"), correct, int(keep.sum())
+
+
+def wrong_context(data: TrainingSet, rng: np.random.Generator) -> TrainingSet:
+    """The same queries with every row's neighbours taken from a row of another task."""
+    assert data.neighbours is not None
+    task_of_row = np.array([data.demos[i].task_id for i in data.demo_of_row])
+    source = np.empty(len(data), dtype=np.int64)
+    for task in np.unique(task_of_row):
+        mine = np.flatnonzero(task_of_row == task)
+        others = np.flatnonzero(task_of_row != task)
+        source[mine] = rng.choice(others, size=len(mine))
+    n = data.neighbours
+    swapped = replace(n, demo=n.demo[source], step=n.step[source], distance=n.distance[source])
+    other = copy.copy(data)  # shares the (read-only) demos, tokens and states
+    other.neighbours = swapped
+    return other
+
+
+@torch.no_grad()
+def measure(
+    ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray, interpolate: bool
+) -> dict[str, float]:
+    model, cfg = ckpt.model.eval(), ckpt.config
+    totals = np.zeros(3)
+    weights: list[float] = []
+    for start in range(0, len(rows), BATCH):
+        batch = collate([data.sample(int(r)) for r in rows[start : start + BATCH]], cfg, True)
+        logits = model(batch.context)
+        if interpolate and cfg.num_neighbours:
+            w = interpolation_weight_torch(
+                batch.distance, ckpt.meta.d_max, cfg.interpolation_lambda
+            )
+            probs = interpolated_probs(logits, batch.copy_tokens, w)
+            weights += w.tolist()
+        else:
+            probs = F.softmax(logits, dim=-1)
+        totals += token_scores(probs, batch.targets, batch.ignore)
+    result = {"nll_per_token": totals[0] / totals[2], "token_accuracy": totals[1] / totals[2]}
+    if weights:
+        result["interpolation_weight_p10_p50_p90"] = np.percentile(weights, [10, 50, 90]).tolist()
+    return result
+
+
+def copy_baseline(ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray) -> dict[str, float]:
+    totals = np.zeros(3)
+    for start in range(0, len(rows), BATCH):
+        batch = collate(
+            [data.sample(int(r)) for r in rows[start : start + BATCH]], ckpt.config, True
+        )
+        totals += np.nan_to_num(copy_scores(batch))
+    return {"token_accuracy": totals[1] / totals[2]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--ricl", type=Path, required=True)
+    p.add_argument("--base", type=Path, required=True)
+    p.add_argument("--demos", type=Path, required=True, help="DIR/<task>/demo_*.npz")
+    p.add_argument("--batches", type=int, default=40)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    ricl, base = load_checkpoint(args.ricl), load_checkpoint(args.base)
+    demos = load_demos(args.demos, make_encoder(ricl.meta.encoder_spec), args.cache_dir)
+    ricl_data, base_data = training_set(demos, ricl), training_set(demos, base)
+    rng = np.random.default_rng(args.seed)
+    rows = rng.choice(len(ricl_data), size=min(len(ricl_data), args.batches * BATCH), replace=False)
+    results = {
+        "queries": len(rows),
+        "demos_dir": str(args.demos),
+        "base": measure(base, base_data, rows, interpolate=False),
+        "ricl": measure(ricl, ricl_data, rows, interpolate=True),
+        "ricl, no interp.": measure(ricl, ricl_data, rows, interpolate=False),
+        "ricl, wrong context": measure(ricl, wrong_context(ricl_data, rng), rows, False),
+        "1-NN tokens": copy_baseline(ricl, ricl_data, rows),
+    }
+    text = json.dumps(results, indent=2)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
