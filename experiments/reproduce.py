@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import json
 import os
 import random
@@ -332,8 +333,25 @@ def unrelated_demos(task: str, count: int) -> Path:
     return folder
 
 
+@contextlib.contextmanager
+def buffer_lock(name: str) -> Iterator[None]:
+    """Two reproduce processes (e.g. two --only sets side by side) build a buffer once."""
+    SERVERS.mkdir(parents=True, exist_ok=True)
+    with open(SERVERS / f".{name}.lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def build_buffers(name: str) -> None:
-    """Fill data/servers/NAME through a running server's REST API."""
+    """Fill data/servers/NAME through a running server's REST API (once)."""
+    with buffer_lock(name):
+        _build_buffers(name)
+
+
+def _build_buffers(name: str) -> None:
     if name == "held-out":
         expected = dict.fromkeys(held_out(), DEMOS_PER_TASK)
     elif name == "tasks-only":  # the base VLA needs each task (its prompt), never its demos
