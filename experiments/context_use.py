@@ -13,6 +13,7 @@ condition: the mean NLL per action token and greedy token accuracy.
   ricl, wrong context neighbours taken from another task's queries (the context is a
                       plausible but unrelated one), no interpolation
   1-NN tokens         the nearest neighbour's tokens copied (what retrieve-and-play plays)
+  ricl, lambda=L      the interpolation layer with another lambda (--lambdas), same network
 
 Also reported: the interpolation weight of the sampled queries (p10 / p50 / p90).
 """
@@ -77,8 +78,13 @@ def wrong_context(data: TrainingSet, rng: np.random.Generator) -> TrainingSet:
 
 @torch.no_grad()
 def measure(
-    ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray, interpolate: bool
+    ckpt: Checkpoint,
+    data: TrainingSet,
+    rows: np.ndarray,
+    interpolate: bool,
+    lam: float | None = None,
 ) -> dict[str, float]:
+    """Teacher-forced scores; ``lam`` overrides the checkpoint's interpolation lambda."""
     model, cfg = ckpt.model.eval(), ckpt.config
     totals = np.zeros(3)
     weights: list[float] = []
@@ -119,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument(
+        "--lambdas", type=float, nargs="*", default=[3.0, 1.0], help="also score these lambdas"
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     ricl, base = load_checkpoint(args.ricl), load_checkpoint(args.base)
@@ -135,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         "ricl, wrong context": measure(ricl, wrong_context(ricl_data, rng), rows, False),
         "1-NN tokens": copy_baseline(ricl, ricl_data, rows),
     }
+    for lam in args.lambdas:
+        results[f"ricl, lambda={lam:g}"] = measure(ricl, ricl_data, rows, True, lam)
     text = json.dumps(results, indent=2)
     print(text)
     if args.out:

@@ -150,6 +150,14 @@ def pick_episode(main: Path, task: str) -> int:
     return -max(scored)[2]
 
 
+def gif_tasks(results: evaluate.Results, count: int = 3) -> list[str]:
+    """The tasks where RICL did best (full successes, then waypoints), for the gifs."""
+    cells = results.get("ricl", {})
+    return sorted(
+        cells, key=lambda t: (-cells[t]["successes"], -sum(cells[t]["waypoints"].values()))
+    )[:count]
+
+
 # --- retrieval figure ------------------------------------------------------------------
 def retrieval_figure(
     data_dir: Path, encoder_spec: str, tasks: list[str], seed: int, path: Path
@@ -263,7 +271,7 @@ def make_all(
         + diagnostics_table(main, methods, list(results.get("ricl", {})))
     )
     (out / "tables.md").write_text("\n".join(sections))
-    for task in results.get("ricl", {}):
+    for task in gif_tasks(results):
         if (main / "episodes" / "base" / task).is_dir():
             i = pick_episode(main, task)
             side_by_side(
