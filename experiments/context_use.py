@@ -15,6 +15,10 @@ condition: the mean NLL per action token and greedy token accuracy.
   1-NN tokens         the nearest neighbour's tokens copied (what retrieve-and-play plays)
   ricl, lambda=L      the interpolation layer with another lambda (--lambdas), same network
 
+And, per query, how alike its chunk and its nearest neighbour's are: in normalised
+actions, in FAST's quantised DCT coefficients, and in BPE tokens position by position
+(what the interpolation layer mixes).
+
 Also reported: the interpolation weight of the sampled queries (p10 / p50 / p90).
 """
 
@@ -32,7 +36,7 @@ import torch.nn.functional as F
 
 from model.batch import Batch, collate
 from model.checkpoint import Checkpoint, load_checkpoint
-from model.data import load_demos
+from model.data import load_demos, step_chunks
 from model.dataset import TrainingSet
 from model.encoders import make_encoder
 from model.interpolation import interpolated_probs, interpolation_weight_torch
@@ -116,6 +120,39 @@ def copy_baseline(ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray) -> dict
     return {"token_accuracy": totals[1] / totals[2]}
 
 
+def neighbour_agreement(ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray) -> dict:
+    """How alike a query's chunk and its nearest neighbour's are, at three levels: the
+    normalised actions, FAST's quantised DCT coefficients, and the BPE tokens."""
+    assert data.neighbours is not None
+    tokenizer = ckpt.tokenizer
+    chunks = [ckpt.norm.actions.normalize(c) for c in step_chunks(data.demos, tokenizer.horizon)]
+    action_gap, random_gap, same_coefficient, same_token = [], [], [], []
+    task_of_row = np.array([data.demos[i].task_id for i in data.demo_of_row])
+    rng = np.random.default_rng(0)
+    for row in rows:
+        demo = int(data.demo_of_row[row])
+        step = int(row - data.offsets[demo])
+        n_demo, n_step = int(data.neighbours.demo[row, 0]), int(data.neighbours.step[row, 0])
+        query, neighbour = chunks[demo][step], chunks[n_demo][n_step]
+        action_gap.append(float(np.abs(query - neighbour).mean()))
+        other = int(rng.choice(np.flatnonzero(task_of_row == task_of_row[row])))
+        o_demo = int(data.demo_of_row[other])
+        random_step = chunks[o_demo][other - int(data.offsets[o_demo])]
+        random_gap.append(float(np.abs(query - random_step).mean()))
+        same_coefficient.append(
+            float(np.mean(tokenizer.integers(query) == tokenizer.integers(neighbour)))
+        )
+        q_tokens, n_tokens = data.tokens[demo][step], data.tokens[n_demo][n_step]
+        matches = sum(a == b for a, b in zip(q_tokens, n_tokens, strict=False))
+        same_token.append(matches / max(len(q_tokens), len(n_tokens)))
+    return {
+        "mean_abs_action_gap_normalised": float(np.mean(action_gap)),
+        "same_gap_to_a_random_step_of_the_task": float(np.mean(random_gap)),
+        "same_dct_coefficient_fraction": float(np.mean(same_coefficient)),
+        "same_bpe_token_fraction_by_position": float(np.mean(same_token)),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--ricl", type=Path, required=True)
@@ -143,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         "ricl, no interp.": measure(ricl, ricl_data, rows, interpolate=False),
         "ricl, wrong context": measure(ricl, wrong_context(ricl_data, rng), rows, False),
         "1-NN tokens": copy_baseline(ricl, ricl_data, rows),
+        "query vs nearest neighbour": neighbour_agreement(ricl, ricl_data, rows),
     }
     for lam in args.lambdas:
         results[f"ricl, lambda={lam:g}"] = measure(ricl, ricl_data, rows, True, lam)
