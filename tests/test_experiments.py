@@ -91,3 +91,19 @@ def test_side_by_side_stacks_two_rollouts_and_holds_the_shorter(tmp_path: Path) 
     frames = iio.imread(tmp_path / "ab.gif", index=None)
     assert frames.shape[:3] == (4, 16, 12)  # every other frame of 8, half of (16+16, 24)
     assert frames[..., 8:, :, :3].mean() > 150  # bottom half: the second rollout
+
+
+def test_gifs_show_rolls_where_ricl_did_best_and_base_did_not(tmp_path: Path) -> None:
+    results = {"ricl": {"a": cell(10, 0, x=3), "b": cell(10, 2, x=5), "c": cell(10, 0, x=9)}}
+    assert figures.gif_tasks(results, count=2) == ["b", "c"]
+    outcomes = {
+        "ricl": [(False, 1), (True, 2), (True, 3)],
+        "base": [(False, 0), (True, 4), (False, 0)],
+    }
+    for method, episodes in outcomes.items():
+        folder = tmp_path / "episodes" / method / "t"
+        folder.mkdir(parents=True)
+        for i, (success, reached) in enumerate(episodes):
+            record = {"success": success, "waypoints": {f"w{k}": k < reached for k in range(4)}}
+            (folder / f"episode_{i:04d}.json").write_text(json.dumps(record))
+    assert figures.pick_episode(tmp_path, "t") == 2  # RICL succeeded where base failed
