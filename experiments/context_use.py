@@ -96,9 +96,8 @@ def measure(
         batch = collate([data.sample(int(r)) for r in rows[start : start + BATCH]], cfg, True)
         logits = model(batch.context)
         if interpolate and cfg.num_neighbours:
-            w = interpolation_weight_torch(
-                batch.distance, ckpt.meta.d_max, cfg.interpolation_lambda
-            )
+            lam_used = cfg.interpolation_lambda if lam is None else lam
+            w = interpolation_weight_torch(batch.distance, ckpt.meta.d_max, lam_used)
             probs = interpolated_probs(logits, batch.copy_tokens, w)
             weights += w.tolist()
         else:
