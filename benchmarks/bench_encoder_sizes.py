@@ -40,7 +40,8 @@ def main() -> None:
     for s in args.sizes:
         median = float(np.median(per_image[s]))
         ratio = median / float(np.median(per_image[first]))
-        print(f"{s}x{s}: {median:.1f} ms per image (median of {args.repeats}), {ratio:.2f}x {first}")
+        label = f"{s}x{s}: {median:.1f} ms per image (median of {args.repeats})"
+        print(f"{label}, {ratio:.2f}x the {first}x{first} cost")
 
 
 if __name__ == "__main__":
