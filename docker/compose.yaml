@@ -18,7 +18,7 @@ services:
       - "8000:8000"
     environment:
       RICL_DATA_DIR: /data
-      RICL_POLICY: ${RICL_POLICY:-retrieve-and-play}
+      RICL_POLICY: ${RICL_POLICY:-ricl}
       RICL_API_KEYS: ${RICL_API_KEYS:-}
     volumes:
       - ricl-data:/data
