@@ -265,10 +265,11 @@ def make_all(
             "## No loss of capabilities (priming tasks)\n\n"
             + evaluate.markdown_table(no_loss_results)
         )
+    tasks = list(dict.fromkeys(t for cells in results.values() for t in cells))
     methods = [m for m in ("retrieve-and-play", "ricl", "ricl-finetuned") if m in results]
     sections.append(
         "## Retrieval and decoding during the rollouts\n\n"
-        + diagnostics_table(main, methods, list(results.get("ricl", {})))
+        + diagnostics_table(main, methods, tasks)
     )
     (out / "tables.md").write_text("\n".join(sections))
     for task in gif_tasks(results):
@@ -283,7 +284,7 @@ def make_all(
     retrieval_figure(
         server_data_dir,
         encoder_spec,
-        list(results.get("ricl", {}))[:3],
+        tasks[:3],
         eval_seed,
         out / "retrieval.png",
     )
