@@ -24,6 +24,7 @@ from sim_client import tasks as task_lib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+GIF_STRIDE = 3  # keep every 3rd control step (5 Hz) so the gifs stay ~1.5 MB
 METHOD_ORDER = ("base", "retrieve-and-play", "ricl", "base-finetuned", "ricl-finetuned")
 
 
@@ -130,8 +131,8 @@ def side_by_side(left: Path, right: Path, labels: tuple[str, str], path: Path) -
     length = max(len(a), len(b))
     a, b = (np.concatenate([x, np.repeat(x[-1:], length - len(x), 0)]) for x in (a, b))
     a, b = _label(a, labels[0]), _label(b, labels[1])
-    frames = np.concatenate([a, b], axis=1)[::2, ::2, ::2]  # every other frame, half size
-    iio.imwrite(path, frames, duration=1000 * 2 / 15, loop=0)
+    frames = np.concatenate([a, b], axis=1)[::GIF_STRIDE, ::2, ::2]  # half size
+    iio.imwrite(path, frames, duration=1000 * GIF_STRIDE / 15, loop=0)
 
 
 def pick_episode(main: Path, task: str) -> int:
@@ -201,33 +202,46 @@ def query_records(main: Path, method: str, task: str) -> list[dict]:
     return queries
 
 
+def _share(count: int, total: int) -> str:
+    return f"{count} ({100 * count / max(total, 1):.0f} %)"
+
+
+def _percentiles(values: list[float], *qs: int) -> str:
+    if not values:
+        return "-"
+    return " / ".join(f"{np.percentile(values, q):.2f}" for q in qs)
+
+
+def diagnostics_row(method: str, task: str, queries: list[dict]) -> str:
+    distance = [q["nearest"]["distance"] for q in queries if "nearest" in q]
+    weight = [q["interpolation_weight"] for q in queries if "interpolation_weight" in q]
+    failures = sum(1 for q in queries if q.get("decode_ok") is False)
+    eights = sum(1 for q in queries if q.get("executed") == 8)
+    infer = [q["server_timing"]["infer_ms"] for q in queries if "server_timing" in q]
+    return (
+        f"| {method} | {task} | {len(queries)} | {_percentiles(distance, 10, 50, 90)} | "
+        f"{_percentiles(weight, 50, 90)} | {_share(failures, len(queries))} | "
+        f"{_share(eights, len(queries))} | {_percentiles(infer, 50)} |"
+    )
+
+
 def diagnostics_table(main: Path, methods: list[str], tasks: list[str]) -> str:
     """Per method and task, over every query of every episode: how near the nearest demo
     step was, how much the interpolation layer leaned on it, and how decoding went."""
     lines = [
         "| method | task | queries | nearest distance p10 / p50 / p90 | interpolation weight "
-        "p50 / p90 | decode failures | server infer_ms p50 |",
-        "|---|---|---|---|---|---|---|",
+        "p50 / p90 | decode failures | 8-action queries | server infer_ms p50 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for method in methods:
+        every_task: list[dict] = []
         for task in tasks:
             queries = query_records(main, method, task)
-            if not queries:
-                continue
-            distance = [q["nearest"]["distance"] for q in queries if "nearest" in q]
-            weight = [q["interpolation_weight"] for q in queries if "interpolation_weight" in q]
-            failures = sum(1 for q in queries if q.get("decode_ok") is False)
-            infer = [q["server_timing"]["infer_ms"] for q in queries if "server_timing" in q]
-
-            def pct(values: list[float], *qs: int) -> str:
-                if not values:
-                    return "-"
-                return " / ".join(f"{np.percentile(values, q):.2f}" for q in qs)
-
-            lines.append(
-                f"| {method} | {task} | {len(queries)} | {pct(distance, 10, 50, 90)} | "
-                f"{pct(weight, 50, 90)} | {failures} | {pct(infer, 50)} |"
-            )
+            if queries:
+                lines.append(diagnostics_row(method, task, queries))
+                every_task += queries
+        if every_task:
+            lines.append(diagnostics_row(f"**{method}**", "**all**", every_task))
     return "\n".join(lines) + "\n"
 
 
@@ -266,7 +280,7 @@ def make_all(
             + evaluate.markdown_table(no_loss_results)
         )
     tasks = list(dict.fromkeys(t for cells in results.values() for t in cells))
-    methods = [m for m in ("retrieve-and-play", "ricl", "ricl-finetuned") if m in results]
+    methods = [m for m in METHOD_ORDER if m in results]
     sections.append(
         "## Retrieval and decoding during the rollouts\n\n"
         + diagnostics_table(main, methods, tasks)

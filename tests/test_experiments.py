@@ -89,7 +89,7 @@ def test_side_by_side_stacks_two_rollouts_and_holds_the_shorter(tmp_path: Path) 
     iio.imwrite(tmp_path / "b.gif", long, duration=60, loop=0)
     figures.side_by_side(tmp_path / "a.gif", tmp_path / "b.gif", ("A", "B"), tmp_path / "ab.gif")
     frames = iio.imread(tmp_path / "ab.gif", index=None)
-    assert frames.shape[:3] == (4, 16, 12)  # every other frame of 8, half of (16+16, 24)
+    assert frames.shape[:3] == (3, 16, 12)  # every 3rd of 8 frames, half of (16+16, 24)
     assert frames[..., 8:, :, :3].mean() > 150  # bottom half: the second rollout
 
 
