@@ -28,10 +28,6 @@ GIF_STRIDE = 3  # keep every 3rd control step (5 Hz) so the gifs stay ~1.5 MB
 METHOD_ORDER = ("base", "retrieve-and-play", "ricl", "base-finetuned", "ricl-finetuned")
 
 
-def load(out: Path) -> evaluate.Results:
-    return evaluate.read_results(out)
-
-
 def ordered(results: evaluate.Results) -> evaluate.Results:
     return {m: results[m] for m in METHOD_ORDER if m in results} | {
         m: c for m, c in results.items() if m not in METHOD_ORDER
@@ -257,7 +253,7 @@ def make_all(
 ) -> None:
     out = docs / "results"
     out.mkdir(parents=True, exist_ok=True)
-    results = ordered(load(main))
+    results = ordered(evaluate.read_results(main))
     (docs / "results.json").write_text(json.dumps({"methods": results}, indent=2) + "\n")
     evaluate.plot_results(results, out / "success.png")
     plot_aggregate(results, out / "aggregate.png")
@@ -265,7 +261,7 @@ def make_all(
         "## Held-out tasks, aggregate\n\n" + aggregate_table(results),
         "## Held-out tasks, per task\n\n" + evaluate.markdown_table(results),
     ]
-    ablation_results = load(ablation)
+    ablation_results = evaluate.read_results(ablation)
     if ablation_results:
         points = ablation_points(results, ablation_results, ablation_task)
         plot_ablation(points, ablation_task, out / "ablation.png")
@@ -273,7 +269,7 @@ def make_all(
             f"## Ablation: retrieval demos for {ablation_task}\n\n"
             + evaluate.markdown_table({f"ricl-{n}demos": {ablation_task: c} for n, c in points})
         )
-    no_loss_results = load(no_loss)
+    no_loss_results = evaluate.read_results(no_loss)
     if no_loss_results:
         sections.append(
             "## No loss of capabilities (priming tasks)\n\n"

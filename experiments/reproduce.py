@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import fcntl
 import json
 import os
 import random
@@ -41,6 +40,7 @@ from pathlib import Path
 import httpx
 
 from client.rest import RestClient
+from sim_client import evaluate as evaluate_cli
 from sim_client import tasks as task_lib
 
 REPO = Path(__file__).resolve().parents[1]
@@ -333,21 +333,10 @@ def unrelated_demos(task: str, count: int) -> Path:
     return folder
 
 
-@contextlib.contextmanager
-def buffer_lock(name: str) -> Iterator[None]:
-    """Two reproduce processes (e.g. two --only sets side by side) build a buffer once."""
-    SERVERS.mkdir(parents=True, exist_ok=True)
-    with open(SERVERS / f".{name}.lock", "w") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
 def build_buffers(name: str) -> None:
     """Fill data/servers/NAME through a running server's REST API (once)."""
-    with buffer_lock(name):
+    # two reproduce processes (e.g. two --only sets side by side) build a buffer once
+    with evaluate_cli.locked(SERVERS / f".{name}.lock"):
         _build_buffers(name)
 
 

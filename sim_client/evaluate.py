@@ -189,10 +189,10 @@ def merge_results(old: Results, new: Results) -> Results:
 
 
 @contextlib.contextmanager
-def locked(out: Path) -> Iterator[None]:
-    """An exclusive lock on OUT (a lock file), so concurrent merges do not lose cells."""
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / ".lock", "w") as handle:
+def locked(lock_file: Path) -> Iterator[None]:
+    """An exclusive flock on ``lock_file`` (created), held for the block."""
+    lock_file.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_file, "w") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         try:
             yield
@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         "methods": dict(args.method),
         "max_steps": args.max_steps,
     }
-    with locked(args.out):  # several --merge runs may share OUT
+    with locked(args.out / ".lock"):  # several --merge runs may share OUT
         if args.merge:
             results = merge_results(read_results(args.out), results)
         write_reports(results, args.out)
