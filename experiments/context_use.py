@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model.batch import Batch, collate
+from model.batch import collate
 from model.checkpoint import Checkpoint, load_checkpoint
 from model.data import load_demos, step_chunks
 from model.dataset import TrainingSet
@@ -55,13 +55,6 @@ def token_scores(
     nll = float((-picked.log() * keep).sum())
     correct = int(((probs.argmax(-1) == safe) & keep).sum())
     return nll, correct, int(keep.sum())
-
-
-def copy_scores(batch: Batch) -> tuple[float, float, int]:
-    """Scores of playing the nearest neighbour's tokens back (a one-hot distribution)."""
-    keep = ~batch.ignore
-    correct = int(((batch.copy_tokens == batch.targets) & keep).sum())
-    return float("nan"), correct, int(keep.sum())
 
 
 def wrong_context(data: TrainingSet, rng: np.random.Generator) -> TrainingSet:
@@ -110,13 +103,16 @@ def measure(
 
 
 def copy_baseline(ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray) -> dict[str, float]:
-    totals = np.zeros(3)
+    """Token accuracy of playing the nearest neighbour's tokens back."""
+    correct = counted = 0
     for start in range(0, len(rows), BATCH):
         batch = collate(
             [data.sample(int(r)) for r in rows[start : start + BATCH]], ckpt.config, True
         )
-        totals += np.nan_to_num(copy_scores(batch))
-    return {"token_accuracy": totals[1] / totals[2]}
+        keep = ~batch.ignore
+        correct += int(((batch.copy_tokens == batch.targets) & keep).sum())
+        counted += int(keep.sum())
+    return {"token_accuracy": correct / counted}
 
 
 def neighbour_agreement(ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray) -> dict:

@@ -48,6 +48,7 @@ PYTHON = sys.executable
 ENCODER = "efficientnet-lite0@160"
 DEMOS_PER_TASK = 20
 COLLECT_SEED, EVAL_SEED = 0, 1
+FINETUNE_EPOCHS = "3"
 WORK = REPO / "data"
 DEMOS = WORK / "demos"
 CKPTS = WORK / "checkpoints"
@@ -80,25 +81,19 @@ def priming() -> list[str]:
 
 
 # --- processes -------------------------------------------------------------------------
-def run(args: list[str], log: str, env: dict[str, str] | None = None) -> None:
-    """Run a command to completion, output appended to data/logs/LOG.log; raise on failure."""
-    LOGS.mkdir(parents=True, exist_ok=True)
-    print("$", " ".join(args), file=sys.stderr, flush=True)
-    started = time.perf_counter()
-    with open(LOGS / f"{log}.log", "ab") as out:
-        code = subprocess.call(args, cwd=REPO, stdout=out, stderr=subprocess.STDOUT, env=env)
-    if code != 0:
-        raise SystemExit(f"{args[:4]} failed with {code}; see {LOGS / log}.log")
-    print(f"  done in {time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
+def run(args: list[str], log: str) -> None:
+    """Run one command to completion, output appended to data/logs/LOG.log."""
+    run_side_by_side([(args, log)])
 
 
 def run_side_by_side(jobs: list[tuple[list[str], str]]) -> None:
-    """Run commands concurrently (one core each); raise if any fails."""
+    """Run commands concurrently (one core each), output to data/logs/<log>.log; raise
+    if any fails."""
     LOGS.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     processes = []
     for args, log in jobs:
-        print("$", " ".join(args), "&", file=sys.stderr, flush=True)
+        print("$", " ".join(args), "&" if len(jobs) > 1 else "", file=sys.stderr, flush=True)
         out = open(LOGS / f"{log}.log", "ab")  # noqa: SIM115 - closed below
         processes.append((subprocess.Popen(args, cwd=REPO, stdout=out, stderr=out), out, log))
     failed = []
@@ -198,10 +193,15 @@ def trained(ckpt: Path) -> bool:
     return training.get("step") is not None and training.get("step") == training.get("total_steps")
 
 
+def resume_flag(out: Path) -> list[str]:
+    """--resume when an interrupted run left its state (model.train's OUT.train/)."""
+    return ["--resume"] if out.with_name(out.name + ".train").exists() else []
+
+
 def prime_command(out: Path, *extra: str) -> list[str]:
-    resume = ["--resume"] if out.with_name(out.name + ".train").exists() else []
     return [PYTHON, "-m", "model.train", "prime", "--demos", str(DEMOS / "priming"),
-            "--encoder", ENCODER, "--out", str(out), "--threads", "1", *extra, *resume]  # fmt: skip
+            "--encoder", ENCODER, "--out", str(out), "--threads", "1", *extra,
+            *resume_flag(out)]  # fmt: skip
 
 
 def stage_train() -> None:
@@ -214,15 +214,11 @@ def stage_train() -> None:
         run_side_by_side(jobs)
 
 
-FINETUNE_EPOCHS = "3"
-
-
 def finetune_command(kind: str, task: str) -> list[str]:
     out = CKPTS / f"{kind}-ft" / task
-    resume = ["--resume"] if out.with_name(out.name + ".train").exists() else []
     return [PYTHON, "-m", "model.train", "finetune", "--task-demos", str(DEMOS / "held-out" / task),
             "--from", str(CKPTS / kind), "--out", str(out), "--epochs", FINETUNE_EPOCHS,
-            "--threads", "1", *resume]  # fmt: skip
+            "--threads", "1", *resume_flag(out)]  # fmt: skip
 
 
 def stage_finetune(only: list[str] | None) -> None:
@@ -244,7 +240,7 @@ def stage_finetune(only: list[str] | None) -> None:
 class Evaluation:
     """One server (policy + checkpoint + retrieval buffers) evaluated on some tasks."""
 
-    name: str  # what --only matches (by prefix) and the server's log name
+    name: str  # what --only matches (shell patterns) and the server's log name
     method: str  # its name in the results
     out: Path
     tasks: tuple[str, ...]
@@ -392,10 +388,7 @@ def evaluate(run_: Evaluation, episodes: int, url: str) -> None:
 
 
 def done(run_: Evaluation, episodes: int) -> bool:
-    path = run_.out / "results.json"
-    if not path.is_file():
-        return False
-    cells = json.loads(path.read_text())["methods"].get(run_.method, {})
+    cells = evaluate_cli.read_results(run_.out).get(run_.method, {})
     return all(cells.get(t, {}).get("episodes") == episodes for t in run_.tasks)
 
 
