@@ -57,6 +57,21 @@ def aggregate_table(results: evaluate.Results) -> str:
     return "\n".join(lines) + "\n"
 
 
+def before_after_table(before: evaluate.Results, after: evaluate.Results) -> str:
+    """Aggregate rates of the methods in both, side by side."""
+    lines = [
+        "| method | full-task success, before | after | mean waypoint rate, before | after |",
+        "|---|---|---|---|---|",
+    ]
+    for method in (m for m in after if m in before):
+        (s0, w0, n0), (s1, w1, n1) = rates(before[method]), rates(after[method])
+        lines.append(
+            f"| {method} | {100 * s0:.1f} % ({n0}) | {100 * s1:.1f} % ({n1}) | "
+            f"{100 * w0:.1f} % | {100 * w1:.1f} % |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def plot_aggregate(results: evaluate.Results, path: Path) -> None:
     methods = list(results)
     success, waypoints = zip(*[rates(results[m])[:2] for m in methods], strict=True)
@@ -202,10 +217,10 @@ def _share(count: int, total: int) -> str:
     return f"{count} ({100 * count / max(total, 1):.0f} %)"
 
 
-def _percentiles(values: list[float], *qs: int) -> str:
+def _percentiles(values: list[float], *qs: int, digits: int = 2) -> str:
     if not values:
         return "-"
-    return " / ".join(f"{np.percentile(values, q):.2f}" for q in qs)
+    return " / ".join(f"{np.percentile(values, q):.{digits}f}" for q in qs)
 
 
 def diagnostics_row(method: str, task: str, queries: list[dict]) -> str:
@@ -216,7 +231,7 @@ def diagnostics_row(method: str, task: str, queries: list[dict]) -> str:
     infer = [q["server_timing"]["infer_ms"] for q in queries if "server_timing" in q]
     return (
         f"| {method} | {task} | {len(queries)} | {_percentiles(distance, 10, 50, 90)} | "
-        f"{_percentiles(weight, 50, 90)} | {_share(failures, len(queries))} | "
+        f"{_percentiles(weight, 50, 90, digits=3)} | {_share(failures, len(queries))} | "
         f"{_share(eights, len(queries))} | {_percentiles(infer, 50)} |"
     )
 
@@ -250,7 +265,11 @@ def make_all(
     server_data_dir: Path,
     encoder_spec: str,
     eval_seed: int,
+    sweep: Path | None = None,
+    before: Path | None = None,
 ) -> None:
+    """``sweep``: RICL served with other lambdas; ``before``: the main run of an earlier
+    version, compared in aggregate."""
     out = docs / "results"
     out.mkdir(parents=True, exist_ok=True)
     results = ordered(evaluate.read_results(main))
@@ -275,12 +294,25 @@ def make_all(
             "## No loss of capabilities (priming tasks)\n\n"
             + evaluate.markdown_table(no_loss_results)
         )
+    sweep_results = evaluate.read_results(sweep) if sweep else {}
+    if sweep_results and "ricl" in results:
+        sections.append(
+            "## RICL served with another lambda\n\n"
+            + evaluate.markdown_table({"ricl": results["ricl"], **sweep_results})
+        )
+    before_results = evaluate.read_results(before) if before else {}
+    if before_results:
+        sections.append(
+            "## Before and after the decoding change, aggregate\n\n"
+            + before_after_table(ordered(before_results), results)
+        )
     tasks = list(dict.fromkeys(t for cells in results.values() for t in cells))
     methods = [m for m in METHOD_ORDER if m in results]
-    sections.append(
-        "## Retrieval and decoding during the rollouts\n\n"
-        + diagnostics_table(main, methods, tasks)
-    )
+    diagnostics = diagnostics_table(main, methods, tasks)
+    if sweep_results:
+        rows = diagnostics_table(sweep, list(sweep_results), tasks).splitlines()[2:]
+        diagnostics += "\n".join(rows) + "\n"
+    sections.append("## Retrieval and decoding during the rollouts\n\n" + diagnostics)
     (out / "tables.md").write_text("\n".join(sections))
     for task in gif_tasks(results):
         if (main / "episodes" / "base" / task).is_dir():

@@ -7,6 +7,8 @@ Stages (each skips work already done, so an interrupted run can be restarted):
   demos      sim_client.collect: 20 demos per priming and per held-out task (seed 0)
   features   model.train features: the image-feature cache, two processes
   train      model.train prime: the RICL-VLA and the base VLA, side by side
+  calibrate  model.train calibrate: the RICL-VLA's serving lambda, on priming demos only
+             (finetuned checkpoints inherit it)
   finetune   model.train finetune: both, on each held-out task's 20 demos
   upload     retrieval buffers, through a server's REST API with the `ricl` CLI:
              every held-out task's 20 demos; copies keeping 5 / 10 demos of one task
@@ -64,6 +66,7 @@ STAGES = (
     "demos",
     "features",
     "train",
+    "calibrate",
     "finetune",
     "upload",
     "evaluate",
@@ -214,6 +217,31 @@ def stage_train() -> None:
         run_side_by_side(jobs)
 
 
+def serve_lambda(ckpt: Path) -> float | None:
+    return json.loads((ckpt / "config.json").read_text()).get("serve_lambda")
+
+
+def calibrate_command(ckpt: Path, demos: Path, *extra: str) -> list[str]:
+    return [PYTHON, "-m", "model.train", "calibrate", str(ckpt), "--demos", str(demos),
+            "--threads", "1", *extra]  # fmt: skip
+
+
+def stage_calibrate() -> None:
+    """Calibrate the primed RICL-VLA. Finetuning copies its lambda; a finetuned checkpoint
+    made before calibration is given the same lambda (a grid of that one value)."""
+    primed = CKPTS / "ricl"
+    if not trained(primed):
+        raise SystemExit(f"{primed} is not a finished priming run; run the train stage")
+    if serve_lambda(primed) is None:
+        run(calibrate_command(primed, DEMOS / "priming"), "calibrate-ricl")
+    lam = serve_lambda(primed)
+    for task in held_out():
+        tuned = CKPTS / "ricl-ft" / task
+        if trained(tuned) and serve_lambda(tuned) != lam:
+            extra = ("--lambdas", str(lam), "--queries", "16")
+            run(calibrate_command(tuned, DEMOS / "held-out" / task, *extra), f"calibrate-{task}")
+
+
 def finetune_command(kind: str, task: str) -> list[str]:
     out = CKPTS / f"{kind}-ft" / task
     return [PYTHON, "-m", "model.train", "finetune", "--task-demos", str(DEMOS / "held-out" / task),
@@ -250,6 +278,10 @@ class Evaluation:
 
 
 MAIN, ABLATION, NO_LOSS = EVAL / "main", EVAL / "ablation", EVAL / "no-loss"
+SWEEP = EVAL / "lambda-sweep"
+# the main run of v1 (index-aligned copies, no length grammar), kept for comparison
+BEFORE = WORK / "eval-v1" / "main"
+SWEEP_LAMBDAS = ("1",)  # a lambda at which the layer acts (w ~ 0.5 at a typical distance)
 
 
 RETRIEVE_AND_PLAY = {"policy": "retrieve-and-play", "encoder": ENCODER}
@@ -283,6 +315,11 @@ def evaluations() -> list[Evaluation]:
         Evaluation("no-loss-ricl", "ricl-unrelated-demos", NO_LOSS, NO_LOSS_TASKS, "no-loss",
                    ricl_settings()),
         Evaluation("no-loss-base", "base", NO_LOSS, NO_LOSS_TASKS, "no-loss", base_settings()),
+    ]  # fmt: skip
+    runs += [
+        Evaluation(f"ricl-lambda{lam}", f"ricl-lambda={lam}", SWEEP, tasks, "held-out",
+                   {**ricl_settings(), "interpolation_lambda": lam})
+        for lam in SWEEP_LAMBDAS
     ]  # fmt: skip
     for kind, settings in (("ricl", ricl_settings), ("base", base_settings)):
         runs += [
@@ -430,6 +467,8 @@ def stage_figures() -> None:
         server_data_dir=data_dir("held-out"),
         encoder_spec=ENCODER,
         eval_seed=EVAL_SEED,
+        sweep=SWEEP,
+        before=BEFORE if BEFORE.is_dir() else None,
     )
 
 
@@ -437,6 +476,7 @@ RUNNERS: dict[str, Callable[[argparse.Namespace], None]] = {
     "demos": lambda _: stage_demos(),
     "features": lambda _: stage_features(),
     "train": lambda _: stage_train(),
+    "calibrate": lambda _: stage_calibrate(),
     "finetune": lambda args: stage_finetune(args.only),
     "upload": lambda args: stage_upload(args.only),
     "evaluate": lambda args: stage_evaluate(args.episodes, args.only),

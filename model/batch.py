@@ -20,6 +20,10 @@ class Sample:
     neighbour_tokens: list[list[int]]  # K FAST token lists (no BOS/EOS)
     nearest_distance: float  # L2 to the nearest neighbour (0 when K = 0)
     query_tokens: list[int] | None = None  # training target (no BOS/EOS)
+    # The nearest neighbour's tokens as the interpolation layer offers them
+    # (model.decoding): per query token + EOS when training, per coefficient offset
+    # at inference. None: the neighbour's tokens by index (the paper's layer).
+    copy_tokens: list[int] | None = None
 
 
 @dataclass
@@ -27,7 +31,7 @@ class Batch:
     context: Context
     targets: torch.Tensor  # (B, Lq) next tokens; PAD where ignored (training only)
     ignore: torch.Tensor  # (B, Lq) True where the loss is not taken
-    copy_tokens: torch.Tensor  # (B, Lq) nearest neighbour's tokens + EOS, aligned by index
+    copy_tokens: torch.Tensor  # training: (B, Lq) aligned with targets; inference: copy table
     distance: torch.Tensor  # (B,)
 
 
@@ -41,6 +45,16 @@ def _pad(rows: list[list[int]], length: int, value: int) -> torch.Tensor:
     for i, row in enumerate(rows):
         out[i, : len(row)] = torch.tensor(row[:length], dtype=torch.long)
     return out
+
+
+def _copies(sample: Sample, config: RiclConfig, training: bool) -> list[int]:
+    if not config.num_neighbours:
+        return [config.eos_id]
+    if sample.copy_tokens is None:
+        return [*clip_tokens(sample.neighbour_tokens[0], config), config.eos_id]
+    if training and sample.query_tokens is not None:
+        return sample.copy_tokens[: len(clip_tokens(sample.query_tokens, config)) + 1]
+    return list(sample.copy_tokens)
 
 
 def collate(samples: list[Sample], config: RiclConfig, training: bool) -> Batch:
@@ -71,10 +85,8 @@ def collate(samples: list[Sample], config: RiclConfig, training: bool) -> Batch:
         query_len = cfg.max_action_tokens
         query_actions = torch.full((len(samples), 1), cfg.bos_id, dtype=torch.long)
         targets = torch.full((len(samples), query_len), cfg.pad_id, dtype=torch.long)
-    copies = [
-        [*clip_tokens(s.neighbour_tokens[0], cfg), cfg.eos_id] if k else [cfg.eos_id]
-        for s in samples
-    ]
+    copies = [_copies(s, cfg, training) for s in samples]
+    copy_len = query_len if training else max(query_len, max(len(c) for c in copies))
     context = Context(
         images=torch.from_numpy(np.stack([s.features for s in samples])),
         prompts=torch.from_numpy(np.stack([s.prompts for s in samples])),
@@ -86,6 +98,6 @@ def collate(samples: list[Sample], config: RiclConfig, training: bool) -> Batch:
         context,
         targets,
         targets == cfg.pad_id,
-        _pad(copies, query_len, cfg.eos_id),
+        _pad(copies, copy_len, cfg.eos_id),
         torch.tensor([s.nearest_distance for s in samples], dtype=torch.float32),
     )

@@ -38,6 +38,9 @@ class CheckpointMeta:
     horizon: int
     prompt_encoder_id: str  # "all-MiniLM-L6-v2" or "learned-words"
     training: dict[str, Any] = field(default_factory=dict)  # how it was trained (informative)
+    # lambda the interpolation layer serves with, set by `model.train calibrate`;
+    # None: the lambda it was trained with (RiclConfig.interpolation_lambda)
+    serve_lambda: float | None = None
 
 
 @dataclass

@@ -6,6 +6,7 @@ import numpy as np
 
 from model.batch import Sample
 from model.data import DemoRecord, Neighbours, step_chunks
+from model.decoding import aligned_copies
 from model.fast import FastTokenizer
 from model.normalize import NormStats
 
@@ -21,7 +22,10 @@ class TrainingSet:
         norm: NormStats,
         tokenizer: FastTokenizer,
         prompt_inputs: dict[str, np.ndarray],
+        eos_id: int | None = None,
     ) -> None:
+        """``eos_id`` given: the interpolation layer's copies are aligned by coefficient
+        (model.decoding); None: by token index."""
         if k and neighbours is None:
             raise ValueError(f"{k} neighbours per query requested but none were computed")
         self.demos = demos
@@ -33,6 +37,8 @@ class TrainingSet:
             [tokenizer.encode(c) for c in norm.actions.normalize(chunk)] for chunk in chunks
         ]
         self.prompt_inputs = prompt_inputs  # keyed by prompt string
+        self.tokenizer = tokenizer
+        self.eos_id = eos_id
         lengths = [d.length for d in demos]
         self.offsets = np.cumsum([0, *lengths])
         self.demo_of_row = np.repeat(np.arange(len(demos)), lengths)
@@ -67,4 +73,10 @@ class TrainingSet:
             neighbour_tokens,
             nearest,
             query_tokens=self.tokens[demo][step],
+            copy_tokens=self._copies(neighbour_tokens, self.tokens[demo][step]),
         )
+
+    def _copies(self, neighbour_tokens: list[list[int]], query: list[int]) -> list[int] | None:
+        if not neighbour_tokens or self.eos_id is None:
+            return None
+        return aligned_copies(self.tokenizer, neighbour_tokens[0], query, self.eos_id)

@@ -127,6 +127,26 @@ class FastTokenizer:
         chunk = idct(coefficients, type=2, norm="ortho", axis=0).astype(np.float32)
         return DecodeResult(chunk, not problems, "; ".join(problems))
 
+    def token_lengths(self) -> np.ndarray:
+        """(vocab_size,) how many coefficients each token id stands for."""
+        return np.array([len(v) for v in self._vocab_strings], dtype=np.int64)
+
+    def ids_to_integers(self, ids: list[int]) -> np.ndarray:
+        """The flattened integer coefficients a valid token sequence stands for."""
+        text = "".join(self._vocab_strings[int(t)] for t in ids)
+        return np.array([ord(c) - CHAR_OFFSET + self.min_value for c in text], dtype=np.int64)
+
+    def next_token_table(self, integers: np.ndarray) -> np.ndarray:
+        """Entry k: the first token of the BPE of ``integers[k:]``, for k < len; -1 at the end.
+
+        Following the table from k = 0 (k += length of the token taken) spells ``integers``
+        whatever was taken before, which is how RICL's interpolation layer stays aligned with
+        a neighbour by coefficient when the decoded prefix tokenised differently."""
+        text = _to_string(np.asarray(integers), self.min_value)
+        suffixes = [text[k:] for k in range(len(text))]
+        firsts = [e.ids[0] for e in self._bpe.encode_batch(suffixes)] if suffixes else []
+        return np.array([*firsts, -1], dtype=np.int64)
+
     def error_bound(self) -> float:
         """Largest decode error per value for chunks whose coefficients are in range."""
         return math.sqrt(self.horizon) * 0.5 / self.scale

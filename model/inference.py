@@ -1,7 +1,8 @@
 """Batched prediction from a checkpoint: the pipeline a policy runs, one named step each.
 
     normalise state -> prompt inputs (cached) -> neighbours' chunks to FAST tokens
-    -> transformer with KV-cache greedy decoding (+ interpolation) -> FAST decode
+    -> transformer with KV-cache greedy decoding under FAST's length grammar
+       (+ interpolation, aligned by coefficient) -> FAST decode
     -> unnormalise actions
 
 Inputs are duck-typed (anything with the attributes below), so the server can
@@ -20,6 +21,7 @@ import torch
 
 from model.batch import Sample, collate
 from model.checkpoint import Checkpoint, load_checkpoint
+from model.decoding import ActionGrammar, copy_table
 from model.interpolation import interpolation_weight
 from model.text import prompt_inputs
 
@@ -51,11 +53,15 @@ class Prediction:
 
 
 class Predictor:
-    def __init__(self, ckpt: Checkpoint) -> None:
+    def __init__(self, ckpt: Checkpoint, interpolation_lambda: float | None = None) -> None:
+        if interpolation_lambda is not None and interpolation_lambda <= 0:
+            raise ValueError(f"interpolation_lambda must be positive, got {interpolation_lambda}")
         self.ckpt = ckpt
+        self._lambda_override = interpolation_lambda
         self.config = ckpt.config
         self.model = ckpt.model.eval()
         self._prompt_cache: dict[str, np.ndarray] = {}
+        self.grammar = ActionGrammar.for_tokenizer(ckpt.tokenizer, ckpt.config)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path) -> Predictor:
@@ -82,6 +88,14 @@ class Predictor:
             )
         return features
 
+    @property
+    def interpolation_lambda(self) -> float:
+        """The override, else the checkpoint's calibrated lambda, else its training lambda."""
+        for lam in (self._lambda_override, self.ckpt.meta.serve_lambda):
+            if lam is not None:
+                return lam
+        return self.config.interpolation_lambda
+
     def _neighbour_tokens(self, neighbour: NeighbourLike) -> list[int]:
         actions = np.asarray(neighbour.actions, dtype=np.float32)
         if actions.shape != (self.horizon, self.ckpt.tokenizer.dim):
@@ -102,12 +116,18 @@ class Predictor:
             [self._check_features(np.asarray(g.features, np.float32), "image") for g in groups]
         )
         states = self.ckpt.norm.state.normalize(np.stack([np.asarray(g.state) for g in groups]))
+        tokens = [self._neighbour_tokens(n) for n in used]
         return Sample(
             features,
             np.stack(prompts),
             states,
-            [self._neighbour_tokens(n) for n in used],
+            tokens,
             float(used[0].distance) if used else 0.0,
+            copy_tokens=(
+                copy_table(self.ckpt.tokenizer, tokens[0], self.config.eos_id).tolist()
+                if tokens
+                else None
+            ),
         )
 
     @torch.inference_mode()
@@ -125,7 +145,7 @@ class Predictor:
         interpolate = cfg.interpolation and cfg.num_neighbours > 0
         weights = (
             interpolation_weight(
-                batch.distance.numpy(), self.ckpt.meta.d_max, cfg.interpolation_lambda
+                batch.distance.numpy(), self.ckpt.meta.d_max, self.interpolation_lambda
             )
             if interpolate
             else np.zeros(len(samples), dtype=np.float32)
@@ -134,6 +154,7 @@ class Predictor:
             batch.context,
             batch.copy_tokens if interpolate else None,
             torch.from_numpy(weights) if interpolate else None,
+            self.grammar,
         )
         return [
             self._finish(row.tolist(), float(w), s.nearest_distance if cfg.num_neighbours else None)

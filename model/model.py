@@ -21,12 +21,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from model.interpolation import interpolated_probs
+
+if TYPE_CHECKING:
+    from model.decoding import ActionGrammar
 
 PREFIX_SLOTS = 5  # 3 cameras, prompt, state
 
@@ -263,13 +267,16 @@ class RiclTransformer(nn.Module):
     def generate(
         self,
         ctx: Context,
-        copy_tokens: torch.Tensor | None = None,
+        copy_table: torch.Tensor | None = None,
         weight: torch.Tensor | None = None,
+        grammar: ActionGrammar | None = None,
     ) -> torch.Tensor:
         """Greedy decoding with a key/value cache; ``ctx.query_actions`` must be just BOS.
 
-        copy_tokens (B, max_action_tokens): the nearest neighbour's tokens + EOS padding,
-        weight (B,): interpolation weights; both None decodes the network alone.
+        copy_table (B, U): entry u is the nearest neighbour's token once u units of the
+        chunk are decoded (model.decoding); weight (B,): interpolation weights; both None
+        decodes the network alone. A unit is a coefficient under ``grammar``, which also
+        masks tokens that would not end in a whole chunk; without it a unit is a token.
         Returns (B, max_action_tokens) token ids; everything after the first EOS is EOS.
         """
         cfg = self.config
@@ -286,24 +293,30 @@ class RiclTransformer(nn.Module):
         last = self._run(x, self.attention_mask(valid, group, slot), cache)[:, -1:]
         out = torch.full((batch, cfg.max_action_tokens), cfg.eos_id, dtype=torch.long)
         finished = torch.zeros(batch, dtype=torch.bool)
+        consumed = torch.zeros(batch, dtype=torch.long)
+        rows = torch.arange(batch)
         query_slot = PREFIX_SLOTS + 1  # the BOS is at slot PREFIX_SLOTS
         query_group = self.group_emb.weight[cfg.num_neighbours]
         for t in range(cfg.max_action_tokens):
             logits = self.logits_of(last[:, 0])
-            if copy_tokens is not None and weight is not None:
-                probs = interpolated_probs(logits[:, None], copy_tokens[:, t : t + 1], weight)
-                token = probs[:, 0].argmax(-1)
+            if grammar is not None:
+                allowed = grammar.allowed(consumed, cfg.max_action_tokens - t)
+                logits = logits.masked_fill(~allowed, float("-inf"))
+            if copy_table is not None and weight is not None:
+                copy = copy_table[rows, consumed.clamp(max=copy_table.shape[1] - 1)]
+                token = interpolated_probs(logits[:, None], copy[:, None], weight)[:, 0].argmax(-1)
             else:
                 token = logits.argmax(-1)
             token = torch.where(finished, torch.full_like(token, cfg.eos_id), token)
             out[:, t] = token
             finished |= token == cfg.eos_id
+            consumed = grammar.advance(consumed, token) if grammar is not None else consumed + 1
             if bool(finished.all()) or t + 1 == cfg.max_action_tokens:
                 break
             step = self.token_emb(token) + self.slot_emb.weight[query_slot + t] + query_group
             valid = torch.cat([valid, torch.ones_like(valid[:, :1])], dim=1)
-            allowed = None if batch == 1 else valid[:, None, :]
-            last = self._run(step[:, None], allowed, cache)
+            allowed_keys = None if batch == 1 else valid[:, None, :]
+            last = self._run(step[:, None], allowed_keys, cache)
         return out
 
 

@@ -2,12 +2,19 @@
 
     python -m model.train prime --demos DIR --out checkpoints/ricl        [--base]
     python -m model.train finetune --task-demos DIR/<task> --from CKPT --out CKPT_FT
+    python -m model.train calibrate CKPT --demos DIR      [--queries 320]
 
 Every step of every demo is a query; its neighbours are the nearest steps of the
 other demos of its task. ``--base`` trains the base VLA: the same network with no
 retrieved groups and no interpolation. Deterministic for a seed; ``--resume``
 continues from the last periodic checkpoint (weights in OUT, optimiser and step
 in OUT.train/state.pt) and reproduces an uninterrupted run.
+
+``calibrate`` sets the lambda a checkpoint's interpolation layer serves with: the one
+of a grid with the lowest teacher-forced NLL on the demos given (the training objective
+on steps used as queries, each with its neighbours from the task's other demos). With
+d_max the *largest* nearest-neighbour distance in priming, the paper's lambda = 10 gives
+a typical query w ~ 0.002: the layer hardly acts.
 """
 
 from __future__ import annotations
@@ -254,7 +261,13 @@ def training_set(demos: list, ckpt: Checkpoint) -> TrainingSet:
     prompts = sorted({d.prompt for d in demos})
     inputs = prompt_inputs(prompts, ckpt.config.prompt_encoder, ckpt.words)
     return TrainingSet(
-        demos, neighbours, k, ckpt.norm, ckpt.tokenizer, dict(zip(prompts, inputs, strict=True))
+        demos,
+        neighbours,
+        k,
+        ckpt.norm,
+        ckpt.tokenizer,
+        dict(zip(prompts, inputs, strict=True)),
+        eos_id=ckpt.config.eos_id,
     )
 
 
@@ -310,6 +323,58 @@ def finetune(
     if source != out:
         _record_data(ckpt, data, task_demos, "finetune")
     return train(ckpt, data, out, train_config, resume=resume, progress=progress)
+
+
+# --- calibrate ---------------------------------------------------------------------
+
+LAMBDA_GRID = (20.0, 10.0, 7.0, 5.0, 3.0, 2.0, 1.0, 0.5)
+
+
+@torch.no_grad()
+def nll_by_lambda(
+    ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray, lambdas: tuple[float, ...]
+) -> dict[float, float]:
+    """Teacher-forced NLL per action token of the interpolated output, for each lambda."""
+    model, sums, tokens = ckpt.model.eval(), dict.fromkeys(lambdas, 0.0), 0
+    for start in range(0, len(rows), 16):
+        batch = collate([data.sample(int(r)) for r in rows[start : start + 16]], ckpt.config, True)
+        logits, counted = model(batch.context), int((~batch.ignore).sum())
+        for lam in lambdas:
+            w = interpolation_weight_torch(batch.distance, ckpt.meta.d_max, lam)
+            nll = interpolated_nll(logits, batch.targets, batch.copy_tokens, w, batch.ignore)
+            sums[lam] += float(nll) * counted
+        tokens += counted
+    return {lam: total / max(tokens, 1) for lam, total in sums.items()}
+
+
+def calibrate(
+    checkpoint: str | Path,
+    demos_dir: str | Path,
+    encoder: ImageEncoder,
+    *,
+    queries: int = 320,
+    lambdas: tuple[float, ...] = LAMBDA_GRID,
+    seed: int = 0,
+    cache_dir: str | Path = DEFAULT_CACHE_DIR,
+) -> Checkpoint:
+    """Write into CHECKPOINT the lambda (of ``lambdas``) with the lowest teacher-forced NLL
+    on a seeded sample of the steps of DEMOS as queries; the weights are untouched."""
+    ckpt = load_checkpoint(checkpoint)
+    if not (ckpt.config.num_neighbours and ckpt.config.interpolation):
+        raise ValueError(f"{checkpoint} has no interpolation layer to calibrate")
+    data = training_set(load_demos(demos_dir, encoder, cache_dir), ckpt)
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(len(data), size=min(len(data), queries), replace=False)
+    scores = nll_by_lambda(ckpt, data, rows, lambdas)
+    ckpt.meta.serve_lambda = min(scores, key=scores.__getitem__)
+    ckpt.meta.training["calibration"] = {
+        "demos_dir": str(demos_dir),
+        "queries": len(rows),
+        "nll_per_token_by_lambda": {str(k): v for k, v in scores.items()},
+        "serve_lambda": ckpt.meta.serve_lambda,
+    }
+    save_checkpoint(checkpoint, ckpt)
+    return ckpt
 
 
 # --- command line ------------------------------------------------------------------
@@ -387,12 +452,31 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument("--shard", type=parse_shard, default=(0, 1), help="I/N: every N-th demo from I")
     c.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
     c.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    k = sub.add_parser("calibrate", help="set the interpolation layer's serving lambda")
+    k.add_argument("checkpoint", type=Path)
+    k.add_argument("--demos", required=True, type=Path, help="DIR/<task_id>/demo_*.npz")
+    k.add_argument("--queries", type=int, default=320, help="steps sampled as queries")
+    k.add_argument("--lambdas", type=float, nargs="+", default=list(LAMBDA_GRID))
+    k.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
+    k.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
 
     from model.encoders import make_encoder
 
+    if args.command == "calibrate":
+        spec = json.loads((args.checkpoint / "config.json").read_text())["encoder_spec"]
+        ckpt = calibrate(
+            args.checkpoint,
+            args.demos,
+            make_encoder(spec),
+            queries=args.queries,
+            lambdas=tuple(args.lambdas),
+            cache_dir=args.cache_dir,
+        )
+        print(json.dumps(ckpt.meta.training["calibration"], indent=2))
+        return
     if args.command == "features":
         demos = load_demos(args.demos, make_encoder(args.encoder), args.cache_dir, args.shard)
         print(json.dumps({"demos": len(demos), "steps": sum(d.length for d in demos)}))

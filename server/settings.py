@@ -24,6 +24,9 @@ class Settings(BaseSettings):
     policy: PolicyName | None = Field(
         None, description="ricl (default when a checkpoint exists), base, or retrieve-and-play"
     )
+    interpolation_lambda: float | None = Field(
+        None, gt=0, description="the interpolation layer's lambda; default: the checkpoint's"
+    )
     api_keys: str = Field("", description="comma-separated API keys; empty = no auth")
     encoder: str = Field(
         "efficientnet-lite0", description="image encoder when the policy has no checkpoint"

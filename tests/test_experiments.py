@@ -107,3 +107,21 @@ def test_gifs_show_rolls_where_ricl_did_best_and_base_did_not(tmp_path: Path) ->
             record = {"success": success, "waypoints": {f"w{k}": k < reached for k in range(4)}}
             (folder / f"episode_{i:04d}.json").write_text(json.dumps(record))
     assert figures.pick_episode(tmp_path, "t") == 2  # RICL succeeded where base failed
+
+
+def test_the_lambda_sweep_serves_the_same_checkpoint_with_an_override() -> None:
+    (ricl,) = reproduce.selected(["ricl"])
+    sweep = [e for e in reproduce.evaluations() if e.out == reproduce.SWEEP]
+    assert sweep and all(e.tasks == ricl.tasks and e.buffers == ricl.buffers for e in sweep)
+    for e in sweep:
+        assert e.settings["checkpoint"] == ricl.settings["checkpoint"]
+        assert float(e.settings["interpolation_lambda"]) > 0
+        assert e.method != "ricl"  # its own row, never merged into the five
+
+
+def test_before_after_compares_only_methods_in_both() -> None:
+    before = {"ricl": {"t": cell(10, 0, a=1)}, "base": {"t": cell(10, 0, a=0)}}
+    after = {"ricl": {"t": cell(10, 3, a=5)}, "retrieve-and-play": {"t": cell(10, 1, a=2)}}
+    table = figures.before_after_table(before, after)
+    assert "| ricl | 0.0 % (10) | 30.0 % (10) | 10.0 % | 50.0 % |" in table
+    assert "base" not in table and "retrieve-and-play" not in table

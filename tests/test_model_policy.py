@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from model.testing import synthetic_actions, write_synthetic_demos
 from model.train import TrainConfig, prime
 from retrieval_store.demo import action_chunk
 from server.app import create_app
+from server.policies import make_policy
 from server.policies.base import Neighbour, Query
 from server.policies.ricl import BasePolicy, RiclPolicy, load_policy
 from server.settings import Settings
@@ -163,3 +165,22 @@ def test_base_policy_through_the_server(checkpoints: dict[str, Path], tmp_path: 
         )
         assert response.status_code == 200, response.text
         assert np.asarray(unpackb(response.content)["actions"]).shape == (15, 8)
+
+
+def test_the_serving_lambda_can_be_overridden(checkpoints: dict[str, Path]) -> None:
+    query, neighbours = _query_and_neighbours(4)
+    half = 0.5 * load_checkpoint(checkpoints["ricl"]).meta.d_max
+    neighbours[0] = dataclasses.replace(neighbours[0], distance=half)
+    weights = {}
+    for lam in (None, 2.0):
+        policy = load_policy("ricl", checkpoints["ricl"], lam)
+        (result,) = policy.infer_batch([query], [neighbours])
+        weights[lam] = result.info["interpolation_weight"]
+        assert policy.metadata()["interpolation_lambda"] == (10.0 if lam is None else lam)
+    assert weights[None] == pytest.approx(np.exp(-5.0), rel=1e-5)
+    assert weights[2.0] == pytest.approx(np.exp(-1.0), rel=1e-5)
+    settings = Settings(policy="ricl", checkpoint=checkpoints["ricl"], interpolation_lambda=2.0)
+    policy, _ = make_policy(settings)
+    assert policy.metadata()["interpolation_lambda"] == 2.0
+    with pytest.raises(ValueError, match="positive"):
+        load_policy("ricl", checkpoints["ricl"], -1.0)

@@ -15,7 +15,7 @@ from model.data import load_demos, training_neighbours
 from model.inference import Predictor
 from model.model import RiclConfig
 from model.testing import TinyEncoder, write_synthetic_demos
-from model.train import TrainConfig, finetune, main, prime
+from model.train import TrainConfig, calibrate, finetune, main, nll_by_lambda, prime, training_set
 
 TINY = RiclConfig(d_model=32, n_layers=2, n_heads=2, prompt_encoder="learned")
 FAST = {"fast_vocab": 256, "fast_scale": 2.0}
@@ -257,3 +257,30 @@ def _queries(demos, ckpt):
             ]
         )
     return queries, neighbours
+
+
+def test_calibrate_picks_the_lowest_nll_lambda(demos_dir: Path, tmp_path: Path) -> None:
+    primed = quick(tmp_path / "primed", demos_dir, tmp_path / "cache", steps=4)
+    assert primed.meta.serve_lambda is None and Predictor(primed).interpolation_lambda == 10.0
+    calibrated = calibrate(
+        tmp_path / "primed", demos_dir, TinyEncoder(), queries=40, cache_dir=tmp_path / "cache"
+    )
+    scores = calibrated.meta.training["calibration"]["nll_per_token_by_lambda"]
+    assert len(set(scores.values())) == len(scores)  # lambda changes the objective
+    best = min(scores, key=scores.__getitem__)
+    assert calibrated.meta.serve_lambda == float(best)
+    reloaded = load_checkpoint(tmp_path / "primed")
+    assert Predictor(reloaded).interpolation_lambda == float(best)
+    assert torch.equal(weights(tmp_path / "primed")["head.weight"], primed.model.head.weight)
+    # the score is the interpolated NLL: copies that are always right favour a small lambda
+    data = training_set(load_demos(demos_dir, TinyEncoder(), tmp_path / "cache"), reloaded)
+    original = data.sample
+
+    def perfect_copies(row: int):
+        s = original(row)
+        s.copy_tokens = [*s.query_tokens, reloaded.config.eos_id]
+        return s
+
+    data.sample = perfect_copies  # type: ignore[method-assign]
+    perfect = nll_by_lambda(reloaded, data, np.arange(10), (10.0, 0.5))
+    assert perfect[0.5] < perfect[10.0]

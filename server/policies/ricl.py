@@ -48,7 +48,8 @@ class RiclPolicy:
                 "action_vocab": cfg.action_vocab,
             },
             "interpolation": bool(cfg.interpolation and cfg.num_neighbours),
-            "interpolation_lambda": cfg.interpolation_lambda,
+            "interpolation_lambda": self.predictor.interpolation_lambda,
+            "action_decoding": "FAST length grammar; copies aligned by coefficient",
             "d_max": meta.d_max,
         }
 
@@ -78,12 +79,15 @@ class BasePolicy(RiclPolicy):
     name = "base"
 
 
-def load_policy(kind: str, checkpoint: str | Path) -> RiclPolicy:
-    """``kind`` "ricl" or "base"; the checkpoint must have been trained as that kind."""
+def load_policy(
+    kind: str, checkpoint: str | Path, interpolation_lambda: float | None = None
+) -> RiclPolicy:
+    """``kind`` "ricl" or "base"; the checkpoint must have been trained as that kind.
+    ``interpolation_lambda`` overrides the checkpoint's serving lambda."""
     classes = {"ricl": RiclPolicy, "base": BasePolicy}
     if kind not in classes:
         raise ValueError(f"unknown policy {kind!r}; this module serves 'ricl' and 'base'")
-    predictor = Predictor(load_checkpoint(checkpoint))
+    predictor = Predictor(load_checkpoint(checkpoint), interpolation_lambda)
     trained_with = predictor.config.num_neighbours
     if kind == "ricl" and trained_with == 0:
         raise ValueError(

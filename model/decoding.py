@@ -1,0 +1,94 @@
+"""What may be decoded next: FAST's length grammar and the neighbour's aligned copy.
+
+A FAST token stands for one or more quantised DCT coefficients, and a chunk is exactly
+``total`` = horizon x dim of them. Two things follow from counting coefficients instead
+of tokens while decoding:
+
+* **Length grammar.** After ``consumed`` coefficients, a token is allowed only if it fits
+  in what is left (and what is left after it can still be spelled in the tokens that
+  remain); EOS is allowed exactly when the chunk is complete. Greedy decoding then always
+  yields a well-formed chunk instead of one the decoder must pad or truncate.
+* **Aligned copy.** RICL's interpolation layer mixes in "the neighbour's token at this
+  point". BPE cuts two similar chunks at different places, so the neighbour's t-th token
+  usually stands for other coefficients than the query's t-th. The copy table instead
+  gives, for every coefficient offset k, the first token of the neighbour's coefficients
+  from k on (``FastTokenizer.next_token_table``): the copied token always continues the
+  neighbour's chunk at the coefficient the decoder has reached.
+
+Without a grammar (``None``) every token counts as one unit, which is the index-aligned
+layer of the paper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from model.fast import FastTokenizer
+from model.model import RiclConfig
+
+
+@dataclass(frozen=True)
+class ActionGrammar:
+    lengths: torch.Tensor  # (vocab_size,) coefficients per id; EOS 0; BOS/PAD never allowed
+    total: int  # coefficients in a whole chunk
+    fewest: torch.Tensor  # (total + 1,) fewest tokens that spell r coefficients (lengths only)
+    eos_id: int
+
+    @classmethod
+    def for_tokenizer(cls, tokenizer: FastTokenizer, config: RiclConfig) -> ActionGrammar:
+        action_lengths = tokenizer.token_lengths()
+        if len(action_lengths) > config.action_vocab:
+            raise ValueError(
+                f"the tokenizer has {len(action_lengths)} tokens, the model {config.action_vocab}"
+            )
+        total = tokenizer.horizon * tokenizer.dim
+        never = total + 1  # longer than any chunk: BOS, PAD and unused ids are never allowed
+        lengths = torch.full((config.vocab_size,), never, dtype=torch.long)
+        lengths[: len(action_lengths)] = torch.from_numpy(action_lengths)
+        lengths[config.eos_id] = 0
+        return cls(lengths, total, fewest_tokens(action_lengths, total), config.eos_id)
+
+    def allowed(self, consumed: torch.Tensor, tokens_left: int) -> torch.Tensor:
+        """(B,) coefficients decoded so far -> (B, vocab) may-come-next mask.
+
+        ``tokens_left`` counts this position and every later one, the final EOS included."""
+        remaining = (self.total - consumed)[:, None]
+        after = remaining - self.lengths[None]
+        spellable = self.fewest[after.clamp(0, self.total)] <= tokens_left - 2  # then EOS
+        ok = (self.lengths[None] > 0) & (after >= 0) & spellable
+        ok[:, self.eos_id] = remaining[:, 0] == 0
+        stuck = ~ok.any(-1)  # cannot finish in the tokens left: end here, the decoder pads
+        ok[stuck, self.eos_id] = True
+        return ok
+
+    def advance(self, consumed: torch.Tensor, token: torch.Tensor) -> torch.Tensor:
+        return consumed + self.lengths[token]  # EOS counts 0; BOS/PAD are never taken
+
+
+def fewest_tokens(lengths: np.ndarray, total: int) -> torch.Tensor:
+    """Entry r: the fewest tokens whose lengths add up to r (a coin-change table)."""
+    unreachable = total + 2
+    fewest = [0] + [unreachable] * total
+    usable = sorted({int(n) for n in lengths if 0 < n <= total})
+    for r in range(1, total + 1):
+        fewest[r] = min((fewest[r - n] + 1 for n in usable if n <= r), default=unreachable)
+    return torch.tensor(fewest, dtype=torch.long)
+
+
+def copy_table(tokenizer: FastTokenizer, neighbour: list[int], eos_id: int) -> np.ndarray:
+    """(total + 1,) the neighbour's next token at every coefficient offset; EOS at the end."""
+    table = tokenizer.next_token_table(tokenizer.ids_to_integers(neighbour))
+    return np.where(table < 0, eos_id, table)
+
+
+def aligned_copies(
+    tokenizer: FastTokenizer, neighbour: list[int], query: list[int], eos_id: int
+) -> list[int]:
+    """For each of the query's tokens and its final EOS: the copy the layer offers there."""
+    table = copy_table(tokenizer, neighbour, eos_id)
+    lengths = tokenizer.token_lengths()
+    offsets = np.concatenate([[0], np.cumsum(lengths[np.asarray(query, dtype=np.int64)])])
+    return table[np.minimum(offsets, len(table) - 1)].tolist()
