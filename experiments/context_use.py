@@ -8,11 +8,13 @@ demos of its task (exactly as in training). Over a seeded sample of queries, per
 condition: the mean NLL per action token and greedy token accuracy.
 
   base                the base VLA (no context)
-  ricl                RICL-VLA, retrieved context + interpolation layer (as deployed)
+  ricl                RICL-VLA, retrieved context + interpolation layer (as deployed: the
+                      checkpoint's serving lambda)
   ricl, no interp.    the same network's own output, interpolation layer removed
   ricl, wrong context neighbours taken from another task's queries (the context is a
                       plausible but unrelated one), no interpolation
-  1-NN tokens         the nearest neighbour's tokens copied (what retrieve-and-play plays)
+  1-NN tokens         the nearest neighbour's tokens as the interpolation layer offers them
+                      (aligned by coefficient, model.decoding), taken as the prediction
   ricl, lambda=L      the interpolation layer with another lambda (--lambdas), same network
 
 And, per query, how alike its chunk and its nearest neighbour's are: in normalised
@@ -39,6 +41,7 @@ from model.checkpoint import Checkpoint, load_checkpoint
 from model.data import load_demos, step_chunks
 from model.dataset import TrainingSet
 from model.encoders import make_encoder
+from model.inference import Predictor
 from model.interpolation import interpolated_probs, interpolation_weight_torch
 from model.train import DEFAULT_CACHE_DIR, training_set
 
@@ -81,15 +84,15 @@ def measure(
     interpolate: bool,
     lam: float | None = None,
 ) -> dict[str, float]:
-    """Teacher-forced scores; ``lam`` overrides the checkpoint's interpolation lambda."""
+    """Teacher-forced scores; ``lam`` overrides the lambda the checkpoint serves with."""
     model, cfg = ckpt.model.eval(), ckpt.config
+    lam_used = Predictor(ckpt).interpolation_lambda if lam is None else lam
     totals = np.zeros(3)
     weights: list[float] = []
     for start in range(0, len(rows), BATCH):
         batch = collate([data.sample(int(r)) for r in rows[start : start + BATCH]], cfg, True)
         logits = model(batch.context)
         if interpolate and cfg.num_neighbours:
-            lam_used = cfg.interpolation_lambda if lam is None else lam
             w = interpolation_weight_torch(batch.distance, ckpt.meta.d_max, lam_used)
             probs = interpolated_probs(logits, batch.copy_tokens, w)
             weights += w.tolist()

@@ -317,7 +317,7 @@ def evaluations() -> list[Evaluation]:
         Evaluation("no-loss-base", "base", NO_LOSS, NO_LOSS_TASKS, "no-loss", base_settings()),
     ]  # fmt: skip
     runs += [
-        Evaluation(f"ricl-lambda{lam}", f"ricl-lambda={lam}", SWEEP, tasks, "held-out",
+        Evaluation(f"ricl-lambda{lam}", f"ricl-lambda{lam}", SWEEP, tasks, "held-out",
                    {**ricl_settings(), "interpolation_lambda": lam})
         for lam in SWEEP_LAMBDAS
     ]  # fmt: skip

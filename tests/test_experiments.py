@@ -117,6 +117,8 @@ def test_the_lambda_sweep_serves_the_same_checkpoint_with_an_override() -> None:
         assert e.settings["checkpoint"] == ricl.settings["checkpoint"]
         assert float(e.settings["interpolation_lambda"]) > 0
         assert e.method != "ricl"  # its own row, never merged into the five
+    # sim_client.evaluate reads --method NAME=URL: a name must not contain "="
+    assert all("=" not in e.method for e in reproduce.evaluations())
 
 
 def test_before_after_compares_only_methods_in_both() -> None:
