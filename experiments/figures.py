@@ -267,9 +267,10 @@ def make_all(
     eval_seed: int,
     sweep: Path | None = None,
     before: Path | None = None,
+    validation: Path | None = None,
 ) -> None:
     """``sweep``: RICL served with other lambdas; ``before``: the main run of an earlier
-    version, compared in aggregate."""
+    version, compared in aggregate; ``validation``: the lambdas on priming tasks."""
     out = docs / "results"
     out.mkdir(parents=True, exist_ok=True)
     results = ordered(evaluate.read_results(main))
@@ -299,6 +300,12 @@ def make_all(
         sections.append(
             "## RICL served with another lambda\n\n"
             + evaluate.markdown_table({"ricl": results["ricl"], **sweep_results})
+        )
+    validation_results = evaluate.read_results(validation) if validation else {}
+    if validation_results:
+        sections.append(
+            "## Serving lambdas on priming tasks, their own demos in the buffer\n\n"
+            + evaluate.markdown_table(validation_results)
         )
     before_results = evaluate.read_results(before) if before else {}
     if before_results:

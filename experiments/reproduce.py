@@ -12,10 +12,12 @@ Stages (each skips work already done, so an interrupted run can be restarted):
   finetune   model.train finetune: both, on each held-out task's 20 demos
   upload     retrieval buffers, through a server's REST API with the `ricl` CLI:
              every held-out task's 20 demos; copies keeping 5 / 10 demos of one task
-             (ablation); 20 random priming demos of other tasks (no-loss check)
+             (ablation); 20 random priming demos of other tasks (no-loss check); two
+             priming tasks' own demos (lambda validation)
   evaluate   sim_client.evaluate over the websocket, seed 1, one server per entry of
              evaluations(): base, retrieve-and-play, RICL, the ablation, the no-loss
-             check, and one server per (finetuned checkpoint, task)
+             check, RICL at another serving lambda (held-out tasks, and two priming
+             tasks with their own demos), one server per (finetuned checkpoint, task)
   ship       the RICL checkpoint -> checkpoints/ricl-default (the server's default)
   figures    docs/results.json, docs/results/*.png, side-by-side gifs, tables.md
 
@@ -282,6 +284,9 @@ SWEEP = EVAL / "lambda-sweep"
 # the main run of v1 (index-aligned copies, no length grammar), kept for comparison
 BEFORE = WORK / "eval-v1" / "main"
 SWEEP_LAMBDAS = ("1",)  # a lambda at which the layer acts (w ~ 0.5 at a typical distance)
+# the serving lambdas closed-loop on two priming tasks with their own demos: a choice
+# of lambda that looks at no held-out task
+VALIDATION = EVAL / "validation"
 
 
 RETRIEVE_AND_PLAY = {"policy": "retrieve-and-play", "encoder": ENCODER}
@@ -320,6 +325,13 @@ def evaluations() -> list[Evaluation]:
         Evaluation(f"ricl-lambda{lam}", f"ricl-lambda{lam}", SWEEP, tasks, "held-out",
                    {**ricl_settings(), "interpolation_lambda": lam})
         for lam in SWEEP_LAMBDAS
+    ]  # fmt: skip
+    runs += [
+        Evaluation("validate-ricl", "ricl", VALIDATION, NO_LOSS_TASKS, "priming-own",
+                   ricl_settings()),
+        *(Evaluation(f"validate-ricl-lambda{lam}", f"ricl-lambda{lam}", VALIDATION,
+                     NO_LOSS_TASKS, "priming-own", {**ricl_settings(), "interpolation_lambda": lam})
+          for lam in SWEEP_LAMBDAS),
     ]  # fmt: skip
     for kind, settings in (("ricl", ricl_settings), ("base", base_settings)):
         runs += [
@@ -378,7 +390,7 @@ def _build_buffers(name: str) -> None:
         expected = dict.fromkeys(held_out(), DEMOS_PER_TASK)
     elif name == "tasks-only":  # the base VLA needs each task (its prompt), never its demos
         expected = dict.fromkeys(held_out(), 0)
-    elif name == "no-loss":
+    elif name in ("no-loss", "priming-own"):
         expected = dict.fromkeys(NO_LOSS_TASKS, DEMOS_PER_TASK)
     else:
         count = int(name.removeprefix("held-out-").removesuffix("demos"))
@@ -409,6 +421,9 @@ def _build_buffers(name: str) -> None:
             for task in NO_LOSS_TASKS:
                 prompt = task_lib.get_task(task).prompt
                 upload(url, task, unrelated_demos(task, DEMOS_PER_TASK), prompt)
+        elif name == "priming-own":  # priming tasks with their own (trained-on) demos
+            for task in NO_LOSS_TASKS:
+                upload(url, task, DEMOS / "priming" / task)
 
 
 def stage_upload(only: list[str] | None) -> None:
@@ -469,6 +484,7 @@ def stage_figures() -> None:
         eval_seed=EVAL_SEED,
         sweep=SWEEP,
         before=BEFORE if BEFORE.is_dir() else None,
+        validation=VALIDATION,
     )
 
 
