@@ -277,6 +277,7 @@ class Evaluation:
     buffers: str  # data/servers/<buffers>: the server's data dir starts as a copy of it
     settings: dict[str, str]
     video: str = "none"
+    episodes: int | None = None  # per task; None: --episodes
 
 
 MAIN, ABLATION, NO_LOSS = EVAL / "main", EVAL / "ablation", EVAL / "no-loss"
@@ -285,8 +286,10 @@ SWEEP = EVAL / "lambda-sweep"
 BEFORE = WORK / "eval-v1" / "main"
 SWEEP_LAMBDAS = ("1",)  # a lambda at which the layer acts (w ~ 0.5 at a typical distance)
 # the serving lambdas closed-loop on two priming tasks with their own demos: a choice
-# of lambda that looks at no held-out task
+# of lambda that looks at no held-out task (the one with more full-task successes,
+# ties broken by the mean waypoint rate)
 VALIDATION = EVAL / "validation"
+VALIDATION_EPISODES = 30
 
 
 RETRIEVE_AND_PLAY = {"policy": "retrieve-and-play", "encoder": ENCODER}
@@ -328,9 +331,10 @@ def evaluations() -> list[Evaluation]:
     ]  # fmt: skip
     runs += [
         Evaluation("validate-ricl", "ricl", VALIDATION, NO_LOSS_TASKS, "priming-own",
-                   ricl_settings()),
+                   ricl_settings(), episodes=VALIDATION_EPISODES),
         *(Evaluation(f"validate-ricl-lambda{lam}", f"ricl-lambda{lam}", VALIDATION,
-                     NO_LOSS_TASKS, "priming-own", {**ricl_settings(), "interpolation_lambda": lam})
+                     NO_LOSS_TASKS, "priming-own", {**ricl_settings(), "interpolation_lambda": lam},
+                     episodes=VALIDATION_EPISODES)
           for lam in SWEEP_LAMBDAS),
     ]  # fmt: skip
     for kind, settings in (("ricl", ricl_settings), ("base", base_settings)):
@@ -444,8 +448,9 @@ def done(run_: Evaluation, episodes: int) -> bool:
     return all(cells.get(t, {}).get("episodes") == episodes for t in run_.tasks)
 
 
-def stage_evaluate(episodes: int, only: list[str] | None) -> None:
+def stage_evaluate(default_episodes: int, only: list[str] | None) -> None:
     for run_ in selected(only):
+        episodes = run_.episodes or default_episodes
         if done(run_, episodes):
             continue
         checkpoint = run_.settings.get("checkpoint")
