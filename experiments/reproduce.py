@@ -9,6 +9,8 @@ Stages (each skips work already done, so an interrupted run can be restarted):
   train      model.train prime: the RICL-VLA and the base VLA, side by side
   calibrate  model.train calibrate: the RICL-VLA's serving lambda, on priming demos only
              (finetuned checkpoints inherit it)
+  select     the candidate serving lambda (CANDIDATE_LAMBDAS) that does best closed-loop
+             on two priming tasks with their own demos becomes the served one
   finetune   model.train finetune: both, on each held-out task's 20 demos
   upload     retrieval buffers, through a server's REST API with the `ricl` CLI:
              every held-out task's 20 demos; copies keeping 5 / 10 demos of one task
@@ -16,8 +18,8 @@ Stages (each skips work already done, so an interrupted run can be restarted):
              priming tasks' own demos (lambda validation)
   evaluate   sim_client.evaluate over the websocket, seed 1, one server per entry of
              evaluations(): base, retrieve-and-play, RICL, the ablation, the no-loss
-             check, RICL at another serving lambda (held-out tasks, and two priming
-             tasks with their own demos), one server per (finetuned checkpoint, task)
+             check, RICL at each candidate lambda (held-out tasks), one server per
+             (finetuned checkpoint, task)
   ship       the RICL checkpoint -> checkpoints/ricl-default (the server's default)
   figures    docs/results.json, docs/results/*.png, side-by-side gifs, tables.md
 
@@ -69,6 +71,7 @@ STAGES = (
     "features",
     "train",
     "calibrate",
+    "select",
     "finetune",
     "upload",
     "evaluate",
@@ -244,6 +247,30 @@ def stage_calibrate() -> None:
             run(calibrate_command(tuned, DEMOS / "held-out" / task, *extra), f"calibrate-{task}")
 
 
+def choose_lambda(scores: dict[str, tuple[float, float]]) -> str:
+    """The key with the highest (success rate, waypoint rate); the first of equals."""
+    return max(scores, key=scores.__getitem__)  # max keeps the first of equals
+
+
+def stage_select() -> None:
+    """Serve the RICL checkpoints with the candidate lambda that does best closed-loop on
+    the priming validation tasks; the choice is written to VALIDATION/selection.json."""
+    from experiments.figures import rates
+
+    stage_evaluate(VALIDATION_EPISODES, ["validate-*"])
+    results = evaluate_cli.read_results(VALIDATION)
+    scores = {lam: rates(results[f"ricl-lambda{lam}"])[:2] for lam in CANDIDATE_LAMBDAS}
+    best = choose_lambda(scores)
+    record = {"success_and_waypoint_rate": scores, "serve_lambda": float(best)}
+    (VALIDATION / "selection.json").write_text(json.dumps(record, indent=2) + "\n")
+    tuned = [CKPTS / "ricl-ft" / task for task in held_out()]
+    for ckpt in [CKPTS / "ricl", *(t for t in tuned if trained(t))]:
+        if serve_lambda(ckpt) != float(best):
+            demos = DEMOS / "held-out" / ckpt.name if ckpt in tuned else DEMOS / "priming"
+            extra = ("--lambdas", best, "--queries", "16")
+            run(calibrate_command(ckpt, demos, *extra), f"select-{ckpt.name}")
+
+
 def finetune_command(kind: str, task: str) -> list[str]:
     out = CKPTS / f"{kind}-ft" / task
     return [PYTHON, "-m", "model.train", "finetune", "--task-demos", str(DEMOS / "held-out" / task),
@@ -284,10 +311,13 @@ MAIN, ABLATION, NO_LOSS = EVAL / "main", EVAL / "ablation", EVAL / "no-loss"
 SWEEP = EVAL / "lambda-sweep"
 # the main run of v1 (index-aligned copies, no length grammar), kept for comparison
 BEFORE = WORK / "eval-v1" / "main"
-SWEEP_LAMBDAS = ("1",)  # a lambda at which the layer acts (w ~ 0.5 at a typical distance)
-# the serving lambdas closed-loop on two priming tasks with their own demos: a choice
-# of lambda that looks at no held-out task (the one with more full-task successes,
-# ties broken by the mean waypoint rate)
+# The serving lambdas compared closed-loop: 7, what `calibrate` chose for the shipped
+# checkpoint (teacher-forced NLL on the priming demos), and 1, a lambda at which the
+# layer acts (w ~ 0.5 at a typical distance). The select stage serves the one that does
+# best on two priming tasks with their own demos in the buffer (VALIDATION; more
+# full-task successes, ties broken by the mean waypoint rate, then the first listed):
+# a choice that looks at no held-out task. SWEEP runs both on the held-out tasks.
+CANDIDATE_LAMBDAS = ("7", "1")
 VALIDATION = EVAL / "validation"
 VALIDATION_EPISODES = 30
 
@@ -324,19 +354,14 @@ def evaluations() -> list[Evaluation]:
                    ricl_settings()),
         Evaluation("no-loss-base", "base", NO_LOSS, NO_LOSS_TASKS, "no-loss", base_settings()),
     ]  # fmt: skip
-    runs += [
-        Evaluation(f"ricl-lambda{lam}", f"ricl-lambda{lam}", SWEEP, tasks, "held-out",
-                   {**ricl_settings(), "interpolation_lambda": lam})
-        for lam in SWEEP_LAMBDAS
-    ]  # fmt: skip
-    runs += [
-        Evaluation("validate-ricl", "ricl", VALIDATION, NO_LOSS_TASKS, "priming-own",
-                   ricl_settings(), episodes=VALIDATION_EPISODES),
-        *(Evaluation(f"validate-ricl-lambda{lam}", f"ricl-lambda{lam}", VALIDATION,
-                     NO_LOSS_TASKS, "priming-own", {**ricl_settings(), "interpolation_lambda": lam},
-                     episodes=VALIDATION_EPISODES)
-          for lam in SWEEP_LAMBDAS),
-    ]  # fmt: skip
+    for lam in CANDIDATE_LAMBDAS:
+        settings = {**ricl_settings(), "interpolation_lambda": lam}
+        runs += [
+            Evaluation(f"ricl-lambda{lam}", f"ricl-lambda{lam}", SWEEP, tasks, "held-out",
+                       settings),
+            Evaluation(f"validate-ricl-lambda{lam}", f"ricl-lambda{lam}", VALIDATION,
+                       NO_LOSS_TASKS, "priming-own", settings, episodes=VALIDATION_EPISODES),
+        ]  # fmt: skip
     for kind, settings in (("ricl", ricl_settings), ("base", base_settings)):
         runs += [
             Evaluation(
@@ -498,6 +523,7 @@ RUNNERS: dict[str, Callable[[argparse.Namespace], None]] = {
     "features": lambda _: stage_features(),
     "train": lambda _: stage_train(),
     "calibrate": lambda _: stage_calibrate(),
+    "select": lambda _: stage_select(),
     "finetune": lambda args: stage_finetune(args.only),
     "upload": lambda args: stage_upload(args.only),
     "evaluate": lambda args: stage_evaluate(args.episodes, args.only),

@@ -358,7 +358,8 @@ def calibrate(
     cache_dir: str | Path = DEFAULT_CACHE_DIR,
 ) -> Checkpoint:
     """Write into CHECKPOINT the lambda (of ``lambdas``) with the lowest teacher-forced NLL
-    on a seeded sample of the steps of DEMOS as queries; the weights are untouched."""
+    on a seeded sample of the steps of DEMOS as queries, and append the scores to its
+    training record; the weights are untouched. One lambda given: set it."""
     ckpt = load_checkpoint(checkpoint)
     if not (ckpt.config.num_neighbours and ckpt.config.interpolation):
         raise ValueError(f"{checkpoint} has no interpolation layer to calibrate")
@@ -367,12 +368,14 @@ def calibrate(
     rows = rng.choice(len(data), size=min(len(data), queries), replace=False)
     scores = nll_by_lambda(ckpt, data, rows, lambdas)
     ckpt.meta.serve_lambda = min(scores, key=scores.__getitem__)
-    ckpt.meta.training["calibration"] = {
-        "demos_dir": str(demos_dir),
-        "queries": len(rows),
-        "nll_per_token_by_lambda": {str(k): v for k, v in scores.items()},
-        "serve_lambda": ckpt.meta.serve_lambda,
-    }
+    ckpt.meta.training.setdefault("calibrations", []).append(
+        {
+            "demos_dir": str(demos_dir),
+            "queries": len(rows),
+            "nll_per_token_by_lambda": {str(k): v for k, v in scores.items()},
+            "serve_lambda": ckpt.meta.serve_lambda,
+        }
+    )
     save_checkpoint(checkpoint, ckpt)
     return ckpt
 
@@ -475,7 +478,7 @@ def main(argv: list[str] | None = None) -> None:
             lambdas=tuple(args.lambdas),
             cache_dir=args.cache_dir,
         )
-        print(json.dumps(ckpt.meta.training["calibration"], indent=2))
+        print(json.dumps(ckpt.meta.training["calibrations"][-1], indent=2))
         return
     if args.command == "features":
         demos = load_demos(args.demos, make_encoder(args.encoder), args.cache_dir, args.shard)

@@ -127,3 +127,15 @@ def test_before_after_compares_only_methods_in_both() -> None:
     table = figures.before_after_table(before, after)
     assert "| ricl | 0.0 % (10) | 30.0 % (10) | 10.0 % | 50.0 % |" in table
     assert "base" not in table and "retrieve-and-play" not in table
+
+
+def test_the_served_lambda_is_chosen_by_success_then_waypoints_then_order() -> None:
+    assert reproduce.choose_lambda({"7": (0.0, 0.5), "1": (0.1, 0.0)}) == "1"
+    assert reproduce.choose_lambda({"7": (0.1, 0.2), "1": (0.1, 0.3)}) == "1"
+    assert reproduce.choose_lambda({"7": (0.1, 0.3), "1": (0.1, 0.3)}) == "7"
+    validation = [e for e in reproduce.evaluations() if e.out == reproduce.VALIDATION]
+    assert {e.method for e in validation} == {
+        f"ricl-lambda{lam}" for lam in reproduce.CANDIDATE_LAMBDAS
+    }
+    assert all(e.episodes == reproduce.VALIDATION_EPISODES for e in validation)
+    assert not set(validation[0].tasks) & set(reproduce.held_out())  # no held-out task

@@ -265,13 +265,18 @@ def test_calibrate_picks_the_lowest_nll_lambda(demos_dir: Path, tmp_path: Path) 
     calibrated = calibrate(
         tmp_path / "primed", demos_dir, TinyEncoder(), queries=40, cache_dir=tmp_path / "cache"
     )
-    scores = calibrated.meta.training["calibration"]["nll_per_token_by_lambda"]
+    scores = calibrated.meta.training["calibrations"][-1]["nll_per_token_by_lambda"]
     assert len(set(scores.values())) == len(scores)  # lambda changes the objective
     best = min(scores, key=scores.__getitem__)
     assert calibrated.meta.serve_lambda == float(best)
     reloaded = load_checkpoint(tmp_path / "primed")
     assert Predictor(reloaded).interpolation_lambda == float(best)
     assert torch.equal(weights(tmp_path / "primed")["head.weight"], primed.model.head.weight)
+    again = calibrate(
+        tmp_path / "primed", demos_dir, TinyEncoder(), lambdas=(3.0,), cache_dir=tmp_path / "cache"
+    )
+    assert again.meta.serve_lambda == 3.0 and len(again.meta.training["calibrations"]) == 2
+    reloaded = load_checkpoint(tmp_path / "primed")
     # the score is the interpolated NLL: copies that are always right favour a small lambda
     data = training_set(load_demos(demos_dir, TinyEncoder(), tmp_path / "cache"), reloaded)
     original = data.sample
