@@ -298,20 +298,19 @@ def make_all(
     sweep_results = evaluate.read_results(sweep) if sweep else {}
     if sweep_results and "ricl" in results:
         sections.append(
-            "## RICL served with another lambda\n\n"
+            "## RICL at each candidate serving lambda\n\n"
             + evaluate.markdown_table({"ricl": results["ricl"], **sweep_results})
         )
     validation_results = evaluate.read_results(validation) if validation else {}
     if validation_results:
         sections.append(
-            "## Serving lambdas on priming tasks, their own demos in the buffer\n\n"
+            "## Candidate lambdas on priming tasks, their own demos in the buffer (selection)\n\n"
             + evaluate.markdown_table(validation_results)
         )
     before_results = evaluate.read_results(before) if before else {}
     if before_results:
         sections.append(
-            "## Before and after the decoding change, aggregate\n\n"
-            + before_after_table(ordered(before_results), results)
+            "## v1 and v2, aggregate\n\n" + before_after_table(ordered(before_results), results)
         )
     tasks = list(dict.fromkeys(t for cells in results.values() for t in cells))
     methods = [m for m in METHOD_ORDER if m in results]
