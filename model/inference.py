@@ -125,7 +125,7 @@ class Predictor:
             float(used[0].distance) if used else 0.0,
             copy_tokens=(
                 copy_table(self.ckpt.tokenizer, tokens[0], self.config.eos_id).tolist()
-                if tokens
+                if tokens and self.config.interpolation
                 else None
             ),
         )
