@@ -233,18 +233,24 @@ def calibrate_command(ckpt: Path, demos: Path, *extra: str) -> list[str]:
 
 def stage_calibrate() -> None:
     """Calibrate the primed RICL-VLA. Finetuning copies its lambda; a finetuned checkpoint
-    made before calibration is given the same lambda (a grid of that one value)."""
+    made before calibration is given the same lambda."""
     primed = CKPTS / "ricl"
     if not trained(primed):
         raise SystemExit(f"{primed} is not a finished priming run; run the train stage")
     if serve_lambda(primed) is None:
         run(calibrate_command(primed, DEMOS / "priming"), "calibrate-ricl")
-    lam = serve_lambda(primed)
-    for task in held_out():
-        tuned = CKPTS / "ricl-ft" / task
-        if trained(tuned) and serve_lambda(tuned) != lam:
-            extra = ("--lambdas", str(lam), "--queries", "16")
-            run(calibrate_command(tuned, DEMOS / "held-out" / task, *extra), f"calibrate-{task}")
+    serve_everywhere(str(serve_lambda(primed)))
+
+
+def serve_everywhere(lam: str) -> None:
+    """Set the primed RICL checkpoint's serving lambda and every finetuned one's to ``lam``
+    (`model.train calibrate --lambdas LAM`: a grid of one value)."""
+    checkpoints = [(CKPTS / "ricl", DEMOS / "priming")]
+    checkpoints += [(CKPTS / "ricl-ft" / t, DEMOS / "held-out" / t) for t in held_out()]
+    for ckpt, demos in checkpoints:
+        if trained(ckpt) and serve_lambda(ckpt) != float(lam):
+            extra = ("--lambdas", lam, "--queries", "16")
+            run(calibrate_command(ckpt, demos, *extra), f"serve-lambda-{ckpt.name}")
 
 
 def choose_lambda(scores: dict[str, tuple[float, float]]) -> str:
@@ -263,12 +269,7 @@ def stage_select() -> None:
     best = choose_lambda(scores)
     record = {"success_and_waypoint_rate": scores, "serve_lambda": float(best)}
     (VALIDATION / "selection.json").write_text(json.dumps(record, indent=2) + "\n")
-    tuned = [CKPTS / "ricl-ft" / task for task in held_out()]
-    for ckpt in [CKPTS / "ricl", *(t for t in tuned if trained(t))]:
-        if serve_lambda(ckpt) != float(best):
-            demos = DEMOS / "held-out" / ckpt.name if ckpt in tuned else DEMOS / "priming"
-            extra = ("--lambdas", best, "--queries", "16")
-            run(calibrate_command(ckpt, demos, *extra), f"select-{ckpt.name}")
+    serve_everywhere(best)
 
 
 def finetune_command(kind: str, task: str) -> list[str]:
