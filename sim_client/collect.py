@@ -45,14 +45,16 @@ class EpisodeOutcome:
 _ENVS: dict[str, object] = {}  # one env per task in each worker process
 
 
-def _collect_episode(task_name: str, seed: int, episode: int, out_dir: str) -> EpisodeOutcome:
+def _collect_episode(
+    task_name: str, seed: int, episode: int, out_dir: str, noise: float = 0.0
+) -> EpisodeOutcome:
     """Worker: run one expert episode and stage its demo file if it succeeded."""
     start = time.perf_counter()
     task = task_lib.get_task(task_name)
     env = _ENVS.get(task_name)
     if env is None:
         env = _ENVS[task_name] = make_env(task, render=True)
-    result = run_expert_episode(env, task, seed, episode, record=True)  # type: ignore[arg-type]
+    result = run_expert_episode(env, task, seed, episode, record=True, action_noise=noise)  # type: ignore[arg-type]
     path = None
     if result.success:
         staged = Path(out_dir) / f"{STAGING_PREFIX}{episode:05d}.npz"
@@ -78,8 +80,12 @@ def collect_task(
     out: Path,
     seed: int = 0,
     pool: ProcessPoolExecutor | None = None,
+    noise: float = 0.0,
 ) -> list[Path]:
-    """Collect `demos` successful expert demos of `task` into OUT/<task>/."""
+    """Collect `demos` successful expert demos of `task` into OUT/<task>/.
+
+    ``noise`` > 0: the arm executes the expert's joint velocities plus correlated noise
+    of that std (rad/s, DART-style) while the demo records the expert's own actions."""
     task_dir = out / task.name
     task_dir.mkdir(parents=True, exist_ok=True)
     _remove_old_demos(task_dir)
@@ -94,7 +100,7 @@ def collect_task(
                 raise RuntimeError(f"{task.name}: the expert failed too often ({outcomes})")
             batch = range(next_episode, next_episode + missing)
             next_episode += missing
-            args = [(task.name, seed, i, str(task_dir)) for i in batch]
+            args = [(task.name, seed, i, str(task_dir), noise) for i in batch]
             if pool is None:
                 results = (_collect_episode(*a) for a in args)
             else:
@@ -112,15 +118,16 @@ def collect_task(
         paths.append(final)
     for extra in task_dir.glob(f"{STAGING_PREFIX}*.npz"):
         extra.unlink()
-    _write_manifest(task_dir, task, seed, outcomes, kept)
+    _write_manifest(task_dir, task, seed, outcomes, kept, noise)
     return paths
 
 
-def _write_manifest(task_dir: Path, task, seed: int, outcomes, kept) -> None:
+def _write_manifest(task_dir: Path, task, seed: int, outcomes, kept, noise: float) -> None:
     """collect.json: how the demos were made (seed, episode indices, expert failures)."""
     manifest = {
         "task": task.name,
         "seed": seed,
+        "action_noise": noise,
         "demos": [
             {"file": f"demo_{k:04d}.npz", "episode": o.episode, "steps": o.steps}
             for k, o in enumerate(kept)
@@ -160,6 +167,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demos", type=int, default=20, help="successful demos per task")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        help="std (rad/s) of correlated noise added to the executed joint velocities; "
+        "the demos keep the expert's actions (DART-style recovery data)",
+    )
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--upload", metavar="URL", help="server base URL, e.g. http://127.0.0.1:8000")
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
@@ -175,7 +189,9 @@ def main(argv: list[str] | None = None) -> int:
     pool = make_pool(args.workers)
     try:
         for task in resolve_tasks(args.task):
-            paths = collect_task(task, args.demos, args.out, seed=args.seed, pool=pool)
+            paths = collect_task(
+                task, args.demos, args.out, seed=args.seed, pool=pool, noise=args.noise
+            )
             total += len(paths)
             if args.upload:
                 upload_task(args.upload, task, paths, args.api_key)

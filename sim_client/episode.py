@@ -20,6 +20,7 @@ from sim_client.goals import Progress
 from sim_client.tasks import Task
 
 EXPERT_HOLD_STEPS = 3  # steps recorded after the expert's plan ends
+NOISE_CORRELATION = 0.8  # per control step: noise that persists ~5 steps moves the arm visibly
 
 
 def episode_rng(task: str, seed: int, episode: int) -> np.random.Generator:
@@ -65,6 +66,37 @@ class EpisodeResult:
         return out
 
 
+class JointNoise:
+    """DART-style perturbation: temporally correlated Gaussian noise on the joint velocities.
+
+    The arm executes expert action + noise while the demo records the expert's own
+    action, so the demos show the expert recovering from states a perfect run never
+    visits (Laskey et al., 2017). Stationary std ``sigma`` rad/s per joint.
+    """
+
+    def __init__(self, sigma: float, rng: np.random.Generator) -> None:
+        self.sigma = sigma
+        self.rng = rng
+        self.value = np.zeros(7)
+
+    def perturb(self, action: np.ndarray) -> np.ndarray:
+        if self.sigma <= 0:
+            return action
+        fresh = self.rng.normal(0.0, self.sigma, 7)
+        rho = NOISE_CORRELATION
+        self.value = rho * self.value + np.sqrt(1 - rho**2) * fresh
+        out = action.copy()
+        out[:7] += self.value
+        return out
+
+
+def noise_rng(task: str, seed: int, episode: int) -> np.random.Generator:
+    """Noise draws independent of the layout's (episode_rng stays what it always was)."""
+    return np.random.default_rng(
+        np.random.SeedSequence([seed, zlib.crc32(task.encode()), episode, 1])
+    )
+
+
 def run_expert_episode(
     env: FrankaEnv,
     task: Task,
@@ -72,10 +104,16 @@ def run_expert_episode(
     episode: int,
     record: bool = True,
     on_step: Callable[[dict], None] | None = None,
+    action_noise: float = 0.0,
 ) -> EpisodeResult:
-    """Let the scripted expert do the task; obs[t] pairs with the action taken after it."""
+    """Let the scripted expert do the task; obs[t] pairs with the action taken after it.
+
+    ``action_noise`` > 0 perturbs the executed joint velocities (JointNoise); the
+    recorded actions stay the expert's.
+    """
     obs, progress = reset_episode(env, task, seed, episode)
     expert = ScriptedExpert(env, task.goal.plan())
+    noise = JointNoise(action_noise, noise_rng(task.name, seed, episode))
     observations, actions = [], []
     hold = 0
     while env.steps < task.max_steps and hold < EXPERT_HOLD_STEPS:
@@ -85,7 +123,7 @@ def run_expert_episode(
             actions.append(action)
         if on_step is not None:
             on_step(obs)
-        obs = env.step(action)
+        obs = env.step(noise.perturb(action))
         progress.update(env)
         hold += int(expert.done)
     return EpisodeResult(

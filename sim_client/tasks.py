@@ -179,6 +179,17 @@ def _priming_tasks() -> list[Task]:
         _put(WHITE_CUP, BOWL, (RED_BLOCK,)),
         _put(GREEN_CAN, TRAY, (BLUE_BLOCK,)),
         _put(RED_BLOCK, TRAY, (YELLOW_SOAP,)),
+        # v3: the same objects in more combinations, so that no object stands for one
+        # motion or one receptacle (the white cup stays out of the tray: that is the
+        # changed-scene held-out task's pairing).
+        _move(BLUE_BLOCK, "right", (WHITE_CUP,)),
+        _move(YELLOW_SOAP, "right", (ORANGE,)),
+        _move(RED_BLOCK, "left", (BLUE_BLOCK,)),
+        _move(WHITE_CUP, "left", (GREEN_CAN,)),
+        _put(GREEN_CAN, BOWL, (RED_BLOCK,)),
+        _put(ORANGE, TRAY, (GREEN_CAN,)),
+        _put(YELLOW_SOAP, TRAY, (BLUE_BLOCK,)),
+        _put(BLUE_BLOCK, TRAY, (WHITE_CUP,)),
     ]
 
 
