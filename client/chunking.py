@@ -1,9 +1,18 @@
 """RICL's deploy schedule: one policy query per few control steps, one action per step.
 
 The policy predicts a 15x8 chunk. Before a grasp, execute the first 3 actions and
-query again; once a received chunk's last action closes the gripper (gripper >
-0.9), execute 8 actions of every chunk from then on. Each executed action is
-clipped to [-1, 1] and its gripper binarised at 0.5, as RICL's DROID client does.
+query again; after it, 8. When "after a grasp" begins is the schedule:
+
+* ``"chunk"`` (RICL's DROID client): once a received chunk's last action closes the
+  gripper (> 0.9), 8 actions of every chunk from then on. The chunk that predicts
+  the close arrives while the fingers are still open, so 8 open-loop steps may run
+  over the last centimetres of the approach.
+* ``"state"``: per query, 8 while the observed gripper is closed on something
+  (closure >= 0.3; holding an object reads ~0.5, open 0), else 3, so the approach
+  stays closed-loop and a second grasp (a two-stage task) starts from 3 again.
+
+Each executed action is clipped to [-1, 1] and its gripper binarised at 0.5, as
+RICL's DROID client does.
 
     executor = ChunkExecutor(WebsocketPolicy(url))
     executor.reset()
@@ -20,9 +29,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from client.schema import ACTION_DIM, GRIPPER_INDEX
+from client.schema import ACTION_DIM, GRIPPER_INDEX, STATE
 
 ACTION_KEYS = ("actions", "query_actions")
+SCHEDULES = ("chunk", "state")
+HOLDING_CLOSURE = 0.3  # observed gripper closure above which the hand holds something
 
 
 class Policy(Protocol):
@@ -77,9 +88,13 @@ class ChunkExecutor:
         steps_after_grasp: int = 8,
         grasp_threshold: float = 0.9,
         gripper_threshold: float = 0.5,
+        schedule: str = "chunk",
     ) -> None:
         if steps_before_grasp < 1 or steps_after_grasp < 1:
             raise ValueError("steps_before_grasp and steps_after_grasp must be >= 1")
+        if schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {schedule!r}; use one of {SCHEDULES}")
+        self.schedule = schedule
         self.policy = policy
         self.steps_before_grasp = steps_before_grasp
         self.steps_after_grasp = steps_after_grasp
@@ -118,7 +133,9 @@ class ChunkExecutor:
         result = self.policy.infer(obs)
         latency_ms = (time.perf_counter() - start) * 1e3
         chunk = chunk_from_result(result)
-        if chunk[-1, GRIPPER_INDEX] > self.grasp_threshold:
+        if self.schedule == "state":
+            self.grasped = _observed_closure(obs) >= HOLDING_CLOSURE
+        elif chunk[-1, GRIPPER_INDEX] > self.grasp_threshold:
             self.grasped = True
         wanted = self.steps_after_grasp if self.grasped else self.steps_before_grasp
         executed = min(wanted, len(chunk))
@@ -126,3 +143,13 @@ class ChunkExecutor:
         self.queries.append(
             ChunkQuery(self.step, chunk, executed, self.grasped, latency_ms, result)
         )
+
+
+def _observed_closure(obs: dict) -> float:
+    """The gripper closure the robot reports (0 open, 1 closed), from any key style."""
+    for key in (STATE, "query_state"):
+        if key in obs:
+            return float(np.asarray(obs[key], dtype=np.float32).reshape(-1)[GRIPPER_INDEX])
+    if "observation/gripper_position" in obs:  # openpi's DROID keys
+        return float(np.asarray(obs["observation/gripper_position"]).reshape(-1)[0])
+    raise KeyError("the state-based schedule needs the gripper in the observation's state")

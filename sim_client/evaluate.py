@@ -33,7 +33,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from sim_client import tasks as task_lib
-from sim_client.run import connect, run_episodes, summarise
+from sim_client.run import add_schedule_argument, connect, run_episodes, summarise
 
 Results = dict[str, dict[str, dict]]  # method -> task -> {"episodes", "successes", "waypoints"}
 
@@ -54,6 +54,7 @@ def evaluate(
     video: str = "none",
     max_steps: int | None = None,
     api_key: str | None = None,
+    schedule: str = "chunk",
 ) -> Results:
     """Run every method on every task; returns the results.json cells."""
     results: Results = {}
@@ -70,6 +71,7 @@ def evaluate(
                     seed,
                     video=video,
                     max_steps=max_steps,
+                    schedule=schedule,
                 )
             finally:
                 policy.close()
@@ -223,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--video", choices=["none", "gif", "mp4"], default="none")
     p.add_argument("--max-steps", type=int, default=None)
+    add_schedule_argument(p)
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
     p.add_argument("--replot", action="store_true", help="only redraw from OUT/results.json")
     p.add_argument("--merge", action="store_true", help="add to OUT/results.json, keep its cells")
@@ -247,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         args.video,
         args.max_steps,
         args.api_key,
+        args.schedule,
     )
     command = "python -m sim_client.evaluate " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
@@ -258,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         "tasks": names,
         "methods": dict(args.method),
         "max_steps": args.max_steps,
+        "schedule": args.schedule,
     }
     with locked(args.out / ".lock"):  # several --merge runs may share OUT
         if args.merge:

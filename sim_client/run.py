@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from client.chunking import ChunkExecutor, Policy
+from client.chunking import SCHEDULES, ChunkExecutor, Policy
 from client.errors import ServerError, ServerUnreachable
 from client.schema import CONTROL_HZ
 from sim_client import tasks as task_lib
@@ -91,8 +91,10 @@ def _query_record(query) -> dict:
     if isinstance(timing, dict):
         record["server_timing"] = {k: _scalar(v) for k, v in timing.items()}
     # What the RICL diagnostics need: how close retrieval got, how much the
-    # interpolation layer leaned on the neighbour, whether the tokens decoded.
-    for key in ("interpolation_weight", "decode_ok", "decode_problem"):
+    # interpolation layer leaned on the neighbour, whether the tokens decoded, and how far
+    # the network's own output was from replaying the neighbour.
+    keys = ("interpolation_weight", "decode_ok", "decode_problem", "action_head")
+    for key in (*keys, "differs_from_neighbour"):
         if key in query.result:
             record[key] = _scalar(query.result[key])
     neighbours = query.result.get("neighbours") or []
@@ -190,10 +192,11 @@ def run_episodes(
     video: str = "mp4",
     max_steps: int | None = None,
     progress_bar: bool = True,
+    schedule: str = "chunk",
 ) -> list[dict]:
     """Run `episodes` closed-loop episodes of `task` with `policy`; write records to `out`."""
     env = make_env(task, render=True)
-    executor = ChunkExecutor(policy)
+    executor = ChunkExecutor(policy, schedule=schedule)
     records = []
     try:
         bar = tqdm(
@@ -229,7 +232,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", choices=["mp4", "gif", "none"], default="mp4")
     p.add_argument("--max-steps", type=int, default=None, help="override the task's limit")
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
+    add_schedule_argument(p)
     return p
+
+
+def add_schedule_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--schedule",
+        choices=SCHEDULES,
+        default="chunk",
+        help="when 8 instead of 3 actions of a chunk run: 'chunk' (RICL's client: after a "
+        "chunk ends closed) or 'state' (while the observed gripper holds something)",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -247,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
             args.realtime,
             args.video,
             args.max_steps,
+            schedule=args.schedule,
         )
     finally:
         policy.close()

@@ -134,3 +134,18 @@ def test_postprocess_does_not_modify_its_input() -> None:
     action = np.array([2, 0, 0, 0, 0, 0, 0, 0.7], np.float32)
     postprocess_action(action)
     assert action[0] == 2.0 and action[7] == pytest.approx(0.7)
+
+
+def test_the_state_schedule_runs_8_only_while_the_gripper_holds_something() -> None:
+    closing = open_chunk(0)
+    closing[-1, 7] = 1.0  # would latch RICL's chunk schedule at once
+    executor = ChunkExecutor(ScriptedPolicy([closing] * 3), schedule="state")
+    observations = [{"observation/state": np.array([0] * 7 + [g], np.float32)} for g in (0, 0.5, 0)]
+    executed = []
+    for obs in observations:
+        executor.act(obs)  # one query per observation: the chunk's first action
+        executed.append(executor.last_query.executed)
+        executor._pending.clear()
+    assert executed == [3, 8, 3]  # open, holding (closure 0.5), released again
+    with pytest.raises(ValueError, match="schedule"):
+        ChunkExecutor(ScriptedPolicy([closing]), schedule="sometimes")
