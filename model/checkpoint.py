@@ -26,13 +26,13 @@ from model.model import RiclConfig, RiclTransformer
 from model.normalize import NormStats
 from model.text import WordVocabulary
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: learned visual front end, chunk head (v3)
 
 
 @dataclass
 class CheckpointMeta:
-    d_max: float  # largest query-to-nearest-neighbour distance seen in priming
-    encoder_id: str  # e.g. efficientnet-lite0@224/pool2x2: features must come from this
+    d_max: float | None  # largest query-to-nearest-neighbour distance in priming (RICL only)
+    encoder_id: str  # retrieval encoder, e.g. efficientnet-lite0@160/pool2x2
     encoder_spec: str  # what model.encoders.make_encoder builds it from
     image_size: int
     horizon: int
@@ -41,6 +41,9 @@ class CheckpointMeta:
     # lambda the interpolation layer serves with, set by `model.train calibrate`;
     # None: the lambda it was trained with (RiclConfig.interpolation_lambda)
     serve_lambda: float | None = None
+    # the action head the server decodes with by default ("tokens": FAST, the paper's;
+    # "chunk": the regressed chunk); chosen by closed-loop measurement
+    serve_head: str = "tokens"
 
 
 @dataclass

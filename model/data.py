@@ -1,4 +1,4 @@
-"""Training data: demo folders -> cached image features, tokens, training-time neighbours.
+"""Training data: demo folders -> cached small images, retrieval embeddings, neighbours.
 
 Layout read (written by ``python -m sim_client.collect``)::
 
@@ -6,12 +6,19 @@ Layout read (written by ``python -m sim_client.collect``)::
     DIR/<task_id>/demo_*.npz     observation/{top,side,wrist}_image (T,H,W,3) uint8,
                                  observation/state (T,8), actions (T,8)
 
-Image features of the three cameras are computed once per demo file and cached
-as ``<cache>/<encoder_id>/<sha256 of the file>.npy`` (float16, (T, 3, tokens, dim)),
-so a second run, or ``finetune`` after ``prime``, costs no encoder time.
+Per demo file two things are computed once and cached under
+``<cache>/<sha256 of the file>/``:
 
-Each step of each demo is a query; its neighbours are the nearest steps (L2 over
-top-camera retrieval embeddings) of the *other* demos of the same task, as RICL.
+* ``images-S.npy``: the three cameras resized with padding to the front end's side S,
+  (T, 3, S, S, 3) uint8, memory-mapped when training;
+* ``retrieval-<encoder id>.npy``: the frozen encoder's top-camera embedding,
+  (T, E) float16, exactly as the server's store computes it.
+
+Each step of each demo is a query; its neighbours are the nearest steps (L2 over the
+retrieval embeddings) of the *other* demos of the same task, as RICL. A task with
+more demos than a deployed buffer holds is split into pools of ``pool_size`` demos
+(seeded) and neighbours come from the query's pool, so training-time neighbours are
+as near as those of a 20-demo upload, not nearer.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from model.vision import prepare_images
 from retrieval_store.demo import CAMERAS, action_chunk, validate_demo
 from retrieval_store.encoder import ImageEncoder, retrieval_embedding
 from retrieval_store.images import resize_batch_with_pad
@@ -34,6 +42,7 @@ from retrieval_store.index import StepIndex
 IMAGE_KEYS = tuple(f"observation/{camera}_image" for camera in CAMERAS)
 STATE_KEY = "observation/state"
 ACTIONS_KEY = "actions"
+ENCODE_BATCH = 32
 
 
 @dataclass
@@ -41,7 +50,8 @@ class DemoRecord:
     task_id: str
     prompt: str
     path: Path
-    features: np.ndarray  # (T, 3, tokens, dim) float16
+    images: np.ndarray  # (T, 3, S, S, 3) uint8, the front end's input (memory-mapped)
+    retrieval: np.ndarray | None  # (T, E) float16, frozen top-camera embedding
     state: np.ndarray  # (T, 8) float32, raw
     actions: np.ndarray  # (T, 8) float32, raw
 
@@ -86,79 +96,93 @@ def file_digest(path: Path) -> str:
     return digest.hexdigest()[:32]
 
 
-def _cache_path(cache_dir: Path, encoder_id: str, demo_path: Path) -> Path:
-    safe_id = re.sub(r"[^A-Za-z0-9._-]+", "_", encoder_id)
-    return cache_dir / safe_id / f"{file_digest(demo_path)}.npy"
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name)
 
 
-def encode_demo_images(
-    arrays: dict[str, np.ndarray], encoder: ImageEncoder, batch_size: int = 32
-) -> np.ndarray:
-    """(T, 3, tokens, dim) float16 features of the three cameras, resized with padding."""
-    per_camera = []
-    for key in IMAGE_KEYS:
-        images = arrays[key]
-        chunks = [
-            encoder.encode(resize_batch_with_pad(images[i : i + batch_size], encoder.image_size))
-            for i in range(0, len(images), batch_size)
-        ]
-        per_camera.append(np.concatenate(chunks))
-    return np.stack(per_camera, axis=1).astype(np.float16)
+def _save_atomic(path: Path, array: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_suffix(f".tmp{os.getpid()}.npy")
+    np.save(temporary, array, allow_pickle=False)
+    os.replace(temporary, path)
+
+
+def encode_retrieval(top_images: np.ndarray, encoder: ImageEncoder) -> np.ndarray:
+    """(T, H, W, 3) top-camera frames -> (T, E) float16 retrieval embeddings (as the store)."""
+    chunks = [
+        encoder.encode(resize_batch_with_pad(top_images[i : i + ENCODE_BATCH], encoder.image_size))
+        for i in range(0, len(top_images), ENCODE_BATCH)
+    ]
+    return retrieval_embedding(np.concatenate(chunks)).astype(np.float16)
 
 
 def load_demo(
-    path: Path, task_id: str, prompt: str, encoder: ImageEncoder, cache_dir: Path
+    path: Path,
+    task_id: str,
+    prompt: str,
+    encoder: ImageEncoder | None,
+    image_size: int,
+    cache_dir: Path,
 ) -> DemoRecord:
+    """One demo with its cached small images and, unless ``encoder`` is None (the base VLA
+    retrieves nothing), its retrieval embeddings."""
+    folder = cache_dir / file_digest(path)
+    images_file = folder / f"images-{image_size}.npy"
+    retrieval_file = folder / f"retrieval-{_safe(encoder.encoder_id)}.npy" if encoder else None
+    missing = not images_file.is_file() or (retrieval_file and not retrieval_file.is_file())
     with np.load(path, allow_pickle=False) as npz:
-        arrays = {k: npz[k] for k in (*IMAGE_KEYS, STATE_KEY, ACTIONS_KEY)}
-    demo = validate_demo(
-        arrays[IMAGE_KEYS[0]],
-        arrays[IMAGE_KEYS[1]],
-        arrays[IMAGE_KEYS[2]],
-        arrays[STATE_KEY],
-        arrays[ACTIONS_KEY],
-    )
-    cached = _cache_path(cache_dir, encoder.encoder_id, path)
-    if cached.is_file():
-        features = np.load(cached, allow_pickle=False)
-    else:
-        features = encode_demo_images(arrays, encoder)
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        temporary = cached.with_suffix(f".tmp{os.getpid()}.npy")
-        np.save(temporary, features, allow_pickle=False)
-        os.replace(temporary, cached)
-    if features.shape[0] != demo.length:
+        state, actions = npz[STATE_KEY], npz[ACTIONS_KEY]
+        if missing:
+            frames = [npz[key] for key in IMAGE_KEYS]
+            validate_demo(*frames, state, actions)
+            if not images_file.is_file():
+                _save_atomic(images_file, prepare_images(frames, image_size))
+            if retrieval_file and not retrieval_file.is_file():
+                assert encoder is not None
+                _save_atomic(retrieval_file, encode_retrieval(frames[0], encoder))
+    images = np.load(images_file, mmap_mode="r", allow_pickle=False)
+    retrieval = np.load(retrieval_file, allow_pickle=False) if retrieval_file else None
+    if len(images) != len(actions) or (retrieval is not None and len(retrieval) != len(actions)):
         raise ValueError(
-            f"cached features {cached} have {features.shape[0]} steps, the demo "
-            f"{path} has {demo.length}; delete the cache file"
+            f"cached {folder} does not have the {len(actions)} steps of the demo {path}; "
+            "delete the cache folder"
         )
-    return DemoRecord(task_id, prompt, path, features, demo.state, demo.actions)
+    return DemoRecord(
+        task_id,
+        prompt,
+        path,
+        images,
+        retrieval,
+        np.asarray(state, np.float32),
+        np.asarray(actions, np.float32),
+    )
 
 
-def _demo_jobs(demos_dir: str | Path) -> list[tuple[Path, str, str]]:
+def _demo_jobs(demos_dirs: list[Path]) -> list[tuple[Path, str, str]]:
     jobs = []
-    for task_dir in task_dirs(demos_dir):
-        task_id, prompt, paths = read_task(task_dir)
-        jobs += [(path, task_id, prompt) for path in paths]
+    for demos_dir in demos_dirs:
+        for task_dir in task_dirs(demos_dir):
+            task_id, prompt, paths = read_task(task_dir)
+            jobs += [(path, task_id, prompt) for path in paths]
     return jobs
 
 
 def load_demos(
-    demos_dir: str | Path,
-    encoder: ImageEncoder,
+    demos_dirs: str | Path | list[Path],
+    encoder: ImageEncoder | None,
+    image_size: int,
     cache_dir: str | Path,
     shard: tuple[int, int] = (0, 1),
 ) -> list[DemoRecord]:
-    """Every demo of every task under ``demos_dir``, features from the cache or the encoder.
-
-    ``shard=(i, n)`` keeps every n-th demo starting at i, so n processes can fill the
-    cache side by side (``python -m model.train features --shard i/n``).
-    """
+    """Every demo of every task under the folders given; tasks of the same id in several
+    folders are one task. ``shard=(i, n)`` keeps every n-th demo starting at i, so n
+    processes can fill the cache side by side (``model.train features --shard i/n``)."""
+    folders = [Path(p) for p in (demos_dirs if isinstance(demos_dirs, list) else [demos_dirs])]
     index, count = shard
-    jobs = _demo_jobs(demos_dir)[index::count]
+    jobs = _demo_jobs(folders)[index::count]
     return [
-        load_demo(path, task_id, prompt, encoder, Path(cache_dir))
-        for path, task_id, prompt in tqdm(jobs, desc="demo features", unit="demo")
+        load_demo(path, task_id, prompt, encoder, image_size, Path(cache_dir))
+        for path, task_id, prompt in tqdm(jobs, desc="demos", unit="demo")
     ]
 
 
@@ -167,8 +191,24 @@ def step_chunks(demos: list[DemoRecord], horizon: int) -> list[np.ndarray]:
     return [np.stack([action_chunk(d.actions, t, horizon) for t in range(d.length)]) for d in demos]
 
 
-def training_neighbours(demos: list[DemoRecord], k: int) -> Neighbours:
-    """Each step's k nearest steps among the other demos of its task (nearest first)."""
+def _retrieval(demo: DemoRecord) -> np.ndarray:
+    if demo.retrieval is None:
+        raise ValueError(f"{demo.path} was loaded without a retrieval encoder")
+    return demo.retrieval.astype(np.float32)
+
+
+def _pools(members: list[int], pool_size: int | None, seed: int) -> list[list[int]]:
+    if pool_size is None or len(members) <= pool_size:
+        return [members]
+    order = np.random.default_rng(seed).permutation(members).tolist()
+    count = -(-len(order) // pool_size)
+    return [sorted(order[i::count]) for i in range(count)]
+
+
+def training_neighbours(
+    demos: list[DemoRecord], k: int, pool_size: int | None = None, seed: int = 0
+) -> Neighbours:
+    """Each step's k nearest steps among the other demos of its task's pool (nearest first)."""
     total = sum(d.length for d in demos)
     demo_idx = np.zeros((total, k), dtype=np.int64)
     step_idx = np.zeros((total, k), dtype=np.int64)
@@ -183,16 +223,17 @@ def training_neighbours(demos: list[DemoRecord], k: int) -> Neighbours:
                 f"task {task_id!r} has one demo; training-time retrieval takes "
                 "neighbours from the other demos of the same task, so give it >= 2"
             )
-        embeddings = [
-            retrieval_embedding(demos[i].features[:, 0].astype(np.float32)) for i in members
-        ]
-        index = StepIndex(embeddings)
-        for local, i in enumerate(members):
-            hits = index.search(embeddings[local], k, exclude_demo=np.full(demos[i].length, local))
-            rows = slice(offsets[i], offsets[i + 1])
-            for t, found in enumerate(hits):
-                found = found + [found[-1]] * (k - len(found))  # tiny tasks: repeat the last
-                demo_idx[rows.start + t] = [members[h.demo] for h in found]
-                step_idx[rows.start + t] = [h.step for h in found]
-                distance[rows.start + t] = [h.distance for h in found]
+        for pool in _pools(members, pool_size, seed):
+            embeddings = [_retrieval(demos[i]) for i in pool]
+            index = StepIndex(embeddings)
+            for local, i in enumerate(pool):
+                hits = index.search(
+                    embeddings[local], k, exclude_demo=np.full(demos[i].length, local)
+                )
+                start = offsets[i]
+                for t, found in enumerate(hits):
+                    found = found + [found[-1]] * (k - len(found))  # tiny tasks: repeat the last
+                    demo_idx[start + t] = [pool[h.demo] for h in found]
+                    step_idx[start + t] = [h.step for h in found]
+                    distance[start + t] = [h.distance for h in found]
     return Neighbours(demo_idx, step_idx, distance)

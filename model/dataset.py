@@ -1,82 +1,242 @@
-"""Every step of every demo as a training query, with its retrieved groups."""
+"""Every step of every demo as a training query, with its retrieved groups, in batches.
+
+Rows are global step ids (demos in order). Everything a batch needs that does not
+change during training is precomputed once: normalised states and chunks, FAST
+tokens, and (for the interpolation layer) each step's copy table. The neighbours'
+camera features come from ``features``, a cache of the front end's output over every
+step that the trainer refreshes (``refresh_features``): a neighbour is encoded by the
+current network without a gradient, the query with one.
+"""
 
 from __future__ import annotations
 
-import numpy as np
+from dataclasses import dataclass
 
-from model.batch import Sample
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.batch import Batch, pad_tokens
 from model.data import DemoRecord, Neighbours, step_chunks
-from model.decoding import aligned_copies
+from model.decoding import copy_table
 from model.fast import FastTokenizer
+from model.model import Context, RiclConfig, RiclTransformer
 from model.normalize import NormStats
+from model.vision import random_shift
+
+FEATURE_BATCH = 256
+
+
+@dataclass
+class Augment:
+    """Training-time perturbations of a context (chances are per context).
+
+    ``wrong_prompt``: every group gets another task's prompt, while the neighbours still
+    show this task: the network learns to read the task from its context when the prompt
+    is no help, as with a new task's unfamiliar prompt. ``unrelated_neighbours``: the
+    neighbours come from other tasks while the prompt is right: it learns to fall back on
+    the prompt when retrieval returns nothing relevant (the paper's "no loss" check).
+    """
+
+    shift: bool = True  # random shifts of the query's images
+    wrong_prompt: float = 0.0
+    unrelated_neighbours: float = 0.0
 
 
 class TrainingSet:
-    """Row r = step t of demo i (demos in order); ``sample(r)`` builds its context."""
-
     def __init__(
         self,
         demos: list[DemoRecord],
         neighbours: Neighbours | None,
-        k: int,
+        config: RiclConfig,
         norm: NormStats,
         tokenizer: FastTokenizer,
         prompt_inputs: dict[str, np.ndarray],
-        eos_id: int | None = None,
+        copies: bool = True,
     ) -> None:
-        """``eos_id`` given: the interpolation layer's copies are aligned by coefficient
-        (model.decoding); None: by token index."""
+        """``copies``: precompute copy tables for the token interpolation layer (RICL only)."""
+        k = config.num_neighbours
         if k and neighbours is None:
             raise ValueError(f"{k} neighbours per query requested but none were computed")
         self.demos = demos
-        self.neighbours = neighbours
-        self.k = k
-        self.states = [norm.state.normalize(d.state) for d in demos]
-        chunks = step_chunks(demos, tokenizer.horizon)
-        self.tokens = [
-            [tokenizer.encode(c) for c in norm.actions.normalize(chunk)] for chunk in chunks
-        ]
-        self.prompt_inputs = prompt_inputs  # keyed by prompt string
+        self.config = config
         self.tokenizer = tokenizer
-        self.eos_id = eos_id
         lengths = [d.length for d in demos]
         self.offsets = np.cumsum([0, *lengths])
         self.demo_of_row = np.repeat(np.arange(len(demos)), lengths)
+        self.step_of_row = np.concatenate([np.arange(n) for n in lengths])
+        self.states = norm.state.normalize(np.concatenate([d.state for d in demos]))
+        chunks = np.concatenate(step_chunks(demos, tokenizer.horizon))
+        self.chunks = norm.actions.normalize(chunks)
+        self.tokens = [tokenizer.encode(c) for c in tqdm(self.chunks, desc="FAST", unit="chunk")]
+        prompt_of_demo = np.stack([prompt_inputs[d.prompt] for d in demos])
+        self.prompts = prompt_of_demo[self.demo_of_row]
+        self.neighbour_rows = (
+            self.offsets[neighbours.demo] + neighbours.step if neighbours is not None else None
+        )
+        self.distance = neighbours.distance[:, 0] if neighbours is not None else None
+        self.copy_tables = self._copy_tables() if (k and copies) else None
+        self.features: np.ndarray | None = None  # (N, cameras, feature_dim) float16
+        prompt_of_task = {d.task_id: d.prompt for d in demos}
+        tasks = sorted(prompt_of_task)
+        task_of_demo = np.array([tasks.index(d.task_id) for d in demos])
+        self.task_of_row = task_of_demo[self.demo_of_row]
+        self.prompt_of_task = np.stack([prompt_inputs[prompt_of_task[t]] for t in tasks])
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
 
     def token_lengths(self) -> np.ndarray:
-        return np.array([len(t) for per_demo in self.tokens for t in per_demo])
+        return np.array([len(t) for t in self.tokens])
 
-    def _group(self, demo: int, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        d = self.demos[demo]
-        return d.features[step], self.prompt_inputs[d.prompt], self.states[demo][step]
+    def _copy_tables(self) -> np.ndarray:
+        """Per step that is some query's nearest neighbour: the copy table the layer offers
+        (model.decoding); -1 rows for steps that never are."""
+        assert self.neighbour_rows is not None
+        total = self.tokenizer.horizon * self.tokenizer.dim
+        tables = np.full((len(self), total + 1), -1, dtype=np.int32)
+        eos = self.config.eos_id
+        nearest = np.unique(self.neighbour_rows[:, 0])
+        for row in tqdm(nearest, desc="copy tables", unit="chunk"):
+            tables[row] = copy_table(self.tokenizer, self.tokens[row], eos)
+        return tables
 
-    def sample(self, row: int) -> Sample:
-        demo = int(self.demo_of_row[row])
-        step = row - int(self.offsets[demo])
-        groups, neighbour_tokens, nearest = [], [], 0.0
-        if self.k:
-            assert self.neighbours is not None
-            for j in range(self.k):
-                n_demo, n_step = self.neighbours.demo[row, j], self.neighbours.step[row, j]
-                groups.append(self._group(int(n_demo), int(n_step)))
-                neighbour_tokens.append(self.tokens[n_demo][n_step])
-            nearest = float(self.neighbours.distance[row, 0])
-        groups.append(self._group(demo, step))
-        features, prompts, states = (np.stack(parts) for parts in zip(*groups, strict=True))
-        return Sample(
-            features,
-            prompts,
-            states,
-            neighbour_tokens,
-            nearest,
-            query_tokens=self.tokens[demo][step],
-            copy_tokens=self._copies(neighbour_tokens, self.tokens[demo][step]),
+    def images(self, rows: np.ndarray) -> np.ndarray:
+        return np.stack([self.demos[self.demo_of_row[r]].images[self.step_of_row[r]] for r in rows])
+
+    @torch.no_grad()
+    def refresh_features(self, model: RiclTransformer, progress: bool = True) -> None:
+        """Encode every step with the model's current front end (neighbours read these)."""
+        if not self.config.num_neighbours:
+            return
+        was_training = model.training
+        model.eval()
+        out = np.empty((len(self), self.config.cameras, self.config.feature_dim), np.float16)
+        rows = np.arange(len(self))
+        for start in tqdm(
+            range(0, len(self), FEATURE_BATCH), desc="neighbour features", disable=not progress
+        ):
+            chunk = rows[start : start + FEATURE_BATCH]
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                features = model.encode_images(torch.from_numpy(self.images(chunk)))
+            out[chunk] = features.float().numpy()
+        self.features = out
+        model.train(was_training)
+
+    def _aligned_copies(self, nearest: int, query: list[int]) -> list[int]:
+        assert self.copy_tables is not None
+        table = self.copy_tables[nearest]
+        lengths = self.tokenizer.token_lengths()
+        offsets = np.concatenate([[0], np.cumsum(lengths[np.asarray(query, dtype=np.int64)])])
+        return table[np.minimum(offsets, len(table) - 1)].tolist()
+
+    def _draw(self, count: int, chance: float, generator: torch.Generator) -> np.ndarray:
+        return (torch.rand(count, generator=generator) < chance).numpy()
+
+    def _wrong_prompts(
+        self, rows: np.ndarray, prompts: torch.Tensor, chance: float, generator: torch.Generator
+    ) -> None:
+        tasks = len(self.prompt_of_task)
+        for i in np.flatnonzero(self._draw(len(rows), chance, generator)):
+            shift = int(torch.randint(1, max(tasks, 2), (1,), generator=generator))
+            other = (self.task_of_row[rows[i]] + shift) % tasks
+            prompts[i] = torch.from_numpy(self.prompt_of_task[other])
+
+    def _unrelated(
+        self,
+        rows: np.ndarray,
+        near: np.ndarray,
+        distance: np.ndarray,
+        chance: float,
+        generator: torch.Generator,
+    ) -> None:
+        """Swap the neighbours of some queries for steps of other tasks, nearest first."""
+        if chance <= 0:
+            return
+        assert self.neighbour_rows is not None
+        # steps that have a copy table (every training query's nearest has one)
+        pool = np.unique(self.neighbour_rows[:, 0])
+        for i in np.flatnonzero(self._draw(len(rows), chance, generator)):
+            others = pool[self.task_of_row[pool] != self.task_of_row[rows[i]]]
+            picks = torch.randint(0, len(others), (near.shape[1],), generator=generator)
+            chosen = others[picks.numpy()]
+            query = self._retrieval(rows[i])
+            gaps = np.array([np.linalg.norm(self._retrieval(r) - query) for r in chosen])
+            order = np.argsort(gaps)
+            near[i], distance[i] = chosen[order], gaps[order[0]]
+
+    def _retrieval(self, row: int) -> np.ndarray:
+        demo = self.demos[self.demo_of_row[row]]
+        assert demo.retrieval is not None
+        return demo.retrieval[self.step_of_row[row]].astype(np.float32)
+
+    def batch(
+        self,
+        rows: np.ndarray,
+        generator: torch.Generator,
+        augment: Augment,
+        tokens: bool = True,
+    ) -> Batch:
+        """The contexts of ``rows``; ``tokens`` False: just BOS for the query (chunk head only)."""
+        cfg, k = self.config, self.config.num_neighbours
+        rows = np.asarray(rows)
+        images = torch.from_numpy(self.images(rows))
+        if augment.shift:
+            images = random_shift(images, generator)
+        if k:
+            if self.features is None:
+                raise RuntimeError("call refresh_features(model) before asking for batches")
+            assert self.neighbour_rows is not None and self.distance is not None
+            near = self.neighbour_rows[rows].copy()  # (B, k)
+            distance = self.distance[rows].copy()
+            self._unrelated(rows, near, distance, augment.unrelated_neighbours, generator)
+            features = torch.from_numpy(self.features[near])
+            groups = np.concatenate([near, rows[:, None]], axis=1)
+            neighbour_chunks = torch.from_numpy(self.chunks[near])
+            distance = torch.from_numpy(distance)
+        else:
+            features = torch.zeros(len(rows), 0, cfg.cameras, cfg.feature_dim)
+            groups = rows[:, None]
+            neighbour_chunks = torch.zeros(len(rows), 0, cfg.horizon, cfg.action_dim)
+            distance = torch.zeros(len(rows))
+        prompts = torch.from_numpy(self.prompts[rows][:, None].repeat(groups.shape[1], 1))
+        if augment.wrong_prompt > 0:
+            self._wrong_prompts(rows, prompts, augment.wrong_prompt, generator)
+        targets_list = (
+            [[*t[: cfg.max_action_tokens - 1], cfg.eos_id] for t in (self.tokens[r] for r in rows)]
+            if tokens
+            else [[] for _ in rows]
         )
-
-    def _copies(self, neighbour_tokens: list[list[int]], query: list[int]) -> list[int] | None:
-        if not neighbour_tokens or self.eos_id is None:
-            return None
-        return aligned_copies(self.tokenizer, neighbour_tokens[0], query, self.eos_id)
+        query_len = max(len(t) for t in targets_list) if tokens else 1
+        query_actions = pad_tokens(
+            [[cfg.bos_id, *t[:-1]] for t in targets_list], query_len, cfg.pad_id
+        )
+        targets = pad_tokens(targets_list, query_len, cfg.pad_id)
+        copies = (
+            pad_tokens(
+                [
+                    self._aligned_copies(int(n), self.tokens[r])
+                    for n, r in zip(near[:, 0], rows, strict=True)
+                ],
+                query_len,
+                cfg.eos_id,
+            )
+            if tokens and k and self.copy_tables is not None
+            else torch.full_like(targets, cfg.eos_id)
+        )
+        context = Context(
+            query_images=images,
+            neighbour_features=features,
+            prompts=prompts,
+            states=torch.from_numpy(self.states[groups]),
+            neighbour_chunks=neighbour_chunks,
+            query_actions=query_actions,
+        )
+        return Batch(
+            context,
+            targets,
+            targets == cfg.pad_id,
+            copies,
+            distance,
+            torch.from_numpy(self.chunks[rows]),
+        )

@@ -1,17 +1,21 @@
 """Batched prediction from a checkpoint: the pipeline a policy runs, one named step each.
 
-    normalise state -> prompt inputs (cached) -> neighbours' chunks to FAST tokens
-    -> transformer with KV-cache greedy decoding under FAST's length grammar
-       (+ interpolation, aligned by coefficient) -> FAST decode
+    query frames -> the front end's input size -> normalise state -> prompt inputs (cached)
+    -> context with the neighbours' stored features, states and chunks
+    -> head "chunk": one pass, the regressed chunk, REGENT's interpolation in action space
+       head "tokens": greedy FAST decoding under the length grammar, RICL's interpolation
+       layer on the nearest neighbour's aligned tokens, FAST decode
     -> unnormalise actions
 
-Inputs are duck-typed (anything with the attributes below), so the server can
-pass its own Query / Neighbour objects without this package importing the server.
+Inputs are duck-typed (anything with the attributes below), so the server can pass
+its own Query / Neighbour objects without this package importing the server.
 """
 
 from __future__ import annotations
 
 import logging
+from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -19,17 +23,23 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from model.batch import Sample, collate
-from model.checkpoint import Checkpoint, load_checkpoint
+from model.batch import pad_tokens
+from model.checkpoint import Checkpoint, checkpoint_id, load_checkpoint
 from model.decoding import ActionGrammar, copy_table
 from model.interpolation import interpolation_weight
+from model.model import Context
 from model.text import prompt_inputs
+from model.vision import prepare_images
 
 log = logging.getLogger(__name__)
 
+HEADS = ("tokens", "chunk")
+PROMPT_CACHE_SIZE = 256  # prompts kept embedded (least recently used dropped)
+ENCODE_BATCH = 64
+
 
 class QueryLike(Protocol):
-    features: np.ndarray  # (3, tokens, dim) float32
+    images: Sequence[np.ndarray]  # top, side, wrist: (H, W, 3) uint8, any size
     state: np.ndarray  # (8,)
     prompt: str
 
@@ -38,97 +48,145 @@ class NeighbourLike(Protocol):
     distance: float
     actions: np.ndarray  # (horizon, 8) raw chunk from the neighbour's step
     state: np.ndarray  # (8,)
-    features: np.ndarray  # (3, tokens, dim)
+    policy_features: np.ndarray | None  # (cameras, feature_dim), from encode_steps
     prompt: str
 
 
 @dataclass
 class Prediction:
     actions: np.ndarray  # (horizon, 8) float32, unnormalised
-    tokens: list[int]  # the FAST tokens decoded (EOS excluded)
+    head: str  # "tokens" or "chunk"
+    tokens: list[int]  # the FAST tokens decoded (EOS excluded); empty for the chunk head
     decode_ok: bool
     decode_problem: str  # empty when decode_ok
     interpolation_weight: float  # w of the nearest neighbour; 0.0 without the layer
     nearest_distance: float | None
+    # How far the network's own output is from replaying the nearest neighbour: the share
+    # of decoded tokens where its argmax differs from the copy (tokens head), or the mean
+    # absolute difference of the normalised chunks (chunk head). None without neighbours.
+    differs_from_neighbour: float | None
 
 
 class Predictor:
-    def __init__(self, ckpt: Checkpoint, interpolation_lambda: float | None = None) -> None:
+    def __init__(
+        self,
+        ckpt: Checkpoint,
+        interpolation_lambda: float | None = None,
+        head: str | None = None,
+    ) -> None:
         if interpolation_lambda is not None and interpolation_lambda <= 0:
             raise ValueError(f"interpolation_lambda must be positive, got {interpolation_lambda}")
+        self.head = head or ckpt.meta.serve_head
+        if self.head not in HEADS:
+            raise ValueError(f"unknown action head {self.head!r}; use one of {HEADS}")
         self.ckpt = ckpt
         self._lambda_override = interpolation_lambda
         self.config = ckpt.config
         self.model = ckpt.model.eval()
-        self._prompt_cache: dict[str, np.ndarray] = {}
+        self._prompt_cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self.grammar = ActionGrammar.for_tokenizer(ckpt.tokenizer, ckpt.config)
+        weights = checkpoint_id(ckpt.path) if ckpt.path else "unsaved"
+        self.encoder_id = f"front-end:{weights}@{self.config.image_size}"
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path) -> Predictor:
-        return cls(load_checkpoint(path))
+    def from_checkpoint(cls, path: str | Path, head: str | None = None) -> Predictor:
+        return cls(load_checkpoint(path), head=head)
 
     @property
     def horizon(self) -> int:
         return self.ckpt.meta.horizon
+
+    @property
+    def interpolation_lambda(self) -> float:
+        """The override, else the checkpoint's serving lambda, else its training lambda."""
+        for lam in (self._lambda_override, self.ckpt.meta.serve_lambda):
+            if lam is not None:
+                return lam
+        return self.config.interpolation_lambda
+
+    @property
+    def interpolates(self) -> bool:
+        return bool(self.config.interpolation and self.config.num_neighbours)
+
+    # --- the store's per-step features ----------------------------------------------
+
+    @torch.inference_mode()
+    def encode_steps(self, images: list[np.ndarray]) -> np.ndarray:
+        """Per camera (T, H, W, 3) frames -> (T, cameras, feature_dim) float16 (StepEncoder)."""
+        prepared = prepare_images(images, self.config.image_size)
+        out = [
+            self.model.encode_images(torch.from_numpy(prepared[i : i + ENCODE_BATCH]))
+            for i in range(0, len(prepared), ENCODE_BATCH)
+        ]
+        return torch.cat(out).numpy().astype(np.float16)
+
+    # --- one batch of queries -----------------------------------------------------------
 
     def _prompts(self, prompts: list[str]) -> list[np.ndarray]:
         missing = sorted({p for p in prompts if p not in self._prompt_cache})
         if missing:
             values = prompt_inputs(missing, self.config.prompt_encoder, self.ckpt.words)
             self._prompt_cache.update(zip(missing, values, strict=True))
+        for p in prompts:
+            self._prompt_cache.move_to_end(p)
+        while len(self._prompt_cache) > PROMPT_CACHE_SIZE:
+            self._prompt_cache.popitem(last=False)
         return [self._prompt_cache[p] for p in prompts]
 
-    def _check_features(self, features: np.ndarray, what: str) -> np.ndarray:
-        cfg = self.config
-        wanted = (cfg.cameras, cfg.image_tokens, cfg.image_token_dim)
-        if features.shape != wanted:
-            raise ValueError(
-                f"{what} features have shape {features.shape}, the checkpoint "
-                f"wants {wanted} ({self.ckpt.meta.encoder_id})"
-            )
-        return features
-
-    @property
-    def interpolation_lambda(self) -> float:
-        """The override, else the checkpoint's calibrated lambda, else its training lambda."""
-        for lam in (self._lambda_override, self.ckpt.meta.serve_lambda):
-            if lam is not None:
-                return lam
-        return self.config.interpolation_lambda
-
-    def _neighbour_tokens(self, neighbour: NeighbourLike) -> list[int]:
+    def _neighbour_chunk(self, neighbour: NeighbourLike) -> np.ndarray:
         actions = np.asarray(neighbour.actions, dtype=np.float32)
-        if actions.shape != (self.horizon, self.ckpt.tokenizer.dim):
+        if actions.shape != (self.horizon, self.config.action_dim):
             raise ValueError(
                 f"a neighbour's action chunk is {actions.shape}, the model "
-                f"reads ({self.horizon}, {self.ckpt.tokenizer.dim})"
+                f"reads ({self.horizon}, {self.config.action_dim})"
             )
-        return self.ckpt.tokenizer.encode(self.ckpt.norm.actions.normalize(actions))
+        return self.ckpt.norm.actions.normalize(actions)
 
-    def _sample(self, query: QueryLike, found: list[NeighbourLike]) -> Sample:
-        k = self.config.num_neighbours
-        if k and not found:
-            raise ValueError("the RICL policy needs at least one demo step in the task")
-        used = list(found[:k]) + [found[:k][-1]] * max(0, k - len(found)) if k else []
-        groups = [*used, query]
-        prompts = self._prompts([g.prompt for g in groups])
-        features = np.stack(
-            [self._check_features(np.asarray(g.features, np.float32), "image") for g in groups]
+    def _neighbour_features(self, neighbour: NeighbourLike) -> np.ndarray:
+        cfg = self.config
+        wanted = (cfg.cameras, cfg.feature_dim)
+        features = neighbour.policy_features
+        if features is None or np.shape(features) != wanted:
+            raise ValueError(
+                f"a retrieved step has policy features of shape {np.shape(features)}, the "
+                f"checkpoint wants {wanted}; the store must embed demos with this "
+                "checkpoint's front end (Predictor.encode_steps)"
+            )
+        return np.asarray(features, np.float32)
+
+    def _context(
+        self, queries: list[QueryLike], neighbours: list[list[NeighbourLike]]
+    ) -> tuple[Context, list[list[NeighbourLike]]]:
+        cfg, k = self.config, self.config.num_neighbours
+        used = []
+        for found in neighbours:
+            if k and not found:
+                raise ValueError("the RICL policy needs at least one demo step in the task")
+            used.append(list(found[:k]) + [found[:k][-1]] * max(0, k - len(found)) if k else [])
+        images = np.stack(
+            [prepare_images([im[None] for im in q.images], cfg.image_size)[0] for q in queries]
         )
-        states = self.ckpt.norm.state.normalize(np.stack([np.asarray(g.state) for g in groups]))
-        tokens = [self._neighbour_tokens(n) for n in used]
-        return Sample(
-            features,
-            np.stack(prompts),
-            states,
-            tokens,
-            float(used[0].distance) if used else 0.0,
-            copy_tokens=(
-                copy_table(self.ckpt.tokenizer, tokens[0], self.config.eos_id).tolist()
-                if tokens and self.config.interpolation
-                else None
-            ),
+        groups = [[*u, q] for u, q in zip(used, queries, strict=True)]
+        prompts = np.stack([np.stack(self._prompts([g.prompt for g in grp])) for grp in groups])
+        states = np.stack(
+            [self.ckpt.norm.state.normalize(np.stack([g.state for g in grp])) for grp in groups]
         )
+        shape = (len(queries), k)
+        features = np.stack([[self._neighbour_features(n) for n in u] for u in used]) if k else (
+            np.zeros((*shape, cfg.cameras, cfg.feature_dim), np.float32)
+        )  # fmt: skip
+        chunks = np.stack([[self._neighbour_chunk(n) for n in u] for u in used]) if k else (
+            np.zeros((*shape, cfg.horizon, cfg.action_dim), np.float32)
+        )  # fmt: skip
+        context = Context(
+            query_images=torch.from_numpy(images),
+            neighbour_features=torch.from_numpy(features),
+            prompts=torch.from_numpy(prompts),
+            states=torch.from_numpy(states.astype(np.float32)),
+            neighbour_chunks=torch.from_numpy(chunks.astype(np.float32)),
+            query_actions=torch.full((len(queries), 1), cfg.bos_id, dtype=torch.long),
+        )
+        return context, used
 
     @torch.inference_mode()
     def predict(
@@ -139,29 +197,71 @@ class Predictor:
             raise ValueError(f"{len(queries)} queries but {len(neighbours)} neighbour lists")
         if not queries:
             return []
-        cfg = self.config
-        samples = [self._sample(q, n) for q, n in zip(queries, neighbours, strict=True)]
-        batch = collate(samples, cfg, training=False)
-        interpolate = cfg.interpolation and cfg.num_neighbours > 0
+        context, used = self._context(queries, neighbours)
+        distances = np.array([u[0].distance if u else 0.0 for u in used], dtype=np.float32)
         weights = (
-            interpolation_weight(
-                batch.distance.numpy(), self.ckpt.meta.d_max, self.interpolation_lambda
-            )
-            if interpolate
-            else np.zeros(len(samples), dtype=np.float32)
+            interpolation_weight(distances, self.ckpt.meta.d_max or 1.0, self.interpolation_lambda)
+            if self.interpolates
+            else np.zeros(len(queries), dtype=np.float32)
         )
-        tokens = self.model.generate(
-            batch.context,
-            batch.copy_tokens if interpolate else None,
-            torch.from_numpy(weights) if interpolate else None,
+        nearest = [float(u[0].distance) if u else None for u in used]
+        if self.head == "chunk":
+            return self._predict_chunks(context, weights, nearest)
+        return self._predict_tokens(context, used, weights, nearest)
+
+    def _predict_chunks(
+        self, context: Context, weights: np.ndarray, nearest: list[float | None]
+    ) -> list[Prediction]:
+        network = self.model.predict_chunk(context).numpy()
+        results = []
+        for i, chunk in enumerate(network):
+            differs = None
+            if self.config.num_neighbours:
+                neighbour = context.neighbour_chunks[i, 0].numpy()
+                differs = float(np.abs(chunk - neighbour).mean())
+                chunk = weights[i] * neighbour + (1 - weights[i]) * chunk
+            actions = self.ckpt.norm.actions.unnormalize(np.clip(chunk, -1.0, 1.0))
+            results.append(
+                Prediction(actions, "chunk", [], True, "", float(weights[i]), nearest[i], differs)
+            )
+        return results
+
+    def _predict_tokens(
+        self,
+        context: Context,
+        used: list[list[NeighbourLike]],
+        weights: np.ndarray,
+        nearest: list[float | None],
+    ) -> list[Prediction]:
+        cfg, tokenizer = self.config, self.ckpt.tokenizer
+        tables = None
+        if self.interpolates:
+            rows = [
+                copy_table(tokenizer, tokenizer.encode(c), cfg.eos_id).tolist()
+                for c in context.neighbour_chunks[:, 0].numpy()
+            ]
+            tables = pad_tokens(rows, max(len(r) for r in rows), cfg.eos_id)
+        decoded = self.model.generate(
+            context,
+            tables,
+            torch.from_numpy(weights) if tables is not None else None,
             self.grammar,
         )
         return [
-            self._finish(row.tolist(), float(w), s.nearest_distance if cfg.num_neighbours else None)
-            for row, w, s in zip(tokens, weights, samples, strict=True)
+            self._finish(
+                row.tolist(),
+                float(w),
+                distance,
+                float(differs) if cfg.num_neighbours else None,
+            )
+            for row, w, distance, differs in zip(
+                decoded.tokens, weights, nearest, decoded.differs_from_copy, strict=True
+            )
         ]
 
-    def _finish(self, row: list[int], weight: float, distance: float | None) -> Prediction:
+    def _finish(
+        self, row: list[int], weight: float, distance: float | None, differs: float | None
+    ) -> Prediction:
         cfg = self.config
         ended = cfg.eos_id in row
         tokens = row[: row.index(cfg.eos_id)] if ended else row
@@ -176,4 +276,6 @@ class Predictor:
         if problem:
             log.warning("FAST decoding repaired a malformed action sequence: %s", problem)
         actions = self.ckpt.norm.actions.unnormalize(np.clip(decoded.chunk, -1.0, 1.0))
-        return Prediction(actions, tokens, not problem, problem, weight, distance)
+        return Prediction(
+            actions, "tokens", tokens, not problem, problem, weight, distance, differs
+        )

@@ -1,20 +1,29 @@
-"""The RICL-VLA network: a small decoder-only transformer over retrieved groups + the query.
+"""The RICL-VLA network: a learned visual front end and a small transformer over retrieved
+groups + the query, with two action heads.
 
-Context (``G = num_neighbours + 1`` groups, nearest neighbour first, query last)::
+Context (``K = num_neighbours`` retrieved groups, nearest first, then the query)::
 
-    group g: [top] [side] [wrist] [prompt] [state] [BOS] a_1 ... a_n [EOS] (retrieved groups)
-    query  : [top] [side] [wrist] [prompt] [state] [BOS] -> predicts a_1 ... a_n [EOS]
+    neighbour k: [top] [side] [wrist] [prompt] [state] [chunk]
+    query      : [top] [side] [wrist] [prompt] [state] [BOS] -> a_1 ... a_n [EOS]
 
-One token per camera (its frozen encoder tokens flattened and projected), one for
-the prompt, one for the normalised state, then FAST action tokens. Attention, as
-in RICL: bidirectional within a group's prefix, causal over its action tokens,
-causal across groups (a group sees every earlier group whole). Padding keys are
-masked. Positions are learned: a slot embedding (prefix slot or action index)
-plus a group embedding (neighbour rank, or query).
+A camera token is the projection of the front end's features of that image
+(model.vision: keypoints + channel means); the query's come from its pixels, a
+neighbour's from its stored features. A neighbour's whole 15-step action chunk is one
+token (its normalised values, projected); RICL spells it as ~35 FAST tokens, which
+made a 4-neighbour context ~300 tokens and training 5x slower than the base here.
+The nearest neighbour's FAST tokens still drive the action interpolation layer.
 
-Vocabulary: FAST BPE ids ``0 .. action_vocab-1``, then PAD, BOS, EOS. The model
-never predicts PAD or BOS. Loss is on the query's action tokens only. The base VLA
-is this network with ``num_neighbours = 0``.
+Attention: every prefix token (all groups, the query's prefix) sees every other one;
+the query's action tokens, from BOS on, are causal over themselves and see the whole
+prefix. No padding is ever attended to: prefixes have a fixed length and action
+sequences are padded on the right, behind the causal mask.
+
+Heads, both read from the query:
+* ``tokens``: FAST tokens, autoregressive (the paper's π0-FAST head; the output
+  embedding is tied to the input one, as in nanoGPT);
+* ``chunk``: the whole normalised chunk regressed from BOS's hidden state in one pass.
+
+The base VLA is this network with ``num_neighbours = 0``.
 """
 
 from __future__ import annotations
@@ -28,20 +37,26 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from model.interpolation import interpolated_probs
+from model.vision import VisualFrontEnd
 
 if TYPE_CHECKING:
     from model.decoding import ActionGrammar
 
 PREFIX_SLOTS = 5  # 3 cameras, prompt, state
+CHUNK_SLOT = PREFIX_SLOTS  # a neighbour's action chunk
+BOS_SLOT = PREFIX_SLOTS + 1  # the query's BOS; its action tokens follow
 
 
 @dataclass
 class RiclConfig:
     num_neighbours: int = 4  # retrieved groups in context; 0 = the base VLA
     cameras: int = 3
-    image_tokens: int = 4  # encoder tokens per image (flattened into one context token)
-    image_token_dim: int = 1280
+    image_size: int = 96  # the front end's input side, per camera
+    conv_width: int = 32
+    keypoints: int = 32  # spatial-softmax keypoints per camera
     state_dim: int = 8
+    action_dim: int = 8
+    horizon: int = 15
     prompt_encoder: str = "minilm"  # "minilm" (frozen, 384-d input) or "learned" (word ids)
     prompt_dim: int = 384  # width of a minilm prompt embedding
     prompt_vocab: int = 0  # learned: number of word ids
@@ -70,15 +85,29 @@ class RiclConfig:
     def vocab_size(self) -> int:
         return self.action_vocab + 3
 
+    @property
+    def feature_dim(self) -> int:
+        """Width of one camera's front-end features (what a store caches per image)."""
+        return 2 * self.keypoints + 2 * self.conv_width
+
+
+@dataclass
+class Decoded:
+    tokens: torch.Tensor  # (B, max_action_tokens) ids; everything after the first EOS is EOS
+    # (B,) share of the decoded tokens where the network's own choice (argmax of its
+    # masked logits) differs from the neighbour's copy; 0 without a copy table
+    differs_from_copy: torch.Tensor
+
 
 @dataclass
 class Context:
-    """One batch of contexts; G = num_neighbours + 1 groups, the query last."""
+    """One batch of contexts: B queries, each with K retrieved groups."""
 
-    images: torch.Tensor  # (B, G, cameras, image_tokens, image_token_dim) float
-    prompts: torch.Tensor  # (B, G, prompt_dim) float, or (B, G, words) long for "learned"
-    states: torch.Tensor  # (B, G, state_dim) float, normalised
-    neighbour_actions: torch.Tensor  # (B, K, La) long: BOS, tokens, EOS, PAD...
+    query_images: torch.Tensor  # (B, cameras, S, S, 3) uint8
+    neighbour_features: torch.Tensor  # (B, K, cameras, feature_dim) front-end features
+    prompts: torch.Tensor  # (B, K + 1, prompt_dim) float, or (B, K + 1, words) long; query last
+    states: torch.Tensor  # (B, K + 1, state_dim) normalised; query last
+    neighbour_chunks: torch.Tensor  # (B, K, horizon, action_dim) normalised
     query_actions: torch.Tensor  # (B, Lq) long: BOS, tokens so far (PAD past the end)
 
 
@@ -108,14 +137,14 @@ class SelfAttention(nn.Module):
     def forward(
         self, x: torch.Tensor, allowed: torch.Tensor | None, cache: LayerCache | None = None
     ) -> torch.Tensor:
-        """allowed: (B, L, T) attention mask, or None to attend to every key."""
+        """allowed: (L, T) attention mask, or None to attend to every key."""
         batch, length, width = x.shape
         q, k, v = self.qkv(x).split(width, dim=2)
         q, k, v = (t.view(batch, length, self.n_heads, -1).transpose(1, 2) for t in (q, k, v))
         if cache is not None:
-            k, v = cache.append(k, v)
-        mask = None if allowed is None else allowed[:, None]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+            k, v = cache.append(k.to(cache.k.dtype), v.to(cache.v.dtype))
+            q = q.to(k.dtype)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
         return self.proj(y.transpose(1, 2).reshape(batch, length, width))
 
 
@@ -142,7 +171,8 @@ class RiclTransformer(nn.Module):
         super().__init__()
         self.config = config
         d = config.d_model
-        self.image_proj = nn.Linear(config.image_tokens * config.image_token_dim, d)
+        self.front_end = VisualFrontEnd(config.cameras, config.conv_width, config.keypoints)
+        self.image_proj = nn.Linear(config.feature_dim, d)
         self.camera_emb = nn.Parameter(torch.zeros(config.cameras, d))
         if config.prompt_encoder == "minilm":
             self.prompt_proj: nn.Module = nn.Linear(config.prompt_dim, d)
@@ -153,13 +183,18 @@ class RiclTransformer(nn.Module):
         else:
             raise ValueError(f"unknown prompt_encoder {config.prompt_encoder!r}")
         self.state_proj = nn.Linear(config.state_dim, d)
+        chunk_values = config.horizon * config.action_dim
+        self.chunk_proj = nn.Linear(chunk_values, d)
         self.token_emb = nn.Embedding(config.vocab_size, d)
-        self.slot_emb = nn.Embedding(PREFIX_SLOTS + config.max_action_tokens + 1, d)
+        self.slot_emb = nn.Embedding(BOS_SLOT + config.max_action_tokens, d)
         self.group_emb = nn.Embedding(config.num_neighbours + 1, d)
         self.blocks = nn.ModuleList(Block(config) for _ in range(config.n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, config.vocab_size, bias=False)
         self.head.weight = self.token_emb.weight  # tied, as in nanoGPT
+        self.chunk_head = nn.Sequential(
+            nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, chunk_values)
+        )
         never = torch.zeros(config.vocab_size)
         never[[config.pad_id, config.bos_id]] = float("-inf")
         self.register_buffer("never_predicted", never, persistent=False)
@@ -173,13 +208,16 @@ class RiclTransformer(nn.Module):
 
     # --- context embedding -----------------------------------------------------
 
+    def encode_images(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, cameras, S, S, 3) uint8 -> (N, cameras, feature_dim): what a store caches."""
+        return self.front_end(images)
+
     def _prefix(
-        self, images: torch.Tensor, prompts: torch.Tensor, states: torch.Tensor
+        self, camera_features: torch.Tensor, prompts: torch.Tensor, states: torch.Tensor
     ) -> torch.Tensor:
-        """(B, G, ...) inputs -> (B, G, PREFIX_SLOTS, d) tokens."""
-        batch, groups = images.shape[:2]
-        cams = self.image_proj(images.reshape(batch, groups, self.config.cameras, -1).float())
-        cams = cams + self.camera_emb
+        """(B, G, cameras, F), (B, G, ...), (B, G, state) -> (B, G, PREFIX_SLOTS, d)."""
+        batch, groups = camera_features.shape[:2]
+        cams = self.image_proj(camera_features.float()) + self.camera_emb
         if self.config.prompt_encoder == "learned":
             prompt = self.prompt_proj(prompts.reshape(batch * groups, -1))
             prompt = prompt.view(batch, groups, 1, -1)
@@ -188,61 +226,45 @@ class RiclTransformer(nn.Module):
         state = self.state_proj(states.float())[:, :, None]
         return torch.cat([cams, prompt, state], dim=2)
 
-    def _layout(
-        self,
-        neighbour_len: int,
-        query_len: int,
-        device: torch.device,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Per position of the flattened context: group id, slot id, is-action flag."""
+    def _positions(self, query_len: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Group and slot id of every position of the flattened context."""
         k = self.config.num_neighbours
-        group_len = PREFIX_SLOTS + neighbour_len
-        groups = [torch.full((group_len,), g) for g in range(k)]
-        groups.append(torch.full((PREFIX_SLOTS + query_len,), k))
-        slots = [torch.arange(group_len)] * k + [torch.arange(PREFIX_SLOTS + query_len)]
-        group = torch.cat(groups).to(device)
-        slot = torch.cat(slots).to(device)
-        return group, slot, slot >= PREFIX_SLOTS
+        neighbour_slots = torch.arange(CHUNK_SLOT + 1).repeat(k)
+        neighbour_groups = torch.arange(k).repeat_interleave(CHUNK_SLOT + 1)
+        query_slots = torch.cat([torch.arange(PREFIX_SLOTS), BOS_SLOT + torch.arange(query_len)])
+        slot = torch.cat([neighbour_slots, query_slots]).to(device)
+        group = torch.cat([neighbour_groups, torch.full((len(query_slots),), k)]).to(device)
+        return group, slot
 
-    def embed(self, ctx: Context) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Context -> (x (B, T, d), valid (B, T), group (T,), slot (T,))."""
-        k, cfg = self.config.num_neighbours, self.config
-        prefix = self._prefix(ctx.images, ctx.prompts, ctx.states)  # (B, G, 5, d)
-        batch = prefix.shape[0]
-        neighbour_len = ctx.neighbour_actions.shape[-1] if k else 0
+    def embed(self, ctx: Context) -> torch.Tensor:
+        """Context -> (B, T, d): K groups of CHUNK_SLOT + 1 tokens, then the query."""
+        cfg, k = self.config, self.config.num_neighbours
         query_len = ctx.query_actions.shape[-1]
-        if query_len > cfg.max_action_tokens or neighbour_len > cfg.max_action_tokens + 1:
+        if query_len > cfg.max_action_tokens:
             raise ValueError(
-                f"action sequences longer than max_action_tokens "
-                f"({cfg.max_action_tokens}): {query_len}, {neighbour_len}"
+                f"action sequence of {query_len} tokens; max_action_tokens is "
+                f"{cfg.max_action_tokens}"
             )
-        parts, valid = [], []
-        for g in range(k):
-            actions = ctx.neighbour_actions[:, g]
-            parts += [prefix[:, g], self.token_emb(actions)]
-            valid += [torch.ones(batch, PREFIX_SLOTS, dtype=torch.bool), actions != cfg.pad_id]
+        query_features = self.front_end(ctx.query_images)[:, None]
+        features = torch.cat([ctx.neighbour_features.to(query_features.dtype), query_features], 1)
+        prefix = self._prefix(features, ctx.prompts, ctx.states)  # (B, K + 1, 5, d)
+        batch = prefix.shape[0]
+        parts = []
+        if k:
+            chunks = self.chunk_proj(ctx.neighbour_chunks.flatten(2).float())[:, :, None]
+            parts.append(
+                torch.cat([prefix[:, :k], chunks], dim=2).reshape(batch, -1, prefix.shape[-1])
+            )
         parts += [prefix[:, k], self.token_emb(ctx.query_actions)]
-        valid += [
-            torch.ones(batch, PREFIX_SLOTS, dtype=torch.bool),
-            ctx.query_actions != cfg.pad_id,
-        ]
-        group, slot, _ = self._layout(neighbour_len, query_len, prefix.device)
-        x = torch.cat(parts, dim=1) + self.slot_emb(slot) + self.group_emb(group)
-        return x, torch.cat(valid, dim=1).to(prefix.device), group, slot
+        group, slot = self._positions(query_len, prefix.device)
+        return torch.cat(parts, dim=1) + self.slot_emb(slot) + self.group_emb(group)
 
-    @staticmethod
-    def attention_mask(
-        valid: torch.Tensor,
-        group: torch.Tensor,
-        slot: torch.Tensor,
-    ) -> torch.Tensor:
-        """(B, T, T) True where query position i may attend to key position j."""
-        action = slot >= PREFIX_SLOTS
-        earlier_group = group[None, :] < group[:, None]
-        same_group = group[None, :] == group[:, None]
-        causal_in_group = ~action[None, :] | (action[:, None] & (slot[None, :] <= slot[:, None]))
-        allowed = (earlier_group | (same_group & causal_in_group))[None] & valid[:, None, :]
-        return allowed | torch.eye(len(group), dtype=torch.bool, device=valid.device)[None]
+    def attention_mask(self, query_len: int, device: torch.device) -> torch.Tensor:
+        """(T, T) True where position i may attend to key j (the same for every context)."""
+        _, slot = self._positions(query_len, device)
+        action = slot >= BOS_SLOT
+        causal = slot[None, :] <= slot[:, None]
+        return ~action[None, :] | (action[:, None] & action[None, :] & causal)
 
     # --- forward / decoding ------------------------------------------------------
 
@@ -256,12 +278,23 @@ class RiclTransformer(nn.Module):
     def logits_of(self, hidden: torch.Tensor) -> torch.Tensor:
         return self.head(hidden) + self.never_predicted
 
-    def forward(self, ctx: Context) -> torch.Tensor:
-        """Logits (B, Lq, vocab) for the query's next action tokens (one per query input)."""
-        x, valid, group, slot = self.embed(ctx)
-        hidden = self._run(x, self.attention_mask(valid, group, slot))
+    def chunk_of(self, bos_hidden: torch.Tensor) -> torch.Tensor:
+        """(B, d) hidden state at BOS -> (B, horizon, action_dim) normalised chunk."""
+        cfg = self.config
+        return self.chunk_head(bos_hidden).float().view(-1, cfg.horizon, cfg.action_dim)
+
+    def forward(self, ctx: Context) -> tuple[torch.Tensor, torch.Tensor]:
+        """Token logits (B, Lq, vocab) for the query's next tokens, and the regressed chunk."""
         query_len = ctx.query_actions.shape[-1]
-        return self.logits_of(hidden[:, -query_len:])
+        x = self.embed(ctx)
+        hidden = self._run(x, self.attention_mask(query_len, x.device))[:, -query_len:]
+        return self.logits_of(hidden).float(), self.chunk_of(hidden[:, 0])
+
+    @torch.no_grad()
+    def predict_chunk(self, ctx: Context) -> torch.Tensor:
+        """The chunk head alone: one pass over the context with just BOS as the query's actions."""
+        x = self.embed(ctx)
+        return self.chunk_of(self._run(x, self.attention_mask(1, x.device))[:, -1])
 
     @torch.no_grad()
     def generate(
@@ -270,54 +303,50 @@ class RiclTransformer(nn.Module):
         copy_table: torch.Tensor | None = None,
         weight: torch.Tensor | None = None,
         grammar: ActionGrammar | None = None,
-    ) -> torch.Tensor:
-        """Greedy decoding with a key/value cache; ``ctx.query_actions`` must be just BOS.
+    ) -> Decoded:
+        """Greedy token decoding with a key/value cache; ``ctx.query_actions`` must be just BOS.
 
         copy_table (B, U): entry u is the nearest neighbour's token once u units of the
         chunk are decoded (model.decoding); weight (B,): interpolation weights; both None
         decodes the network alone. A unit is a coefficient under ``grammar``, which also
         masks tokens that would not end in a whole chunk; without it a unit is a token.
-        Returns (B, max_action_tokens) token ids; everything after the first EOS is EOS.
         """
         cfg = self.config
-        x, valid, group, slot = self.embed(ctx)
+        x = self.embed(ctx)
         batch = x.shape[0]
-        if batch == 1:  # one context: drop its padding, then decoding needs no mask at all
-            keep = valid[0]
-            x, valid, group, slot = x[:, keep], valid[:, keep], group[keep], slot[keep]
         head_dim = cfg.d_model // cfg.n_heads
         cache = [
             LayerCache(batch, cfg.n_heads, x.shape[1] + cfg.max_action_tokens, head_dim)
             for _ in self.blocks
         ]
-        last = self._run(x, self.attention_mask(valid, group, slot), cache)[:, -1:]
+        last = self._run(x, self.attention_mask(1, x.device), cache)[:, -1:]
         out = torch.full((batch, cfg.max_action_tokens), cfg.eos_id, dtype=torch.long)
         finished = torch.zeros(batch, dtype=torch.bool)
         consumed = torch.zeros(batch, dtype=torch.long)
         rows = torch.arange(batch)
-        query_slot = PREFIX_SLOTS + 1  # the BOS is at slot PREFIX_SLOTS
         query_group = self.group_emb.weight[cfg.num_neighbours]
+        differs = torch.zeros(batch)
+        decoded = torch.zeros(batch)
         for t in range(cfg.max_action_tokens):
-            logits = self.logits_of(last[:, 0])
+            logits = self.logits_of(last[:, 0]).float()
             if grammar is not None:
                 allowed = grammar.allowed(consumed, cfg.max_action_tokens - t)
                 logits = logits.masked_fill(~allowed, float("-inf"))
+            token = logits.argmax(-1)
             if copy_table is not None and weight is not None:
                 copy = copy_table[rows, consumed.clamp(max=copy_table.shape[1] - 1)]
+                differs += ((token != copy) & ~finished).float()
                 token = interpolated_probs(logits[:, None], copy[:, None], weight)[:, 0].argmax(-1)
-            else:
-                token = logits.argmax(-1)
+            decoded += (~finished).float()
             token = torch.where(finished, torch.full_like(token, cfg.eos_id), token)
             out[:, t] = token
             finished |= token == cfg.eos_id
             consumed = grammar.advance(consumed, token) if grammar is not None else consumed + 1
             if bool(finished.all()) or t + 1 == cfg.max_action_tokens:
                 break
-            step = self.token_emb(token) + self.slot_emb.weight[query_slot + t] + query_group
-            valid = torch.cat([valid, torch.ones_like(valid[:, :1])], dim=1)
-            allowed_keys = None if batch == 1 else valid[:, None, :]
-            last = self._run(step[:, None], allowed_keys, cache)
-        return out
+            step = self.token_emb(token) + self.slot_emb.weight[BOS_SLOT + 1 + t] + query_group
+            last = self._run(step[:, None], None, cache)
+        return Decoded(out, differs / decoded.clamp(min=1))
 
 
 def _init_weights(module: nn.Module) -> None:

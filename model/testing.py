@@ -1,4 +1,5 @@
-"""Test doubles: a tiny image encoder and synthetic demo folders in the collect layout.
+"""Test doubles: a tiny image encoder, synthetic demo folders in the collect layout, and
+random network inputs.
 
 For unit tests and smoke runs that must take seconds on a CPU; no weights needed.
 """
@@ -9,8 +10,11 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from model.batch import pad_tokens
 from model.data import ACTIONS_KEY, IMAGE_KEYS, STATE_KEY
+from model.model import Context, RiclConfig
 
 
 class TinyEncoder:
@@ -99,3 +103,35 @@ def write_synthetic_demos(
             arrays[ACTIONS_KEY] = actions
             np.savez_compressed(task_dir / f"demo_{demo:04d}.npz", **arrays)
     return root
+
+
+def random_context(
+    config: RiclConfig,
+    rng: np.random.Generator,
+    batch: int,
+    query_tokens: list[list[int]] | None = None,
+) -> Context:
+    """Random inputs of the right shapes; the query's actions are BOS + ``query_tokens[i]``
+    (PAD-padded), or just BOS."""
+    k, side = config.num_neighbours, config.image_size
+    rows = (
+        [[config.bos_id, *t] for t in query_tokens] if query_tokens else [[config.bos_id]] * batch
+    )
+    return Context(
+        query_images=torch.from_numpy(
+            rng.integers(0, 256, (batch, config.cameras, side, side, 3), dtype=np.uint8)
+        ),
+        neighbour_features=torch.from_numpy(
+            rng.normal(size=(batch, k, config.cameras, config.feature_dim)).astype(np.float32)
+        ),
+        prompts=torch.from_numpy(
+            rng.normal(size=(batch, k + 1, config.prompt_dim)).astype(np.float32)
+        ),
+        states=torch.from_numpy(
+            rng.uniform(-1, 1, (batch, k + 1, config.state_dim)).astype(np.float32)
+        ),
+        neighbour_chunks=torch.from_numpy(
+            rng.uniform(-1, 1, (batch, k, config.horizon, config.action_dim)).astype(np.float32)
+        ),
+        query_actions=pad_tokens(rows, max(len(r) for r in rows), config.pad_id),
+    )

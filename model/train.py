@@ -1,20 +1,19 @@
 """Training: ``prime`` (RICL on many tasks) and ``finetune`` (the same objective on one task).
 
-    python -m model.train prime --demos DIR --out checkpoints/ricl        [--base]
+    python -m model.train prime --demos DIR [DIR ...] --out CKPT  [--base] [--init-from BASE]
     python -m model.train finetune --task-demos DIR/<task> --from CKPT --out CKPT_FT
-    python -m model.train calibrate CKPT --demos DIR      [--queries 320]
+    python -m model.train features --demos DIR          # fill the caches only
+    python -m model.train calibrate CKPT --demos DIR    # the serving lambda, by NLL
+    python -m model.train serve CKPT --head chunk       # serving defaults, weights untouched
 
 Every step of every demo is a query; its neighbours are the nearest steps of the
-other demos of its task. ``--base`` trains the base VLA: the same network with no
-retrieved groups and no interpolation. Deterministic for a seed; ``--resume``
-continues from the last periodic checkpoint (weights in OUT, optimiser and step
-in OUT.train/state.pt) and reproduces an uninterrupted run.
-
-``calibrate`` sets the lambda a checkpoint's interpolation layer serves with: the one
-of a grid with the lowest teacher-forced NLL on the demos given (the training objective
-on steps used as queries, each with its neighbours from the task's other demos). With
-d_max the *largest* nearest-neighbour distance in priming, the paper's lambda = 10 gives
-a typical query w ~ 0.002: the layer hardly acts.
+other demos of its task (model.data). ``--base`` trains the base VLA: the same
+network with no retrieved groups and no interpolation. ``--init-from`` starts from
+another checkpoint's weights where the shapes agree (RICL primes a pretrained VLA:
+the base). The loss is the token head's (interpolated) NLL plus the chunk head's
+L1, each weighted (``--heads`` trains one of them only). Deterministic for a seed;
+``--resume`` continues from the last periodic checkpoint (weights in OUT, optimiser
+and step in OUT.train/state.pt) and reproduces an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -33,10 +32,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.batch import Batch, collate
+from model.batch import Batch
 from model.checkpoint import Checkpoint, CheckpointMeta, load_checkpoint, save_checkpoint
-from model.data import load_demos, step_chunks, training_neighbours
-from model.dataset import TrainingSet
+from model.data import DemoRecord, load_demos, step_chunks, training_neighbours
+from model.dataset import Augment, TrainingSet
 from model.fast import FastTokenizer
 from model.interpolation import interpolated_nll, interpolation_weight_torch, plain_nll
 from model.model import RiclConfig, RiclTransformer
@@ -44,32 +43,65 @@ from model.normalize import NormStats, QuantileStats
 from model.text import WordVocabulary, prompt_encoder_id, prompt_inputs
 from retrieval_store.encoder import ImageEncoder
 
-DEFAULT_CACHE_DIR = Path(".cache/ricl-features")
+DEFAULT_CACHE_DIR = Path(".cache/ricl-demos")
 HORIZON = 15
+HEADS = ("both", "tokens", "chunk")
 
 
 @dataclass
 class TrainConfig:
-    epochs: float = 3.0
-    batch_size: int = 16
+    epochs: float = 10.0
+    batch_size: int = 64
     lr: float = 3e-4
-    min_lr_fraction: float = 0.1
+    min_lr_fraction: float = 0.05
     warmup_steps: int = 300
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     seed: int = 0
     checkpoint_every: int = 500  # optimiser steps
     max_steps: int | None = None  # stop after this many steps; the schedule is unchanged
+    heads: str = "both"  # which heads' losses to train: both, tokens, chunk
+    token_loss_weight: float = 1.0
+    chunk_loss_weight: float = 10.0
+    wrong_prompt: float = 0.0  # model.dataset.Augment
+    unrelated_neighbours: float = 0.0
+    shift: bool = True
+    refresh_every: int = 0  # steps between neighbour-feature refreshes; 0: once per epoch
+    pool_size: int | None = 25  # training retrieval pools (demos per task and pool)
+    bf16: bool = True  # autocast to bfloat16 (AMX on this CPU)
 
 
-def compute_loss(model: RiclTransformer, batch: Batch, d_max: float) -> torch.Tensor:
-    """Loss on the query's action tokens only; interpolated when the model has the layer."""
-    cfg = model.config
-    logits = model(batch.context)
-    if cfg.interpolation and cfg.num_neighbours:
-        weight = interpolation_weight_torch(batch.distance, d_max, cfg.interpolation_lambda)
-        return interpolated_nll(logits, batch.targets, batch.copy_tokens, weight, batch.ignore)
-    return plain_nll(logits, batch.targets, batch.ignore)
+def compute_loss(
+    model: RiclTransformer, batch: Batch, d_max: float, cfg: TrainConfig
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Token NLL (interpolated when the model has the layer) + weighted chunk L1."""
+    mc = model.config
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+        logits, chunk = model(batch.context)
+    interpolate = mc.interpolation and mc.num_neighbours > 0
+    weight = (
+        interpolation_weight_torch(batch.distance, d_max, mc.interpolation_lambda)
+        if interpolate
+        else torch.zeros_like(batch.distance)
+    )
+    parts: dict[str, float] = {}
+    loss = torch.zeros(())
+    if cfg.heads in ("both", "tokens"):
+        token_loss = (
+            interpolated_nll(logits, batch.targets, batch.copy_tokens, weight, batch.ignore)
+            if interpolate
+            else plain_nll(logits, batch.targets, batch.ignore)
+        )
+        loss = loss + cfg.token_loss_weight * token_loss
+        parts["token_nll"] = float(token_loss.detach())
+    if cfg.heads in ("both", "chunk"):
+        nearest = batch.context.neighbour_chunks[:, 0] if mc.num_neighbours else 0.0
+        w = weight[:, None, None]
+        mixed = w * nearest + (1 - w) * chunk  # REGENT's interpolation in action space
+        chunk_loss = (mixed - batch.target_chunks).abs().mean()
+        loss = loss + cfg.chunk_loss_weight * chunk_loss
+        parts["chunk_l1"] = float(chunk_loss.detach())
+    return loss, parts
 
 
 def learning_rate(step: int, total: int, cfg: TrainConfig) -> float:
@@ -93,6 +125,10 @@ def batch_rows(num_rows: int, batch_size: int, seed: int, start_step: int) -> It
 
 def state_dir(out: Path) -> Path:
     return out.with_name(out.name + ".train")
+
+
+def _refresh_every(steps_per_epoch: int, cfg: TrainConfig) -> int:
+    return cfg.refresh_every or steps_per_epoch
 
 
 def train(
@@ -120,40 +156,63 @@ def train(
         start = int(state["step"])
     model.train()
     rows = batch_rows(len(data), cfg.batch_size, cfg.seed, start)
-    losses: list[float] = []
+    augment = Augment(cfg.shift, cfg.wrong_prompt, cfg.unrelated_neighbours)
+    history: list[dict[str, float]] = []
     began = time.perf_counter()
-    bar = tqdm(
-        range(start, stop),
-        desc="train",
-        unit="step",
-        disable=not progress,
-        initial=start,
-        total=stop,
-    )
+    bar = tqdm(range(start, stop), desc="train", unit="step", disable=not progress,
+               initial=start, total=stop)  # fmt: skip
+    every = _refresh_every(steps_per_epoch, cfg)
     for step in bar:
+        if step % every == 0 or step == start:
+            # a run resumed between two refreshes reads the features of the last one
+            between = step == start and step % every != 0
+            _neighbour_features(data, model, out, resumed=between, progress=progress)
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(step, total, cfg)
-        batch = collate([data.sample(int(r)) for r in next(rows)], model.config, training=True)
-        loss = compute_loss(model, batch, ckpt.meta.d_max)
+        generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+        batch = data.batch(next(rows), generator, augment, tokens=cfg.heads != "chunk")
+        loss, parts = compute_loss(model, batch, ckpt.meta.d_max, cfg)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         optimizer.step()
-        losses.append(loss.item())
-        bar.set_postfix(loss=f"{np.mean(losses[-50:]):.3f}")
+        history.append({"loss": float(loss.detach()), **parts})
+        recent = {key: float(np.mean([h[key] for h in history[-50:]])) for key in history[-1]}
+        bar.set_postfix({key: f"{value:.3f}" for key, value in recent.items()})
         done = step + 1
         if done % cfg.checkpoint_every == 0 or done == stop:
             elapsed = time.perf_counter() - began
+            log = ckpt.meta.training.setdefault("log", [])
+            log.append({"step": done, **recent})
             ckpt.meta.training.update(
                 step=done,
                 total_steps=total,
-                loss_last_50=float(np.mean(losses[-50:])),
+                last_50=recent,
                 steps_per_s=(done - start) / max(elapsed, 1e-9),
                 train_config=dataclasses.asdict(cfg),
             )
             _save(ckpt, optimizer, out, done)
     model.eval()
     return ckpt
+
+
+def _neighbour_features(
+    data: TrainingSet, model: RiclTransformer, out: Path, resumed: bool, progress: bool
+) -> None:
+    """Refresh the neighbours' features and keep them beside the optimiser state, so that a
+    resumed run reads the features the uninterrupted one would (not the current network's)."""
+    if not model.config.num_neighbours:
+        return
+    saved = state_dir(out) / "neighbour_features.npy"
+    if resumed and saved.is_file():
+        data.features = np.load(saved, allow_pickle=False)
+        return
+    data.refresh_features(model, progress)
+    assert data.features is not None
+    saved.parent.mkdir(parents=True, exist_ok=True)
+    temporary = saved.with_suffix(".tmp.npy")
+    np.save(temporary, data.features, allow_pickle=False)
+    temporary.replace(saved)
 
 
 def _save(ckpt: Checkpoint, optimizer: torch.optim.Optimizer, out: Path, step: int) -> None:
@@ -170,108 +229,148 @@ def _save(ckpt: Checkpoint, optimizer: torch.optim.Optimizer, out: Path, step: i
 
 
 def prime(
-    demos_dir: str | Path,
+    demos_dirs: list[Path],
     out: str | Path,
     encoder: ImageEncoder,
     encoder_spec: str,
     model_config: RiclConfig,
     train_config: TrainConfig,
     *,
+    init_from: str | Path | None = None,
     fast_scale: float = 10.0,
     fast_vocab: int = 1024,
-    horizon: int = HORIZON,
     cache_dir: str | Path = DEFAULT_CACHE_DIR,
     resume: bool = False,
     progress: bool = True,
 ) -> Checkpoint:
-    """Fit normalisation and FAST on the priming demos, then train from scratch (or resume)."""
+    """Fit normalisation and FAST on the priming demos (or take them from ``init_from``),
+    then train (or resume)."""
     out = Path(out)
-    demos = load_demos(demos_dir, encoder, cache_dir)
+    retrieves = model_config.num_neighbours > 0
+    demos = load_demos(
+        demos_dirs, encoder if retrieves else None, model_config.image_size, cache_dir
+    )
     if resume and (out / "config.json").is_file():
         ckpt = load_checkpoint(out)  # same tokenizer, stats and d_max as the interrupted run
     else:
+        source = load_checkpoint(init_from) if init_from else None
         ckpt = _new_checkpoint(
-            demos,
-            encoder,
-            encoder_spec,
-            model_config,
-            fast_scale,
-            fast_vocab,
-            horizon,
-            train_config.seed,
-        )
+            demos, encoder, encoder_spec, model_config, fast_scale, fast_vocab, train_config,
+            source,
+        )  # fmt: skip
         shutil.rmtree(state_dir(out), ignore_errors=True)
-    data = training_set(demos, ckpt)
+    data = training_set(demos, ckpt, train_config)
     if not resume:
-        _record_data(ckpt, data, demos_dir, "prime")
+        _record_data(ckpt, data, demos_dirs, "prime", init_from)
     return train(ckpt, data, out, train_config, resume=resume, progress=progress)
 
 
 def _new_checkpoint(
-    demos: list,
+    demos: list[DemoRecord],
     encoder: ImageEncoder,
     encoder_spec: str,
     config: RiclConfig,
     fast_scale: float,
     fast_vocab: int,
-    horizon: int,
-    seed: int,
+    train_config: TrainConfig,
+    source: Checkpoint | None,
 ) -> Checkpoint:
-    norm = NormStats(
-        QuantileStats.fit(np.concatenate([d.state for d in demos])),
-        QuantileStats.fit(np.concatenate([d.actions for d in demos])),
-    )
-    chunks = norm.actions.normalize(np.concatenate(step_chunks(demos, horizon)))
-    tokenizer = FastTokenizer.fit(chunks, scale=fast_scale, vocab_size=fast_vocab)
+    if source is not None:  # the same statistics and tokens as the network it starts from
+        norm, tokenizer, words = source.norm, source.tokenizer, source.words
+    else:
+        norm = NormStats(
+            QuantileStats.fit(np.concatenate([d.state for d in demos])),
+            QuantileStats.fit(np.concatenate([d.actions for d in demos])),
+        )
+        chunks = norm.actions.normalize(np.concatenate(step_chunks(demos, HORIZON)))
+        tokenizer = FastTokenizer.fit(chunks, scale=fast_scale, vocab_size=fast_vocab)
+        words = (
+            WordVocabulary.fit(sorted({d.prompt for d in demos}))
+            if config.prompt_encoder == "learned"
+            else None
+        )
+    chunks = norm.actions.normalize(np.concatenate(step_chunks(demos, HORIZON)))
     longest = max(len(tokenizer.encode(c)) for c in chunks)
-    words = (
-        WordVocabulary.fit(sorted({d.prompt for d in demos}))
-        if config.prompt_encoder == "learned"
-        else None
-    )
+    max_tokens = longest + 1 + max(4, longest // 4)  # room for new tasks' chunks
+    if source is not None:
+        max_tokens = source.config.max_action_tokens
     config = dataclasses.replace(
         config,
         action_vocab=tokenizer.vocab_size,
-        max_action_tokens=longest + 1 + max(4, longest // 4),  # room for new tasks' chunks
-        image_tokens=encoder.tokens_per_image,
-        image_token_dim=encoder.token_dim,
+        max_action_tokens=max_tokens,
+        horizon=HORIZON,
         prompt_vocab=len(words) if words else 0,
     )
-    d_max = float(training_neighbours(demos, 1).distance[:, 0].max())
-    if d_max <= 0:
-        raise ValueError(
-            "every query's nearest neighbour is at distance 0: are the demos "
-            "duplicates of each other?"
-        )
-    torch.manual_seed(seed)
+    d_max = _d_max(demos, train_config) if config.num_neighbours else None
+    torch.manual_seed(train_config.seed)
+    model = RiclTransformer(config)
+    if source is not None:
+        copied = transfer_weights(source.model, model)
+        print(f"initialised {len(copied)} tensors from {source.path}")
     meta = CheckpointMeta(
         d_max=d_max,
         encoder_id=encoder.encoder_id,
         encoder_spec=encoder_spec,
         image_size=encoder.image_size,
-        horizon=horizon,
+        horizon=HORIZON,
         prompt_encoder_id=prompt_encoder_id(config.prompt_encoder),
     )
-    return Checkpoint(RiclTransformer(config), meta, norm, tokenizer, words)
+    return Checkpoint(model, meta, norm, tokenizer, words)
 
 
-def training_set(demos: list, ckpt: Checkpoint) -> TrainingSet:
+def _d_max(demos: list[DemoRecord], cfg: TrainConfig) -> float:
+    """The largest query-to-nearest-neighbour distance in training (the layer's scale)."""
+    nearest = training_neighbours(demos, 1, cfg.pool_size, cfg.seed)
+    d_max = float(nearest.distance[:, 0].max())
+    if d_max <= 0:
+        raise ValueError(
+            "every query's nearest neighbour is at distance 0: are the demos "
+            "duplicates of each other?"
+        )
+    return d_max
+
+
+def transfer_weights(source: RiclTransformer, target: RiclTransformer) -> list[str]:
+    """Copy every tensor whose name and shape agree; a neighbour-rank embedding table
+    takes the source's rows it has room for. Returns the names copied."""
+    wanted = target.state_dict()
+    copied = []
+    for name, value in source.state_dict().items():
+        if name not in wanted:
+            continue
+        if wanted[name].shape == value.shape:
+            wanted[name] = value.clone()
+            copied.append(name)
+        elif name == "group_emb.weight":  # base: one row (the query); RICL: K + 1
+            wanted[name][-1] = value[-1]
+            copied.append(name)
+    target.load_state_dict(wanted)
+    return copied
+
+
+def training_set(demos: list[DemoRecord], ckpt: Checkpoint, cfg: TrainConfig) -> TrainingSet:
     k = ckpt.config.num_neighbours
-    neighbours = training_neighbours(demos, k) if k else None
+    neighbours = training_neighbours(demos, k, cfg.pool_size, cfg.seed) if k else None
     prompts = sorted({d.prompt for d in demos})
     inputs = prompt_inputs(prompts, ckpt.config.prompt_encoder, ckpt.words)
     return TrainingSet(
         demos,
         neighbours,
-        k,
+        ckpt.config,
         ckpt.norm,
         ckpt.tokenizer,
         dict(zip(prompts, inputs, strict=True)),
-        eos_id=ckpt.config.eos_id,
+        copies=ckpt.config.interpolation and cfg.heads != "chunk",
     )
 
 
-def _record_data(ckpt: Checkpoint, data: TrainingSet, demos_dir: str | Path, stage: str) -> None:
+def _record_data(
+    ckpt: Checkpoint,
+    data: TrainingSet,
+    demos_dirs: list[Path] | Path,
+    stage: str,
+    init_from: str | Path | None = None,
+) -> None:
     lengths = data.token_lengths()
     too_long = int((lengths > ckpt.config.max_action_tokens - 1).sum())
     if too_long:
@@ -279,10 +378,13 @@ def _record_data(ckpt: Checkpoint, data: TrainingSet, demos_dir: str | Path, sta
             f"warning: {too_long} of {len(lengths)} action chunks have more than "
             f"{ckpt.config.max_action_tokens - 1} FAST tokens and are truncated"
         )
+    folders = demos_dirs if isinstance(demos_dirs, list) else [demos_dirs]
     ckpt.meta.training.setdefault("stages", []).append(
         {
             "stage": stage,
-            "demos_dir": str(demos_dir),
+            # names, not paths: a shipped checkpoint names no directory of this machine
+            "demos_dirs": [Path(p).name for p in folders],
+            "init_from": Path(init_from).name if init_from else None,
             "demos": len(data.demos),
             "tasks": len({d.task_id for d in data.demos}),
             "queries": len(data),
@@ -291,6 +393,7 @@ def _record_data(ckpt: Checkpoint, data: TrainingSet, demos_dir: str | Path, sta
             "truncated_chunks": too_long,
         }
     )
+    ckpt.meta.training.pop("log", None)  # a new stage starts a new loss log
 
 
 # --- finetune ----------------------------------------------------------------------
@@ -313,15 +416,16 @@ def finetune(
     ckpt = load_checkpoint(source)
     if encoder.encoder_id != ckpt.meta.encoder_id:
         raise ValueError(
-            f"the checkpoint was trained on {ckpt.meta.encoder_id} features, "
+            f"the checkpoint retrieves with {ckpt.meta.encoder_id} features, "
             f"the encoder given is {encoder.encoder_id}"
         )
     if source != out:
         shutil.rmtree(state_dir(out), ignore_errors=True)
-    demos = load_demos(task_demos, encoder, cache_dir)
-    data = training_set(demos, ckpt)
+    retriever = encoder if ckpt.config.num_neighbours else None
+    demos = load_demos([Path(task_demos)], retriever, ckpt.config.image_size, cache_dir)
+    data = training_set(demos, ckpt, train_config)
     if source != out:
-        _record_data(ckpt, data, task_demos, "finetune")
+        _record_data(ckpt, data, Path(task_demos), "finetune")
     return train(ckpt, data, out, train_config, resume=resume, progress=progress)
 
 
@@ -336,9 +440,12 @@ def nll_by_lambda(
 ) -> dict[float, float]:
     """Teacher-forced NLL per action token of the interpolated output, for each lambda."""
     model, sums, tokens = ckpt.model.eval(), dict.fromkeys(lambdas, 0.0), 0
+    data.refresh_features(model, progress=False)
+    generator = torch.Generator().manual_seed(0)
     for start in range(0, len(rows), 16):
-        batch = collate([data.sample(int(r)) for r in rows[start : start + 16]], ckpt.config, True)
-        logits, counted = model(batch.context), int((~batch.ignore).sum())
+        batch = data.batch(rows[start : start + 16], generator, Augment(shift=False))
+        logits, _ = model(batch.context)
+        counted = int((~batch.ignore).sum())
         for lam in lambdas:
             w = interpolation_weight_torch(batch.distance, ckpt.meta.d_max, lam)
             nll = interpolated_nll(logits, batch.targets, batch.copy_tokens, w, batch.ignore)
@@ -363,10 +470,15 @@ def calibrate(
     ckpt = load_checkpoint(checkpoint)
     if not (ckpt.config.num_neighbours and ckpt.config.interpolation):
         raise ValueError(f"{checkpoint} has no interpolation layer to calibrate")
-    data = training_set(load_demos(demos_dir, encoder, cache_dir), ckpt)
-    rng = np.random.default_rng(seed)
-    rows = rng.choice(len(data), size=min(len(data), queries), replace=False)
-    scores = nll_by_lambda(ckpt, data, rows, lambdas)
+    if len(lambdas) == 1:
+        scores = {lambdas[0]: float("nan")}
+        rows = np.zeros(0)
+    else:
+        demos = load_demos([Path(demos_dir)], encoder, ckpt.config.image_size, cache_dir)
+        data = training_set(demos, ckpt, TrainConfig(seed=seed))
+        rng = np.random.default_rng(seed)
+        rows = rng.choice(len(data), size=min(len(data), queries), replace=False)
+        scores = nll_by_lambda(ckpt, data, rows, lambdas)
     ckpt.meta.serve_lambda = min(scores, key=scores.__getitem__)
     ckpt.meta.training.setdefault("calibrations", []).append(
         {
@@ -380,23 +492,55 @@ def calibrate(
     return ckpt
 
 
+def set_serving(
+    checkpoint: str | Path, head: str | None = None, lam: float | None = None
+) -> Checkpoint:
+    """Write the serving head and/or lambda into CHECKPOINT's config; weights untouched."""
+    ckpt = load_checkpoint(checkpoint)
+    if head is not None:
+        ckpt.meta.serve_head = head
+    if lam is not None:
+        if lam <= 0:
+            raise ValueError(f"the serving lambda must be positive, got {lam}")
+        ckpt.meta.serve_lambda = lam
+    save_checkpoint(checkpoint, ckpt)
+    return ckpt
+
+
 # --- command line ------------------------------------------------------------------
 
 
 def _add_train_args(p: argparse.ArgumentParser, epochs: float, lr: float, warmup: int) -> None:
+    defaults = TrainConfig()
     p.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
     p.add_argument("--epochs", type=float, default=epochs)
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--batch-size", type=int, default=defaults.batch_size)
     p.add_argument("--lr", type=float, default=lr)
     p.add_argument("--warmup", type=int, default=warmup)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--checkpoint-every", type=int, default=500)
+    p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every)
     p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--heads", choices=HEADS, default="both", help="which heads to train")
+    p.add_argument("--chunk-loss-weight", type=float, default=defaults.chunk_loss_weight)
+    p.add_argument(
+        "--wrong-prompt",
+        type=float,
+        default=0.0,
+        help="chance per context that every group gets another task's prompt",
+    )
+    p.add_argument("--unrelated-neighbours", type=float, default=0.0,
+                   help="chance per context that the neighbours come from other tasks")  # fmt: skip
+    p.add_argument("--no-shift", action="store_true", help="no random-shift augmentation")
+    p.add_argument("--refresh-every", type=int, default=0,
+                   help="steps between neighbour-feature refreshes (0: each epoch)")  # fmt: skip
+    p.add_argument("--pool-size", type=int, default=defaults.pool_size,
+                   help="demos per training retrieval pool (0: the whole task)")  # fmt: skip
+    p.add_argument("--fp32", action="store_true", help="no bfloat16 autocast")
     p.add_argument(
         "--cache-dir",
         type=Path,
         default=DEFAULT_CACHE_DIR,
-        help="image-feature cache (keyed by encoder id + demo file hash)",
+        help="cache of small images and retrieval embeddings (keyed by demo file hash)",
     )
     p.add_argument("--resume", action="store_true", help="continue from OUT's last checkpoint")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -411,6 +555,14 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         seed=args.seed,
         checkpoint_every=args.checkpoint_every,
         max_steps=args.max_steps,
+        heads=args.heads,
+        chunk_loss_weight=args.chunk_loss_weight,
+        wrong_prompt=args.wrong_prompt,
+        unrelated_neighbours=args.unrelated_neighbours,
+        shift=not args.no_shift,
+        refresh_every=args.refresh_every,
+        pool_size=args.pool_size or None,
+        bf16=not args.fp32,
     )
 
 
@@ -425,7 +577,7 @@ def parse_shard(text: str) -> tuple[int, int]:
     return shard
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m model.train",
         description=__doc__,
@@ -433,28 +585,36 @@ def main(argv: list[str] | None = None) -> None:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("prime", help="train a RICL-VLA (or --base VLA) on priming demos")
-    p.add_argument("--demos", required=True, type=Path, help="DIR/<task_id>/demo_*.npz")
+    p.add_argument("--demos", required=True, type=Path, nargs="+", help="DIR/<task_id>/demo_*.npz")
     p.add_argument("--base", action="store_true", help="the base VLA: no retrieved groups")
+    p.add_argument("--init-from", type=Path, help="start from this checkpoint's weights")
     p.add_argument("--no-interpolation", action="store_true", help="ablate the layer")
-    p.add_argument("--encoder", default="efficientnet-lite0", help="model.encoders spec")
+    p.add_argument("--encoder", default="efficientnet-lite0@160", help="retrieval encoder spec")
     p.add_argument("--prompt-encoder", choices=["minilm", "learned"], default="minilm")
     p.add_argument("--num-neighbours", type=int, default=4)
+    p.add_argument("--image-size", type=int, default=RiclConfig.image_size)
     p.add_argument("--d-model", type=int, default=RiclConfig.d_model)
     p.add_argument("--n-layers", type=int, default=RiclConfig.n_layers)
     p.add_argument("--n-heads", type=int, default=RiclConfig.n_heads)
     p.add_argument("--fast-scale", type=float, default=10.0)
     p.add_argument("--fast-vocab", type=int, default=1024)
-    _add_train_args(p, epochs=1.0, lr=3e-4, warmup=300)  # ~50 min for 400 demos here
+    _add_train_args(p, epochs=10.0, lr=3e-4, warmup=300)
     f = sub.add_parser("finetune", help="finetune a checkpoint on one task's demos")
     f.add_argument("--task-demos", required=True, type=Path, help="DIR with task.json + demos")
     f.add_argument("--from", dest="from_checkpoint", required=True, type=Path)
-    _add_train_args(f, epochs=10.0, lr=1e-4, warmup=50)
-    c = sub.add_parser("features", help="fill the image-feature cache (no training)")
-    c.add_argument("--demos", required=True, type=Path, help="DIR/<task_id>/demo_*.npz")
-    c.add_argument("--encoder", default="efficientnet-lite0", help="model.encoders spec")
+    _add_train_args(f, epochs=20.0, lr=1e-4, warmup=50)
+    c = sub.add_parser("features", help="fill the demo caches (no training)")
+    c.add_argument("--demos", required=True, type=Path, nargs="+", help="DIR/<task_id>/...")
+    c.add_argument("--encoder", default="efficientnet-lite0@160",
+                   help="retrieval encoder spec; 'none': the small images only")  # fmt: skip
+    c.add_argument("--image-size", type=int, default=RiclConfig.image_size)
     c.add_argument("--shard", type=parse_shard, default=(0, 1), help="I/N: every N-th demo from I")
     c.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
     c.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    v = sub.add_parser("serve", help="set a checkpoint's serving defaults (weights untouched)")
+    v.add_argument("checkpoint", type=Path)
+    v.add_argument("--head", choices=("tokens", "chunk"), help="the action head served")
+    v.add_argument("--lambda", dest="lam", type=float, help="the interpolation lambda served")
     k = sub.add_parser("calibrate", help="set the interpolation layer's serving lambda")
     k.add_argument("checkpoint", type=Path)
     k.add_argument("--demos", required=True, type=Path, help="DIR/<task_id>/demo_*.npz")
@@ -462,12 +622,22 @@ def main(argv: list[str] | None = None) -> None:
     k.add_argument("--lambdas", type=float, nargs="+", default=list(LAMBDA_GRID))
     k.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
     k.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
 
     from model.encoders import make_encoder
 
+    if args.command == "serve":
+        ckpt = set_serving(args.checkpoint, head=args.head, lam=args.lam)
+        print(
+            json.dumps({"serve_head": ckpt.meta.serve_head, "serve_lambda": ckpt.meta.serve_lambda})
+        )
+        return
     if args.command == "calibrate":
         spec = json.loads((args.checkpoint / "config.json").read_text())["encoder_spec"]
         ckpt = calibrate(
@@ -481,7 +651,8 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(ckpt.meta.training["calibrations"][-1], indent=2))
         return
     if args.command == "features":
-        demos = load_demos(args.demos, make_encoder(args.encoder), args.cache_dir, args.shard)
+        encoder = None if args.encoder == "none" else make_encoder(args.encoder)
+        demos = load_demos(args.demos, encoder, args.image_size, args.cache_dir, args.shard)
         print(json.dumps({"demos": len(demos), "steps": sum(d.length for d in demos)}))
         return
     if args.command == "prime":
@@ -489,18 +660,19 @@ def main(argv: list[str] | None = None) -> None:
             num_neighbours=0 if args.base else args.num_neighbours,
             interpolation=not (args.base or args.no_interpolation),
             prompt_encoder=args.prompt_encoder,
+            image_size=args.image_size,
             d_model=args.d_model,
             n_layers=args.n_layers,
             n_heads=args.n_heads,
         )
-        encoder = make_encoder(args.encoder)
         ckpt = prime(
             args.demos,
             args.out,
-            encoder,
+            make_encoder(args.encoder),
             args.encoder,
             config,
             _train_config(args),
+            init_from=args.init_from,
             fast_scale=args.fast_scale,
             fast_vocab=args.fast_vocab,
             cache_dir=args.cache_dir,
@@ -522,7 +694,7 @@ def main(argv: list[str] | None = None) -> None:
             {
                 "checkpoint": str(args.out),
                 "parameters": ckpt.model.num_parameters(),
-                **{k: ckpt.meta.training.get(k) for k in ("step", "loss_last_50", "steps_per_s")},
+                **{k: ckpt.meta.training.get(k) for k in ("step", "last_50", "steps_per_s")},
             },
             indent=2,
         )

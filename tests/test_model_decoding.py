@@ -7,10 +7,11 @@ import pytest
 import torch
 from test_model_fast import smooth_chunks
 
-from model.batch import Sample, collate
+from model.batch import pad_tokens
 from model.decoding import ActionGrammar, aligned_copies, copy_table, fewest_tokens
 from model.fast import FastTokenizer
 from model.model import RiclConfig, RiclTransformer
+from model.testing import random_context
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -26,25 +27,17 @@ def tokenizer() -> FastTokenizer:
 def config(tokenizer: FastTokenizer) -> RiclConfig:
     return RiclConfig(
         num_neighbours=1,
-        image_tokens=4,
-        image_token_dim=8,
+        image_size=16,
+        conv_width=16,
+        keypoints=4,
+        horizon=HORIZON,
+        action_dim=DIM,
         prompt_dim=6,
         action_vocab=tokenizer.vocab_size,
         max_action_tokens=HORIZON * DIM + 1,
         d_model=32,
         n_layers=2,
         n_heads=4,
-    )
-
-
-def sample(rng: np.random.Generator, neighbour: list[int], table: list[int]) -> Sample:
-    return Sample(
-        features=rng.normal(size=(2, 3, 4, 8)).astype(np.float32),
-        prompts=rng.normal(size=(2, 6)).astype(np.float32),
-        states=rng.uniform(-1, 1, (2, 8)).astype(np.float32),
-        neighbour_tokens=[neighbour],
-        nearest_distance=1.0,
-        copy_tokens=table,
     )
 
 
@@ -104,9 +97,7 @@ def test_an_untrained_model_decodes_whole_chunks_only_under_the_grammar(
     tokenizer: FastTokenizer, config: RiclConfig
 ) -> None:
     model, rng = untrained(config, seed=0)
-    neighbour = tokenizer.encode(smooth_chunks(1, HORIZON, DIM, seed=5)[0])
-    table = copy_table(tokenizer, neighbour, config.eos_id).tolist()
-    batch = collate([sample(rng, neighbour, table) for _ in range(6)], config, training=False)
+    context = random_context(config, rng, 6)
     grammar = ActionGrammar.for_tokenizer(tokenizer, config)
 
     def decoded_ok(rows: torch.Tensor) -> list[bool]:
@@ -119,9 +110,9 @@ def test_an_untrained_model_decodes_whole_chunks_only_under_the_grammar(
             out.append(tokenizer.decode(ids).ok)
         return out
 
-    free = model.generate(batch.context)
+    free = model.generate(context).tokens
     assert not all(decoded_ok(free))  # the test can fail: unconstrained, it is malformed
-    constrained = model.generate(batch.context, grammar=grammar)
+    constrained = model.generate(context, grammar=grammar).tokens
     assert all(decoded_ok(constrained))
 
 
@@ -130,13 +121,10 @@ def test_full_weight_copies_the_neighbours_chunk(
 ) -> None:
     model, rng = untrained(config, seed=1)
     chunks = smooth_chunks(3, HORIZON, DIM, seed=6)
-    samples = []
-    for chunk in chunks:
-        neighbour = tokenizer.encode(chunk)
-        samples.append(sample(rng, neighbour, copy_table(tokenizer, neighbour, config.eos_id)))
-    batch = collate(samples, config, training=False)
+    tables = [copy_table(tokenizer, tokenizer.encode(c), config.eos_id).tolist() for c in chunks]
+    copies = pad_tokens(tables, max(len(t) for t in tables), config.eos_id)
     grammar = ActionGrammar.for_tokenizer(tokenizer, config)
-    out = model.generate(batch.context, batch.copy_tokens, torch.ones(3), grammar)
+    out = model.generate(random_context(config, rng, 3), copies, torch.ones(3), grammar).tokens
     for row, chunk in zip(out.tolist(), chunks, strict=True):
         ids = row[: row.index(config.eos_id)]
         assert np.array_equal(tokenizer.ids_to_integers(ids), tokenizer.integers(chunk))

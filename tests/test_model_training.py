@@ -3,21 +3,32 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from model.batch import collate
 from model.checkpoint import load_checkpoint
 from model.data import load_demos, training_neighbours
+from model.dataset import Augment
 from model.inference import Predictor
 from model.model import RiclConfig
 from model.testing import TinyEncoder, write_synthetic_demos
 from model.train import TrainConfig, calibrate, finetune, main, nll_by_lambda, prime, training_set
+from retrieval_store.demo import action_chunk
 
-TINY = RiclConfig(d_model=32, n_layers=2, n_heads=2, prompt_encoder="learned")
+SIDE = 16  # the front end's input in these tests
+TINY = RiclConfig(
+    d_model=32,
+    n_layers=2,
+    n_heads=2,
+    prompt_encoder="learned",
+    image_size=SIDE,
+    conv_width=16,
+    keypoints=4,
+)
 FAST = {"fast_vocab": 256, "fast_scale": 2.0}
 
 
@@ -41,6 +52,14 @@ class CountingEncoder(TinyEncoder):
         return super().encode(images)
 
 
+def train_config(**overrides) -> TrainConfig:
+    settings = dict(
+        epochs=3, batch_size=8, lr=3e-3, warmup_steps=2, checkpoint_every=2, bf16=False,
+        pool_size=None,
+    )  # fmt: skip
+    return TrainConfig(**{**settings, **overrides})
+
+
 def quick(
     out: Path,
     demos_dir: Path,
@@ -49,24 +68,17 @@ def quick(
     resume: bool = False,
     config: RiclConfig = TINY,
     seed: int = 0,
+    init_from: Path | None = None,
 ):
     encoder = TinyEncoder()
-    train = TrainConfig(
-        epochs=3,
-        batch_size=8,
-        lr=3e-3,
-        warmup_steps=2,
-        checkpoint_every=2,
-        max_steps=steps,
-        seed=seed,
-    )
     return prime(
-        demos_dir,
+        [demos_dir],
         out,
         encoder,
         encoder.encoder_id,
         config,
-        train,
+        train_config(max_steps=steps, seed=seed),
+        init_from=init_from,
         cache_dir=cache,
         resume=resume,
         progress=False,
@@ -78,19 +90,24 @@ def weights(path: Path) -> dict[str, torch.Tensor]:
     return load_file(str(path / "model.safetensors"))
 
 
-def test_features_are_computed_once_and_cached(demos_dir: Path, tmp_path: Path) -> None:
+def test_images_and_retrieval_embeddings_are_computed_once(demos_dir: Path, tmp_path) -> None:
     encoder = CountingEncoder()
-    first = load_demos(demos_dir, encoder, tmp_path / "cache")
+    first = load_demos(demos_dir, encoder, SIDE, tmp_path / "cache")
     steps = sum(d.length for d in first)
-    assert encoder.images_encoded == 3 * steps
-    second = load_demos(demos_dir, encoder, tmp_path / "cache")
-    assert encoder.images_encoded == 3 * steps  # nothing re-encoded
-    np.testing.assert_array_equal(first[0].features, second[0].features)
-    assert first[0].features.shape == (first[0].length, 3, 4, 8)
+    assert encoder.images_encoded == steps  # the top camera only
+    second = load_demos(demos_dir, encoder, SIDE, tmp_path / "cache")
+    assert encoder.images_encoded == steps  # nothing re-encoded
+    np.testing.assert_array_equal(first[0].retrieval, second[0].retrieval)
+    assert first[0].retrieval.shape == (first[0].length, 4 * 8)
+    assert first[0].images.shape == (first[0].length, 3, SIDE, SIDE, 3)
+    assert first[0].images.dtype == np.uint8
+    no_retrieval = load_demos(demos_dir, None, SIDE, tmp_path / "cache")  # the base VLA's
+    assert no_retrieval[0].retrieval is None
+    np.testing.assert_array_equal(no_retrieval[0].images, first[0].images)
 
 
 def test_neighbours_come_from_other_demos_of_the_same_task(demos_dir: Path, tmp_path) -> None:
-    demos = load_demos(demos_dir, TinyEncoder(), tmp_path / "cache")
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
     found = training_neighbours(demos, 4)
     own = np.repeat(np.arange(len(demos)), [d.length for d in demos])
     assert (found.demo != own[:, None]).all()
@@ -100,36 +117,48 @@ def test_neighbours_come_from_other_demos_of_the_same_task(demos_dir: Path, tmp_
     assert (np.diff(found.distance, axis=1) >= 0).all()  # nearest first
 
 
+def test_retrieval_pools_split_a_task_with_many_demos(tmp_path: Path) -> None:
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=6, steps=8)
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    found = training_neighbours(demos, 2, pool_size=3)
+    own = np.repeat(np.arange(len(demos)), [d.length for d in demos])
+    pool_of = {}
+    for query, row in zip(own, found.demo, strict=True):
+        pool_of.setdefault(int(query), set()).update(int(j) for j in row)
+    for query, seen in pool_of.items():
+        assert query not in seen and len(seen | {query}) <= 3  # never outside its pool of 3
+    whole = training_neighbours(demos, 2)
+    assert whole.distance[:, 0].mean() <= found.distance[:, 0].mean()  # more demos: nearer
+
+
 def test_tiny_model_overfits(tmp_path: Path) -> None:
     demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
-    config = RiclConfig(
-        d_model=32, n_layers=2, n_heads=2, prompt_encoder="learned", interpolation=False
-    )
-    train = TrainConfig(epochs=120, batch_size=8, lr=1e-2, warmup_steps=5, checkpoint_every=10_000)
+    config = RiclConfig(**{**TINY.__dict__, "interpolation": False})
     encoder = TinyEncoder()
     ckpt = prime(
-        demos_dir,
+        [demos_dir],
         tmp_path / "ckpt",
         encoder,
         encoder.encoder_id,
         config,
-        train,
+        train_config(epochs=150, lr=1e-2, warmup_steps=5, checkpoint_every=10_000, shift=False),
         cache_dir=tmp_path / "cache",
         progress=False,
         **FAST,
     )
-    assert ckpt.meta.training["loss_last_50"] < 0.1
+    last = ckpt.meta.training["last_50"]
+    assert last["token_nll"] < 0.1 and last["chunk_l1"] < 0.1
     # teacher-forced token accuracy on the training queries
-    from model.train import training_set
-
-    demos = load_demos(demos_dir, encoder, tmp_path / "cache")
-    data = training_set(demos, ckpt)
-    batch = collate([data.sample(r) for r in range(len(data))], ckpt.config, training=True)
+    demos = load_demos(demos_dir, encoder, SIDE, tmp_path / "cache")
+    data = training_set(demos, ckpt, train_config())
+    data.refresh_features(ckpt.model, progress=False)
+    batch = data.batch(np.arange(len(data)), torch.Generator(), Augment(shift=False))
     with torch.no_grad():
-        predicted = ckpt.model(batch.context).argmax(-1)
+        logits, chunk = ckpt.model(batch.context)
     real = ~batch.ignore
-    accuracy = (predicted[real] == batch.targets[real]).float().mean()
+    accuracy = (logits.argmax(-1)[real] == batch.targets[real]).float().mean()
     assert accuracy > 0.97
+    assert float((chunk - batch.target_chunks).abs().mean()) < 0.1
 
 
 def test_training_is_deterministic_and_resumable(demos_dir: Path, tmp_path: Path) -> None:
@@ -147,48 +176,81 @@ def test_training_is_deterministic_and_resumable(demos_dir: Path, tmp_path: Path
     assert any(not torch.equal(a[n], other_seed[n]) for n in a)
 
 
+def _queries(demos, predictor: Predictor):
+    """Queries from demo 0 with neighbours from demo 1 (duck-typed like the server's)."""
+    query_demo, other = demos[0], demos[1]
+    frames = [np.asarray(other.images[:, c]) for c in range(3)]
+    other_features = predictor.encode_steps(frames)
+    queries, neighbours = [], []
+    for step in (0, 5):
+        queries.append(
+            SimpleNamespace(
+                images=[np.asarray(query_demo.images[step, c]) for c in range(3)],
+                state=query_demo.state[step],
+                prompt=query_demo.prompt,
+            )
+        )
+        neighbours.append(
+            [
+                SimpleNamespace(
+                    distance=0.5 * j,
+                    actions=action_chunk(other.actions, step + j, 15),
+                    state=other.state[step + j],
+                    policy_features=other_features[step + j],
+                    prompt=other.prompt,
+                )
+                for j in range(predictor.config.num_neighbours)
+            ]
+        )
+    return queries, neighbours
+
+
 def test_save_load_gives_identical_outputs(demos_dir: Path, tmp_path: Path) -> None:
     ckpt = quick(tmp_path / "ckpt", demos_dir, tmp_path / "cache", steps=3)
     loaded = load_checkpoint(tmp_path / "ckpt")
     assert loaded.meta.d_max == ckpt.meta.d_max and loaded.config == ckpt.config
     assert loaded.meta.encoder_id == TinyEncoder().encoder_id
-    demos = load_demos(demos_dir, TinyEncoder(), tmp_path / "cache")
-    queries, neighbours = _queries(demos, loaded)
-    fresh = Predictor(ckpt).predict(queries, neighbours)
-    again = Predictor(loaded).predict(queries, neighbours)
-    for x, y in zip(fresh, again, strict=True):
-        assert x.tokens == y.tokens
-        np.testing.assert_array_equal(x.actions, y.actions)
-        assert x.interpolation_weight == y.interpolation_weight
-        assert x.actions.shape == (15, 8)
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    for head in ("tokens", "chunk"):
+        fresh_predictor = Predictor(ckpt, head=head)
+        queries, neighbours = _queries(demos, fresh_predictor)
+        fresh = fresh_predictor.predict(queries, neighbours)
+        again = Predictor(loaded, head=head).predict(queries, neighbours)
+        for x, y in zip(fresh, again, strict=True):
+            assert x.tokens == y.tokens and x.head == head
+            np.testing.assert_array_equal(x.actions, y.actions)
+            assert x.interpolation_weight == y.interpolation_weight
+            assert x.actions.shape == (15, 8)
+            assert x.differs_from_neighbour is not None
 
 
-def test_finetune_and_base(demos_dir: Path, tmp_path: Path) -> None:
-    primed = quick(tmp_path / "primed", demos_dir, tmp_path / "cache", steps=2)
-    encoder = TinyEncoder()
+def test_finetune_and_a_base_that_primes_ricl(demos_dir: Path, tmp_path: Path) -> None:
+    base_config = RiclConfig(**{**TINY.__dict__, "num_neighbours": 0, "interpolation": False})
+    base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=2, config=base_config)
+    assert base.meta.d_max is None  # the base retrieves nothing
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    base_predictor = Predictor(base, head="chunk")
+    queries, _ = _queries(demos, base_predictor)
+    results = base_predictor.predict(queries, [[] for _ in queries])
+    assert all(r.actions.shape == (15, 8) and r.interpolation_weight == 0.0 for r in results)
+    assert all(r.differs_from_neighbour is None for r in results)
+
+    primed = quick(tmp_path / "primed", demos_dir, tmp_path / "cache", steps=2,
+                   init_from=tmp_path / "base")  # fmt: skip
+    assert primed.tokenizer.vocab_size == base.tokenizer.vocab_size
+    assert primed.meta.training["stages"][0]["init_from"] == "base"  # a name, not a path
     tuned = finetune(
         demos_dir / "task-0",
         tmp_path / "primed",
         tmp_path / "tuned",
-        encoder,
-        TrainConfig(epochs=1, batch_size=8, warmup_steps=1, checkpoint_every=100),
+        TinyEncoder(),
+        train_config(epochs=1, warmup_steps=1, checkpoint_every=100),
         cache_dir=tmp_path / "cache",
         progress=False,
     )
     assert tuned.meta.d_max == primed.meta.d_max  # d_max comes from priming
     assert [s["stage"] for s in tuned.meta.training["stages"]] == ["prime", "finetune"]
     assert tuned.meta.training["stages"][1]["tasks"] == 1
-    base = quick(
-        tmp_path / "base",
-        demos_dir,
-        tmp_path / "cache",
-        steps=2,
-        config=RiclConfig(**{**TINY.__dict__, "num_neighbours": 0, "interpolation": False}),
-    )
-    demos = load_demos(demos_dir, encoder, tmp_path / "cache")
-    queries, _ = _queries(demos, base)
-    results = Predictor(base).predict(queries, [[] for _ in queries])
-    assert all(r.actions.shape == (15, 8) and r.interpolation_weight == 0.0 for r in results)
 
 
 def test_cli_prime_with_the_real_encoder(demos_dir: Path, tmp_path: Path, capsys) -> None:
@@ -201,6 +263,8 @@ def test_cli_prime_with_the_real_encoder(demos_dir: Path, tmp_path: Path, capsys
             str(tmp_path / "cli"),
             "--encoder",
             "efficientnet-lite0@32",
+            "--image-size",
+            str(SIDE),
             "--d-model",
             "32",
             "--n-layers",
@@ -219,44 +283,14 @@ def test_cli_prime_with_the_real_encoder(demos_dir: Path, tmp_path: Path, capsys
             str(tmp_path / "cache"),
             "--prompt-encoder",
             "learned",
+            "--fp32",
         ]
     )
     ckpt = load_checkpoint(tmp_path / "cli")
     assert ckpt.meta.encoder_id == "efficientnet-lite0@32/pool2x2"
     assert ckpt.meta.encoder_spec == "efficientnet-lite0@32"
-    assert ckpt.config.image_token_dim == 1280
+    assert ckpt.config.image_size == SIDE
     assert '"step": 2' in capsys.readouterr().out
-
-
-def _queries(demos, ckpt):
-    """A few queries from demo 0 with neighbours from demo 1 (duck-typed like the server's)."""
-    from types import SimpleNamespace
-
-    from retrieval_store.demo import action_chunk
-
-    query_demo, other = demos[0], demos[1]
-    queries, neighbours = [], []
-    for step in (0, 5):
-        queries.append(
-            SimpleNamespace(
-                features=query_demo.features[step].astype(np.float32),
-                state=query_demo.state[step],
-                prompt=query_demo.prompt,
-            )
-        )
-        neighbours.append(
-            [
-                SimpleNamespace(
-                    distance=0.5 * j,
-                    actions=action_chunk(other.actions, step + j, 15),
-                    state=other.state[step + j],
-                    features=other.features[step + j].astype(np.float32),
-                    prompt=other.prompt,
-                )
-                for j in range(ckpt.config.num_neighbours)
-            ]
-        )
-    return queries, neighbours
 
 
 def test_calibrate_picks_the_lowest_nll_lambda(demos_dir: Path, tmp_path: Path) -> None:
@@ -278,14 +312,42 @@ def test_calibrate_picks_the_lowest_nll_lambda(demos_dir: Path, tmp_path: Path) 
     assert again.meta.serve_lambda == 3.0 and len(again.meta.training["calibrations"]) == 2
     reloaded = load_checkpoint(tmp_path / "primed")
     # the score is the interpolated NLL: copies that are always right favour a small lambda
-    data = training_set(load_demos(demos_dir, TinyEncoder(), tmp_path / "cache"), reloaded)
-    original = data.sample
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    data = training_set(demos, reloaded, train_config())
+    original = data.batch
 
-    def perfect_copies(row: int):
-        s = original(row)
-        s.copy_tokens = [*s.query_tokens, reloaded.config.eos_id]
-        return s
+    def perfect_copies(*args, **kwargs):
+        batch = original(*args, **kwargs)
+        batch.copy_tokens = batch.targets.masked_fill(batch.ignore, reloaded.config.eos_id)
+        return batch
 
-    data.sample = perfect_copies  # type: ignore[method-assign]
+    data.batch = perfect_copies  # type: ignore[method-assign]
     perfect = nll_by_lambda(reloaded, data, np.arange(10), (10.0, 0.5))
     assert perfect[0.5] < perfect[10.0]
+
+
+def test_augmented_contexts(demos_dir: Path, tmp_path: Path) -> None:
+    """A wrong prompt is another task's; unrelated neighbours come from other tasks."""
+    ckpt = quick(tmp_path / "ckpt", demos_dir, tmp_path / "cache", steps=1)
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    data = training_set(demos, ckpt, train_config())
+    data.refresh_features(ckpt.model, progress=False)
+    rows = np.arange(len(data))
+    plain = data.batch(rows, torch.Generator().manual_seed(0), Augment(shift=False))
+    own_task = data.task_of_row[rows]
+    np.testing.assert_array_equal(
+        plain.context.prompts[:, -1].numpy(), data.prompt_of_task[own_task]
+    )
+    wrong = data.batch(rows, torch.Generator().manual_seed(0), Augment(False, wrong_prompt=1.0))
+    other = 1 - own_task  # two tasks
+    np.testing.assert_array_equal(wrong.context.prompts[:, 0].numpy(), data.prompt_of_task[other])
+    np.testing.assert_array_equal(wrong.context.prompts[:, -1].numpy(), data.prompt_of_task[other])
+    unrelated = data.batch(
+        rows, torch.Generator().manual_seed(0), Augment(False, unrelated_neighbours=1.0)
+    )
+    chunks = unrelated.context.neighbour_chunks.numpy()
+    for i, row in enumerate(rows):
+        same = np.flatnonzero(data.task_of_row == data.task_of_row[row])
+        assert not any(np.array_equal(chunks[i, 0], data.chunks[r]) for r in same)
+    assert (unrelated.distance >= plain.distance).float().mean() > 0.9  # farther, as they are
+    np.testing.assert_array_equal(unrelated.context.prompts.numpy(), plain.context.prompts.numpy())
