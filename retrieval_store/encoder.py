@@ -13,8 +13,7 @@ class ImageEncoder(Protocol):
 
     ``encode`` takes (N, image_size, image_size, 3) uint8 images and returns
     (N, tokens_per_image, token_dim) float32 features. The retrieval embedding
-    of a step is its top-camera features flattened (see ``retrieval_embedding``);
-    the model reads the features of all three cameras.
+    of a step is its top-camera features flattened (see ``retrieval_embedding``).
     """
 
     encoder_id: str
@@ -23,6 +22,20 @@ class ImageEncoder(Protocol):
     token_dim: int
 
     def encode(self, images: np.ndarray) -> np.ndarray: ...
+
+
+@runtime_checkable
+class StepEncoder(Protocol):
+    """A policy's own per-step image features, cached with each stored demo.
+
+    ``encode_steps`` takes the frames of the three cameras (each (T, H, W, 3) uint8, any
+    size) and returns (T, cameras, dim) float16. Neighbours carry these, so a retrieved
+    group costs the policy no image work at query time.
+    """
+
+    encoder_id: str
+
+    def encode_steps(self, images: list[np.ndarray]) -> np.ndarray: ...
 
 
 def retrieval_embedding(top_features: np.ndarray) -> np.ndarray:

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from retrieval_store.demo import CAMERAS, Demo, action_chunk
-from retrieval_store.encoder import ImageEncoder, retrieval_embedding
+from retrieval_store.encoder import ImageEncoder, StepEncoder, retrieval_embedding
 from retrieval_store.images import resize_batch_with_pad
 from retrieval_store.index import StepIndex
 
@@ -76,7 +76,8 @@ class StoredDemo:
     created_at: float
     state: np.ndarray  # (T, 8) float32
     actions: np.ndarray  # (T, 8) float32
-    features: np.ndarray  # (T, 3, tokens, dim) float16 (memory-mapped from disk)
+    features: np.ndarray  # (T, tokens, dim) float16: the top camera's (memory-mapped from disk)
+    policy_features: np.ndarray | None = None  # (T, cameras, dim) float16, the policy's own
 
     @property
     def steps(self) -> int:
@@ -92,8 +93,9 @@ class Neighbour:
     distance: float  # L2 between top-image retrieval embeddings
     actions: np.ndarray  # (horizon, 8) chunk from `step`, padded as RICL pads it
     state: np.ndarray  # (8,)
-    features: np.ndarray  # (3, tokens, dim) float32
+    features: np.ndarray  # (tokens, dim) float32: the top camera's retrieval features
     prompt: str
+    policy_features: np.ndarray | None = None  # (cameras, dim): the policy's own, if it has any
 
 
 @dataclass(frozen=True)
@@ -126,12 +128,12 @@ class TaskBuffer:
             state=demo.state[step].copy(),
             features=np.asarray(demo.features[step], dtype=np.float32),
             prompt=self.info.prompt,
+            policy_features=(None if demo.policy_features is None else demo.policy_features[step]),
         )
 
 
 def _build_buffer(info: TaskInfo, demos: tuple[StoredDemo, ...], horizon: int) -> TaskBuffer:
-    top = CAMERAS.index("top")
-    embeddings = [retrieval_embedding(np.asarray(d.features[:, top])) for d in demos]
+    embeddings = [retrieval_embedding(np.asarray(d.features)) for d in demos]
     return TaskBuffer(info, demos, StepIndex(embeddings), horizon)
 
 
@@ -183,10 +185,14 @@ class RetrievalStore:
         horizon: int = 15,
         max_tasks: int = 1000,
         encode_batch: int = 16,
+        policy_encoder: StepEncoder | None = None,
     ) -> None:
+        """``encoder`` gives the retrieval features (top camera); ``policy_encoder``, when
+        the policy has one, the per-step features a retrieved group carries."""
         self.root = Path(root)
         self.tasks_dir = self.root / "tasks"
         self.encoder = encoder
+        self.policy_encoder = policy_encoder
         self.horizon = horizon
         self.max_tasks = max_tasks
         self.encode_batch = encode_batch
@@ -250,18 +256,41 @@ class RetrievalStore:
             state, actions = npz["state"], npz["actions"]
             if meta.get("encoder_id") != self.encoder.encoder_id:
                 log.info("re-embedding %s for encoder %s", demo_dir, self.encoder.encoder_id)
-                features = self._embed({c: npz[f"{c}_image"] for c in CAMERAS}, demo_dir.name)
-                self._replace_features(demo_dir, features, meta)
+                top = resize_batch_with_pad(npz["top_image"], self.encoder.image_size)
+                features = self._embed(top, demo_dir.name)
+                meta = self._replace(demo_dir, "features", features, meta, "encoder_id")
+            policy_id = self.policy_encoder.encoder_id if self.policy_encoder else None
+            if policy_id and meta.get("policy_encoder_id") != policy_id:
+                log.info("computing %s's policy features (%s)", demo_dir, policy_id)
+                policy = self._policy_features([npz[f"{c}_image"] for c in CAMERAS])
+                meta = self._replace(demo_dir, "policy_features", policy, meta, "policy_encoder_id")
         features = np.load(demo_dir / "features.npy", mmap_mode="r", allow_pickle=False)
-        if features.shape[:2] != (len(actions), len(CAMERAS)) or len(state) != len(actions):
+        if features.ndim == 4:  # written before v3: every camera's; retrieval reads the top's
+            features = np.ascontiguousarray(features[:, CAMERAS.index("top")])
+            meta = self._replace(demo_dir, "features", features, meta, "encoder_id")
+            features = np.load(demo_dir / "features.npy", mmap_mode="r", allow_pickle=False)
+        if len(features) != len(actions) or len(state) != len(actions):
             raise ValueError(f"features {features.shape} do not fit {len(actions)} steps")
-        return StoredDemo(demo_dir.name, meta.get("created_at", 0.0), state, actions, features)
+        policy = None
+        if self.policy_encoder is not None:
+            policy = np.load(demo_dir / "policy_features.npy", allow_pickle=False)
+            if len(policy) != len(actions):
+                raise ValueError(f"policy features {policy.shape} do not fit {len(actions)} steps")
+        created = meta.get("created_at", 0.0)
+        return StoredDemo(demo_dir.name, created, state, actions, features, policy)
 
-    def _replace_features(self, demo_dir: Path, features: np.ndarray, meta: dict) -> None:
-        tmp = demo_dir / f".features.{uuid.uuid4().hex}.tmp"
-        _save_npy(tmp, features)
-        os.replace(tmp, demo_dir / "features.npy")
-        _write_json_atomic(demo_dir / "meta.json", {**meta, "encoder_id": self.encoder.encoder_id})
+    def _replace(
+        self, demo_dir: Path, name: str, array: np.ndarray, meta: dict, id_key: str
+    ) -> dict:
+        """Swap in ``name``.npy atomically, then record the encoder that made it."""
+        tmp = demo_dir / f".{name}.{uuid.uuid4().hex}.tmp"
+        _save_npy(tmp, array)
+        os.replace(tmp, demo_dir / f"{name}.npy")
+        encoder = self.encoder if id_key == "encoder_id" else self.policy_encoder
+        assert encoder is not None
+        meta = {**meta, id_key: encoder.encoder_id}
+        _write_json_atomic(demo_dir / "meta.json", meta)
+        return meta
 
     # ---- reading -------------------------------------------------------------------------
 
@@ -341,13 +370,14 @@ class RetrievalStore:
         self.get(task_id)
         size = self.encoder.image_size
         images = {c: resize_batch_with_pad(demo.images(c), size) for c in CAMERAS}
-        features = self._embed(images, f"{task_id} (new demo)")
+        features = self._embed(images["top"], f"{task_id} (new demo)")
+        policy = self._policy_features([demo.images(c) for c in CAMERAS])
         created = time.time()
         task_dir = self.tasks_dir / task_id
         staging = task_dir / f"{STAGING_PREFIX}{uuid.uuid4().hex}"
         staging.mkdir()
         try:
-            self._write_demo(staging, images, demo, features, created)
+            self._write_demo(staging, images, demo, features, policy, created)
             with self._lock(task_id):
                 buffer = self.get(task_id)  # the task may have been deleted meanwhile
                 demo_id = f"demo-{buffer.info.next_demo:06d}"
@@ -362,6 +392,7 @@ class RetrievalStore:
                     demo.state,
                     demo.actions,
                     np.load(final / "features.npy", mmap_mode="r"),
+                    policy,
                 )
                 self._buffers[task_id] = _build_buffer(info, (*buffer.demos, stored), self.horizon)
         except FileNotFoundError as exc:
@@ -390,23 +421,26 @@ class RetrievalStore:
 
     # ---- helpers -------------------------------------------------------------------------
 
-    def _embed(self, images: dict[str, np.ndarray], label: str) -> np.ndarray:
-        """(T, 3, tokens, dim) float16 features of the three cameras, batched, progress logged."""
-        steps = len(images["top"])
+    def _embed(self, top_images: np.ndarray, label: str) -> np.ndarray:
+        """(T, tokens, dim) float16 retrieval features of the top camera, batched, logged."""
+        steps = len(top_images)
         out = np.empty(
-            (steps, len(CAMERAS), self.encoder.tokens_per_image, self.encoder.token_dim),
-            dtype=np.float16,
+            (steps, self.encoder.tokens_per_image, self.encoder.token_dim), dtype=np.float16
         )
-        total, done, last_log = steps * len(CAMERAS), 0, time.monotonic()
-        for cam_index, camera in enumerate(CAMERAS):
-            for start in range(0, steps, self.encode_batch):
-                batch = images[camera][start : start + self.encode_batch]
-                out[start : start + len(batch), cam_index] = self.encoder.encode(batch)
-                done += len(batch)
-                if time.monotonic() - last_log > 2.0 or done == total:
-                    log.info("embedding %s: %d/%d images", label, done, total)
-                    last_log = time.monotonic()
+        last_log = time.monotonic()
+        for start in range(0, steps, self.encode_batch):
+            batch = top_images[start : start + self.encode_batch]
+            out[start : start + len(batch)] = self.encoder.encode(batch)
+            done = start + len(batch)
+            if time.monotonic() - last_log > 2.0 or done == steps:
+                log.info("embedding %s: %d/%d images", label, done, steps)
+                last_log = time.monotonic()
         return out
+
+    def _policy_features(self, images: list[np.ndarray]) -> np.ndarray | None:
+        if self.policy_encoder is None:
+            return None
+        return np.asarray(self.policy_encoder.encode_steps(images), dtype=np.float16)
 
     def _write_demo(
         self,
@@ -414,6 +448,7 @@ class RetrievalStore:
         images: dict[str, np.ndarray],
         demo: Demo,
         features: np.ndarray,
+        policy: np.ndarray | None,
         created: float,
     ) -> None:
         with open(staging / "demo.npz", "wb") as f:
@@ -427,6 +462,10 @@ class RetrievalStore:
             os.fsync(f.fileno())
         _save_npy(staging / "features.npy", features)
         meta = {"steps": demo.length, "encoder_id": self.encoder.encoder_id, "created_at": created}
+        if policy is not None:
+            assert self.policy_encoder is not None
+            _save_npy(staging / "policy_features.npy", policy)
+            meta["policy_encoder_id"] = self.policy_encoder.encoder_id
         _write_file(staging / "meta.json", json.dumps(meta).encode())
         _fsync_dir(staging)
 

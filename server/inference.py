@@ -97,12 +97,9 @@ class InferenceEngine:
         return outcome
 
     def run_batch(self, jobs: list[Job]) -> list[dict[str, Any] | BaseException]:
-        """One encoder call for every image of the batch, one policy call for every query."""
+        """One encoder call for the batch's top images, one policy call for every query."""
         start = time.perf_counter()
-        size = self.encoder.image_size
-        images = np.stack([resize_with_pad(im, size) for job in jobs for im in job.obs.images()])
-        per_image = self.encoder.encode(images)  # (jobs x 3 cameras, tokens, dim)
-        features = per_image.reshape(len(jobs), 3, *per_image.shape[1:])
+        features = self._retrieval_features(jobs)
         encoded = time.perf_counter()
         neighbours, retrieval_ms = [], []
         for job, job_features in zip(jobs, features, strict=True):
@@ -111,7 +108,12 @@ class InferenceEngine:
             retrieval_ms.append(1e3 * (time.perf_counter() - found_at))
         retrieved = time.perf_counter()
         queries = [
-            Query(features=f, state=job.obs.state, prompt=job.obs.prompt or job.buffer.info.prompt)
+            Query(
+                features=f,
+                state=job.obs.state,
+                prompt=job.obs.prompt or job.buffer.info.prompt,
+                images=job.obs.images(),
+            )
             for job, f in zip(jobs, features, strict=True)
         ]
         results = self.policy.infer_batch(queries, neighbours)
@@ -139,11 +141,20 @@ class InferenceEngine:
             )
         return replies
 
+    def _retrieval_features(self, jobs: list[Job]) -> np.ndarray:
+        """(jobs, tokens, dim) frozen features of the top images; nothing for a policy that
+        retrieves nothing (the base VLA reads pixels through its own front end)."""
+        if self.policy.num_neighbours <= 0:
+            return np.zeros((len(jobs), 0, 0), dtype=np.float32)
+        size = self.encoder.image_size
+        tops = np.stack([resize_with_pad(job.obs.top_image, size) for job in jobs])
+        return self.encoder.encode(tops)
+
     def _retrieve(self, buffer: TaskBuffer, features: np.ndarray) -> list[Neighbour]:
         if self.policy.num_neighbours <= 0:
             return []
         k = max(self.policy.num_neighbours, self.num_neighbours)
-        return buffer.query(retrieval_embedding(features[:1]), k)[0]
+        return buffer.query(retrieval_embedding(features[None]), k)[0]
 
     def _reply(
         self,

@@ -27,6 +27,11 @@ class Settings(BaseSettings):
     interpolation_lambda: float | None = Field(
         None, gt=0, description="the interpolation layer's lambda; default: the checkpoint's"
     )
+    action_head: Literal["tokens", "chunk"] | None = Field(
+        None,
+        description="the RICL-VLA's action head: tokens (FAST, RICL's layer) or chunk "
+        "(regressed, REGENT's interpolation); default: the checkpoint's serve_head",
+    )
     api_keys: str = Field("", description="comma-separated API keys; empty = no auth")
     encoder: str = Field(
         "efficientnet-lite0", description="image encoder when the policy has no checkpoint"

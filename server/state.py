@@ -66,7 +66,11 @@ def build_state(settings: Settings) -> ServerState:
     policy, encoder_spec = make_policy(settings)
     encoder = make_encoder(encoder_spec)
     store = RetrievalStore(
-        settings.data_dir, encoder, horizon=policy.horizon, max_tasks=settings.max_tasks
+        settings.data_dir,
+        encoder,
+        horizon=policy.horizon,
+        max_tasks=settings.max_tasks,
+        policy_encoder=policy.step_encoder,
     )
     store.load()
     metrics = Metrics()

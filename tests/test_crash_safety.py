@@ -131,7 +131,8 @@ def check_store(url: str, data_dir: Path, uploads: Uploads) -> int:
         meta = json.loads((path / "meta.json").read_text())
         assert meta["steps"] == STEPS
         features = np.load(path / "features.npy", allow_pickle=False)
-        assert features.shape[:2] == (STEPS, 3) and np.isfinite(features).all()
+        assert features.shape[0] == STEPS and features.ndim == 3  # (T, tokens, dim): the top camera
+        assert np.isfinite(features).all()
         with np.load(path / "demo.npz", allow_pickle=False) as npz:
             state, actions = npz["state"], npz["actions"]
             for camera in ("top", "side", "wrist"):

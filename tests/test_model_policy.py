@@ -37,18 +37,21 @@ def _train(root: Path, name: str, base: bool) -> Path:
     config = RiclConfig(
         num_neighbours=0 if base else 4,
         interpolation=not base,
+        image_size=16,
+        conv_width=16,
+        keypoints=4,
         d_model=32,
         n_layers=1,
         n_heads=2,
         prompt_encoder="minilm",
     )
     prime(
-        demos,
+        [demos],
         root / name,
         make_encoder(TEST_ENCODER),
         TEST_ENCODER,
         config,
-        TrainConfig(epochs=1, batch_size=4, warmup_steps=1, max_steps=3),
+        TrainConfig(epochs=1, batch_size=4, warmup_steps=1, max_steps=3, bf16=False),
         fast_vocab=256,
         fast_scale=2.0,
         cache_dir=root / "cache",
@@ -63,10 +66,12 @@ def checkpoints(tmp_path_factory) -> dict[str, Path]:
     return {"ricl": _train(root, "ricl", base=False), "base": _train(root, "base", base=True)}
 
 
-def _query_and_neighbours(k: int) -> tuple[Query, list[Neighbour]]:
+def _query_and_neighbours(k: int, feature_dim: int = 40) -> tuple[Query, list[Neighbour]]:
     rng = np.random.default_rng(0)
-    features = rng.normal(size=(3, 4, 1280)).astype(np.float32)
-    query = Query(features=features, state=rng.normal(size=8).astype(np.float32), prompt="move")
+    features = rng.normal(size=(4, 1280)).astype(np.float32)
+    images = tuple(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(3))
+    state = rng.normal(size=8).astype(np.float32)
+    query = Query(features=features, state=state, prompt="move", images=images)
     neighbours = [
         Neighbour(
             demo_id=f"demo-{i:06d}",
@@ -76,6 +81,7 @@ def _query_and_neighbours(k: int) -> tuple[Query, list[Neighbour]]:
             state=rng.normal(size=8).astype(np.float32),
             features=features + i,
             prompt="move",
+            policy_features=rng.normal(size=(3, feature_dim)).astype(np.float32),
         )
         for i in range(k)
     ]
@@ -95,11 +101,18 @@ def test_load_policy_kinds(checkpoints: dict[str, Path]) -> None:
         load_policy("base", checkpoints["ricl"])
     meta = ricl.metadata()
     assert meta["policy"] == "ricl" and meta["interpolation"] is True and meta["d_max"] > 0
+    assert meta["action_head"] == "tokens"  # the checkpoint's serve_head
     assert base.metadata()["interpolation"] is False
+    assert ricl.step_encoder is ricl.predictor and base.step_encoder is None
+    assert (
+        load_policy("ricl", checkpoints["ricl"], action_head="chunk").metadata()["action_head"]
+        == "chunk"
+    )
 
 
-def test_infer_batch_results_are_wire_safe(checkpoints: dict[str, Path]) -> None:
-    policy = load_policy("ricl", checkpoints["ricl"])
+@pytest.mark.parametrize("head", ["tokens", "chunk"])
+def test_infer_batch_results_are_wire_safe(checkpoints: dict[str, Path], head: str) -> None:
+    policy = load_policy("ricl", checkpoints["ricl"], action_head=head)
     query, neighbours = _query_and_neighbours(4)
     results = policy.infer_batch([query, query], [neighbours, neighbours[:2]])
     for result, used in zip(results, [4, 2], strict=True):
@@ -107,10 +120,14 @@ def test_infer_batch_results_are_wire_safe(checkpoints: dict[str, Path]) -> None
         assert np.isfinite(result.actions).all()
         assert 0.0 <= result.info["interpolation_weight"] <= 1.0
         assert isinstance(result.info["decode_ok"], bool)
-        assert result.info["neighbours_used"] == used
+        assert result.info["neighbours_used"] == used and result.info["action_head"] == head
+        assert result.info["differs_from_neighbour"] >= 0.0
         assert all(not isinstance(v, np.ndarray) for v in result.info.values())
     with pytest.raises(ValueError, match="at least one demo step"):
         policy.infer_batch([query], [[]])
+    wrong = [dataclasses.replace(n, policy_features=None) for n in neighbours]
+    with pytest.raises(ValueError, match="this checkpoint's front end"):
+        policy.infer_batch([query], [wrong])
     base = load_policy("base", checkpoints["base"])
     (result,) = base.infer_batch([query], [[]])
     assert result.actions.shape == (15, 8) and result.info["interpolation_weight"] == 0.0

@@ -68,7 +68,64 @@ def test_query_returns_nearest_first_with_padded_chunks(store: RetrievalStore) -
     np.testing.assert_array_equal(found[0].actions, action_chunk(raws[1][schema.ACTIONS], 5, 15))
     assert found[0].actions[1:, :7].sum() == 0  # past the end: zero joint velocity
     assert (found[0].actions[1:, 7] == raws[1][schema.ACTIONS][-1, 7]).all()
-    assert found[0].features.shape == (3, 4, 8)
+    assert found[0].features.shape == (4, 8)  # the top camera's retrieval features
+    assert found[0].policy_features is None  # no policy encoder given
+
+
+class MeanColourSteps:
+    """A StepEncoder test double: per camera, the frame's mean colour (3 values)."""
+
+    def __init__(self, name: str = "mean-colour") -> None:
+        self.encoder_id = name
+        self.calls = 0
+
+    def encode_steps(self, images: list[np.ndarray]) -> np.ndarray:
+        self.calls += 1
+        return np.stack([im.mean(axis=(1, 2)) for im in images], axis=1).astype(np.float16)
+
+
+def test_policy_features_are_stored_and_retrieved(tmp_path: Path) -> None:
+    steps = MeanColourSteps()
+    store = RetrievalStore(tmp_path, CountingEncoder(), policy_encoder=steps)
+    store.load()
+    store.put_task("t", "p")
+    raw = make_demo(steps=5, size=32, seed=3)
+    store.add_demo("t", as_demo(raw))
+    query = store.encoder.encode(raw[schema.TOP_IMAGE][2:3]).reshape(1, -1)
+    nearest = store.get("t").query(query, k=1)[0][0]
+    assert nearest.step == 2
+    expected = raw[schema.WRIST_IMAGE][2].mean(axis=(0, 1))
+    np.testing.assert_allclose(nearest.policy_features[2], expected, rtol=1e-2)
+    assert nearest.policy_features.shape == (3, 3)
+
+
+def test_policy_encoder_change_recomputes_its_features_only(tmp_path: Path) -> None:
+    first = RetrievalStore(tmp_path, CountingEncoder("enc"), policy_encoder=MeanColourSteps("a"))
+    first.load()
+    first.put_task("t", "p")
+    first.add_demo("t", as_demo(make_demo(steps=4, size=32)))
+    retrieval, policy = CountingEncoder("enc"), MeanColourSteps("b")
+    RetrievalStore(tmp_path, retrieval, policy_encoder=policy).load()
+    assert (retrieval.calls, policy.calls) == (0, 1)
+    again = MeanColourSteps("b")
+    RetrievalStore(tmp_path, CountingEncoder("enc"), policy_encoder=again).load()
+    assert again.calls == 0  # recorded in meta.json
+
+
+def test_features_of_every_camera_written_before_v3_are_cut_to_the_top(tmp_path: Path) -> None:
+    store = RetrievalStore(tmp_path, CountingEncoder())
+    store.load()
+    store.put_task("t", "p")
+    raw = make_demo(steps=4, size=32)
+    stored = store.add_demo("t", as_demo(raw))
+    demo_dir = tmp_path / "tasks" / "t" / "demos" / stored.demo_id
+    top = np.load(demo_dir / "features.npy")
+    old_layout = np.stack([top, top + 1, top + 2], axis=1)  # (T, 3 cameras, tokens, dim)
+    np.save(demo_dir / "features.npy", old_layout)
+    reloaded = RetrievalStore(tmp_path, CountingEncoder())
+    reloaded.load()
+    np.testing.assert_array_equal(reloaded.get("t").demos[0].features, top)
+    assert np.load(demo_dir / "features.npy").shape == top.shape
 
 
 def test_reload_after_restart_and_leftovers_ignored(tmp_path: Path) -> None:

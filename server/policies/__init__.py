@@ -36,5 +36,5 @@ def make_policy(settings: Settings) -> tuple[Policy, str]:
         )
     from server.policies.ricl import load_policy  # torch model code: only when asked for
 
-    policy = load_policy(kind, checkpoint, settings.interpolation_lambda)
+    policy = load_policy(kind, checkpoint, settings.interpolation_lambda, settings.action_head)
     return policy, policy.encoder_spec

@@ -13,6 +13,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from retrieval_store.encoder import StepEncoder
 from retrieval_store.store import Neighbour
 
 __all__ = ["Neighbour", "Policy", "PolicyResult", "Query"]
@@ -20,9 +21,10 @@ __all__ = ["Neighbour", "Policy", "PolicyResult", "Query"]
 
 @dataclass(frozen=True)
 class Query:
-    features: np.ndarray  # (3 cameras [top, side, wrist], tokens, dim) float32
+    features: np.ndarray  # (tokens, dim) float32: the top camera's retrieval features
     state: np.ndarray  # (8,) float32
     prompt: str
+    images: tuple[np.ndarray, ...] = ()  # (H, W, 3) uint8 frames: top, side, wrist
 
 
 @dataclass
@@ -35,6 +37,9 @@ class Policy(Protocol):
     name: str
     num_neighbours: int  # 0: the policy never looks at a task's demos
     horizon: int
+    # The per-step features a stored demo keeps for this policy's retrieved groups; None:
+    # the policy reads none (retrieve-and-play, the base VLA).
+    step_encoder: StepEncoder | None
 
     def metadata(self) -> dict[str, Any]:
         """What /v1/info and the websocket metadata frame say about this policy."""

@@ -10,6 +10,7 @@ from server.policies.base import Neighbour, PolicyResult, Query
 class RetrieveAndPlay:
     name = "retrieve-and-play"
     num_neighbours = 1
+    step_encoder = None
 
     def __init__(self, horizon: int = 15) -> None:
         self.horizon = horizon

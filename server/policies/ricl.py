@@ -22,12 +22,10 @@ class RiclPolicy:
         meta = predictor.ckpt.meta
         self.num_neighbours = predictor.config.num_neighbours
         self.horizon = meta.horizon
-        self.encoder_spec = meta.encoder_spec  # for model.encoders.make_encoder
+        self.encoder_spec = meta.encoder_spec  # the retrieval encoder (model.encoders)
         self.encoder_id = meta.encoder_id
-
-    @classmethod
-    def from_checkpoint(cls, path: str | Path) -> RiclPolicy:
-        return cls(Predictor.from_checkpoint(path), Path(path))
+        # Retrieved groups carry the front end's features of their images, cached per demo.
+        self.step_encoder = predictor if self.num_neighbours else None
 
     def metadata(self) -> dict[str, Any]:
         cfg, meta = self.predictor.config, self.predictor.ckpt.meta
@@ -44,12 +42,19 @@ class RiclPolicy:
                 "parameters": self.predictor.model.num_parameters(),
                 "d_model": cfg.d_model,
                 "n_layers": cfg.n_layers,
+                "front_end_image_size": cfg.image_size,
+                "keypoints_per_camera": cfg.keypoints,
                 "max_action_tokens": cfg.max_action_tokens,
                 "action_vocab": cfg.action_vocab,
             },
-            "interpolation": bool(cfg.interpolation and cfg.num_neighbours),
+            "action_head": self.predictor.head,
+            "interpolation": self.predictor.interpolates,
             "interpolation_lambda": self.predictor.interpolation_lambda,
-            "action_decoding": "FAST length grammar; copies aligned by coefficient",
+            "action_decoding": (
+                "FAST length grammar; copies aligned by coefficient"
+                if self.predictor.head == "tokens"
+                else "regressed chunk; w * neighbour chunk + (1 - w) * network chunk"
+            ),
             "d_max": meta.d_max,
         }
 
@@ -62,11 +67,14 @@ class RiclPolicy:
         results = []
         for prediction, found in zip(predictions, neighbours, strict=True):
             info: dict[str, Any] = {
+                "action_head": prediction.head,
                 "interpolation_weight": prediction.interpolation_weight,
                 "decode_ok": prediction.decode_ok,
                 "action_tokens": len(prediction.tokens),
                 "neighbours_used": min(len(found), self.num_neighbours),
             }
+            if prediction.differs_from_neighbour is not None:
+                info["differs_from_neighbour"] = prediction.differs_from_neighbour
             if not prediction.decode_ok:
                 info["decode_problem"] = prediction.decode_problem
             results.append(PolicyResult(actions=prediction.actions, info=info))
@@ -80,14 +88,18 @@ class BasePolicy(RiclPolicy):
 
 
 def load_policy(
-    kind: str, checkpoint: str | Path, interpolation_lambda: float | None = None
+    kind: str,
+    checkpoint: str | Path,
+    interpolation_lambda: float | None = None,
+    action_head: str | None = None,
 ) -> RiclPolicy:
     """``kind`` "ricl" or "base"; the checkpoint must have been trained as that kind.
-    ``interpolation_lambda`` overrides the checkpoint's serving lambda."""
+    ``interpolation_lambda`` overrides the checkpoint's serving lambda, ``action_head``
+    its serving head."""
     classes = {"ricl": RiclPolicy, "base": BasePolicy}
     if kind not in classes:
         raise ValueError(f"unknown policy {kind!r}; this module serves 'ricl' and 'base'")
-    predictor = Predictor(load_checkpoint(checkpoint), interpolation_lambda)
+    predictor = Predictor(load_checkpoint(checkpoint), interpolation_lambda, action_head)
     trained_with = predictor.config.num_neighbours
     if kind == "ricl" and trained_with == 0:
         raise ValueError(
