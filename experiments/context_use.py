@@ -1,194 +1,157 @@
 """Does the RICL-VLA use its retrieved context? Teacher-forced measurements on demos.
 
-    python -m experiments.context_use --ricl CKPT --base CKPT --demos DIR [--batches 40]
-        [--out docs/results/context_use.json]
+    python -m experiments.context_use --ricl CKPT --base CKPT --demos DIR [DIR ...]
+        [--batches 20] [--out docs/results/context_use.json]
 
 Every step of every demo under DIR is a query whose 4 neighbours come from the other
-demos of its task (exactly as in training). Over a seeded sample of queries, per
-condition: the mean NLL per action token and greedy token accuracy.
+demos of its task, exactly as in training (model.data, pools of 25). Over a seeded
+sample of queries, per condition, both heads: the token head's NLL per action token and
+greedy token accuracy (teacher-forced), the chunk head's L1 to the true chunk
+(normalised units).
 
-  base                the base VLA (no context)
-  ricl                RICL-VLA, retrieved context + interpolation layer (as deployed: the
-                      checkpoint's serving lambda)
-  ricl, no interp.    the same network's own output, interpolation layer removed
-  ricl, wrong context neighbours taken from another task's queries (the context is a
-                      plausible but unrelated one), no interpolation
-  1-NN tokens         the nearest neighbour's tokens as the interpolation layer offers them
-                      (aligned by coefficient, model.decoding), taken as the prediction
-  ricl, lambda=L      the interpolation layer with another lambda (--lambdas), same network
+  base                  the base VLA (no context)
+  ricl                  the RICL-VLA with its retrieved context, interpolation as deployed
+  ricl, no interp.      the same network's own output
+  ricl, unrelated       neighbours from other tasks (model.dataset.Augment), no interp.
+  ricl, wrong prompt    another task's prompt, the true neighbours, no interp.
+  1-NN                  the nearest neighbour's chunk / aligned tokens as the prediction
 
-And, per query, how alike its chunk and its nearest neighbour's are: in normalised
-actions, in FAST's quantised DCT coefficients, and in BPE tokens position by position
-(what the interpolation layer mixes).
-
-Also reported: the interpolation weight of the sampled queries (p10 / p50 / p90).
+A network that reads its context does better with the true neighbours than with
+unrelated ones; one that reads its context to find the task does well with a wrong
+prompt too. On held-out demos, this is in-context learning measured without a robot.
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from model.batch import collate
+from model.batch import Batch
 from model.checkpoint import Checkpoint, load_checkpoint
-from model.data import load_demos, step_chunks
-from model.dataset import TrainingSet
+from model.data import load_demos
+from model.dataset import Augment, TrainingSet
 from model.encoders import make_encoder
 from model.inference import Predictor
 from model.interpolation import interpolated_probs, interpolation_weight_torch
-from model.train import DEFAULT_CACHE_DIR, training_set
+from model.train import DEFAULT_CACHE_DIR, TrainConfig, training_set
 
 BATCH = 16
 
 
-def token_scores(
-    probs: torch.Tensor, targets: torch.Tensor, ignore: torch.Tensor
-) -> tuple[float, float, int]:
-    """(summed NLL, correct greedy tokens, counted tokens) over the unignored positions."""
+def scores(probs: torch.Tensor, chunk: torch.Tensor, batch: Batch) -> np.ndarray:
+    """(summed NLL, correct greedy tokens, counted tokens, summed chunk L1, chunks)."""
+    targets, ignore = batch.targets, batch.ignore
     safe = targets.masked_fill(ignore, 0)
     picked = probs.gather(-1, safe.unsqueeze(-1)).squeeze(-1).clamp_min(1e-9)
     keep = ~ignore
-    nll = float((-picked.log() * keep).sum())
-    correct = int(((probs.argmax(-1) == safe) & keep).sum())
-    return nll, correct, int(keep.sum())
+    l1 = (chunk - batch.target_chunks).abs().mean(dim=(1, 2))
+    return np.array(
+        [
+            float((-picked.log() * keep).sum()),
+            int(((probs.argmax(-1) == safe) & keep).sum()),
+            int(keep.sum()),
+            float(l1.sum()),
+            len(l1),
+        ]
+    )
 
 
-def wrong_context(data: TrainingSet, rng: np.random.Generator) -> TrainingSet:
-    """The same queries with every row's neighbours taken from a row of another task."""
-    assert data.neighbours is not None
-    task_of_row = np.array([data.demos[i].task_id for i in data.demo_of_row])
-    source = np.empty(len(data), dtype=np.int64)
-    for task in np.unique(task_of_row):
-        mine = np.flatnonzero(task_of_row == task)
-        others = np.flatnonzero(task_of_row != task)
-        source[mine] = rng.choice(others, size=len(mine))
-    n = data.neighbours
-    swapped = replace(n, demo=n.demo[source], step=n.step[source], distance=n.distance[source])
-    other = copy.copy(data)  # shares the (read-only) demos, tokens and states
-    other.neighbours = swapped
-    return other
+def summary(total: np.ndarray) -> dict[str, float]:
+    nll, correct, tokens, l1, chunks = total
+    return {
+        "nll_per_token": nll / max(tokens, 1),
+        "token_accuracy": correct / max(tokens, 1),
+        "chunk_l1": l1 / max(chunks, 1),
+    }
+
+
+def copy_probs(batch: Batch, vocab: int) -> torch.Tensor:
+    return torch.nn.functional.one_hot(batch.copy_tokens, vocab).float()
 
 
 @torch.no_grad()
 def measure(
-    ckpt: Checkpoint,
-    data: TrainingSet,
+    ricl: Checkpoint,
+    base: Checkpoint | None,
+    ricl_data: TrainingSet,
+    base_data: TrainingSet | None,
     rows: np.ndarray,
-    interpolate: bool,
-    lam: float | None = None,
-) -> dict[str, float]:
-    """Teacher-forced scores; ``lam`` overrides the lambda the checkpoint serves with."""
-    model, cfg = ckpt.model.eval(), ckpt.config
-    lam_used = Predictor(ckpt).interpolation_lambda if lam is None else lam
-    totals = np.zeros(3)
-    weights: list[float] = []
-    for start in range(0, len(rows), BATCH):
-        batch = collate([data.sample(int(r)) for r in rows[start : start + BATCH]], cfg, True)
-        logits = model(batch.context)
-        if interpolate and cfg.num_neighbours:
-            w = interpolation_weight_torch(batch.distance, ckpt.meta.d_max, lam_used)
-            probs = interpolated_probs(logits, batch.copy_tokens, w)
-            weights += w.tolist()
-        else:
-            probs = F.softmax(logits, dim=-1)
-        totals += token_scores(probs, batch.targets, batch.ignore)
-    result = {"nll_per_token": totals[0] / totals[2], "token_accuracy": totals[1] / totals[2]}
-    if weights:
-        result["interpolation_weight_p10_p50_p90"] = np.percentile(weights, [10, 50, 90]).tolist()
-    return result
-
-
-def copy_baseline(ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray) -> dict[str, float]:
-    """Token accuracy of playing the nearest neighbour's tokens back."""
-    correct = counted = 0
-    for start in range(0, len(rows), BATCH):
-        batch = collate(
-            [data.sample(int(r)) for r in rows[start : start + BATCH]], ckpt.config, True
-        )
-        keep = ~batch.ignore
-        correct += int(((batch.copy_tokens == batch.targets) & keep).sum())
-        counted += int(keep.sum())
-    return {"token_accuracy": correct / counted}
-
-
-def neighbour_agreement(ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray) -> dict:
-    """How alike a query's chunk and its nearest neighbour's are, at three levels: the
-    normalised actions, FAST's quantised DCT coefficients, and the BPE tokens."""
-    assert data.neighbours is not None
-    tokenizer = ckpt.tokenizer
-    chunks = [ckpt.norm.actions.normalize(c) for c in step_chunks(data.demos, tokenizer.horizon)]
-    action_gap, random_gap, same_coefficient, same_token = [], [], [], []
-    task_of_row = np.array([data.demos[i].task_id for i in data.demo_of_row])
-    rng = np.random.default_rng(0)
-    for row in rows:
-        demo = int(data.demo_of_row[row])
-        step = int(row - data.offsets[demo])
-        n_demo, n_step = int(data.neighbours.demo[row, 0]), int(data.neighbours.step[row, 0])
-        query, neighbour = chunks[demo][step], chunks[n_demo][n_step]
-        action_gap.append(float(np.abs(query - neighbour).mean()))
-        other = int(rng.choice(np.flatnonzero(task_of_row == task_of_row[row])))
-        o_demo = int(data.demo_of_row[other])
-        random_step = chunks[o_demo][other - int(data.offsets[o_demo])]
-        random_gap.append(float(np.abs(query - random_step).mean()))
-        same_coefficient.append(
-            float(np.mean(tokenizer.integers(query) == tokenizer.integers(neighbour)))
-        )
-        q_tokens, n_tokens = data.tokens[demo][step], data.tokens[n_demo][n_step]
-        matches = sum(a == b for a, b in zip(q_tokens, n_tokens, strict=False))
-        same_token.append(matches / max(len(q_tokens), len(n_tokens)))
-    return {
-        "mean_abs_action_gap_normalised": float(np.mean(action_gap)),
-        "same_gap_to_a_random_step_of_the_task": float(np.mean(random_gap)),
-        "same_dct_coefficient_fraction": float(np.mean(same_coefficient)),
-        "same_bpe_token_fraction_by_position": float(np.mean(same_token)),
+) -> dict[str, dict[str, float]]:
+    totals: dict[str, np.ndarray] = {}
+    lam = Predictor(ricl).interpolation_lambda
+    vocab = ricl.config.vocab_size
+    conditions = {
+        "ricl": Augment(shift=False),
+        "ricl, unrelated": Augment(shift=False, unrelated_neighbours=1.0),
+        "ricl, wrong prompt": Augment(shift=False, wrong_prompt=1.0),
     }
+    for start in range(0, len(rows), BATCH):
+        chunk_rows = rows[start : start + BATCH]
+        for name, augment in conditions.items():
+            generator = torch.Generator().manual_seed(start)
+            batch = ricl_data.batch(chunk_rows, generator, augment)
+            logits, chunk = ricl.model(batch.context)
+            probs = logits.softmax(-1)
+            if name == "ricl":
+                w = interpolation_weight_torch(batch.distance, ricl.meta.d_max, lam)
+                mixed = interpolated_probs(logits, batch.copy_tokens, w)
+                nearest = batch.context.neighbour_chunks[:, 0]
+                mixed_chunk = w[:, None, None] * nearest + (1 - w[:, None, None]) * chunk
+                add(totals, "ricl", scores(mixed, mixed_chunk, batch))
+                add(totals, "ricl, no interp.", scores(probs, chunk, batch))
+                add(totals, "1-NN", scores(copy_probs(batch, vocab), nearest, batch))
+            else:
+                add(totals, name, scores(probs, chunk, batch))
+        if base is not None and base_data is not None:
+            batch = base_data.batch(chunk_rows, torch.Generator(), Augment(shift=False))
+            logits, chunk = base.model(batch.context)
+            add(totals, "base", scores(logits.softmax(-1), chunk, batch))
+    return {name: summary(total) for name, total in totals.items()}
 
 
-def main(argv: list[str] | None = None) -> int:
+def add(totals: dict[str, np.ndarray], name: str, values: np.ndarray) -> None:
+    totals[name] = totals.get(name, np.zeros(5)) + values
+
+
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--ricl", type=Path, required=True)
-    p.add_argument("--base", type=Path, required=True)
-    p.add_argument("--demos", type=Path, required=True, help="DIR/<task>/demo_*.npz")
-    p.add_argument("--batches", type=int, default=40)
+    p.add_argument("--ricl", required=True, type=Path)
+    p.add_argument("--base", type=Path)
+    p.add_argument("--demos", required=True, type=Path, nargs="+")
+    p.add_argument("--batches", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
-    p.add_argument("--out", type=Path, default=None)
-    p.add_argument(
-        "--lambdas", type=float, nargs="*", default=[3.0, 1.0], help="also score these lambdas"
-    )
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
-    ricl, base = load_checkpoint(args.ricl), load_checkpoint(args.base)
-    demos = load_demos(args.demos, make_encoder(ricl.meta.encoder_spec), args.cache_dir)
-    ricl_data, base_data = training_set(demos, ricl), training_set(demos, base)
+    torch.set_num_threads(args.threads)
+    ricl = load_checkpoint(args.ricl)
+    encoder = make_encoder(ricl.meta.encoder_spec)
+    demos = load_demos(args.demos, encoder, ricl.config.image_size, args.cache_dir)
+    config = TrainConfig()
+    ricl_data = training_set(demos, ricl, config)
+    ricl_data.refresh_features(ricl.model)
+    base = load_checkpoint(args.base) if args.base else None
+    base_data = training_set(demos, base, config) if base else None
     rng = np.random.default_rng(args.seed)
-    rows = rng.choice(len(ricl_data), size=min(len(ricl_data), args.batches * BATCH), replace=False)
-    results = {
+    rows = rng.choice(len(ricl_data), size=min(len(ricl_data), BATCH * args.batches), replace=False)
+    result = {
+        "ricl": str(args.ricl),
+        "base": str(args.base) if args.base else None,
+        "demos": [str(d) for d in args.demos],
         "queries": len(rows),
-        "demos_dir": str(args.demos),
-        "base": measure(base, base_data, rows, interpolate=False),
-        "ricl": measure(ricl, ricl_data, rows, interpolate=True),
-        "ricl, no interp.": measure(ricl, ricl_data, rows, interpolate=False),
-        "ricl, wrong context": measure(ricl, wrong_context(ricl_data, rng), rows, False),
-        "1-NN tokens": copy_baseline(ricl, ricl_data, rows),
-        "query vs nearest neighbour": neighbour_agreement(ricl, ricl_data, rows),
+        "conditions": measure(ricl, base, ricl_data, base_data, rows),
     }
-    for lam in args.lambdas:
-        results[f"ricl, lambda={lam:g}"] = measure(ricl, ricl_data, rows, True, lam)
-    text = json.dumps(results, indent=2)
+    text = json.dumps(result, indent=2)
     print(text)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text + "\n")
-    return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

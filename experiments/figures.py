@@ -1,6 +1,8 @@
-"""What docs/RESULTS.md shows, drawn from the evaluation outputs under data/eval.
+"""What docs/RESULTS.md shows, drawn from the evaluation outputs under the work dir's eval/.
 
-docs/results.json                 the five methods x held-out tasks (issue format)
+docs/results.json                 the five methods x held-out tasks (issue format), the
+                                  ablation's ricl-Ndemos methods, the base on the priming
+                                  tasks (the gate) and the no-loss check
 docs/results/tables.md            per-task and aggregate tables, ablation, no-loss
 docs/results/success.png          stacked waypoint bars per task and method
 docs/results/aggregate.png        aggregate full-task success and waypoint rates
@@ -57,21 +59,6 @@ def aggregate_table(results: evaluate.Results) -> str:
     return "\n".join(lines) + "\n"
 
 
-def before_after_table(before: evaluate.Results, after: evaluate.Results) -> str:
-    """Aggregate rates of the methods in both, side by side."""
-    lines = [
-        "| method | full-task success, before | after | mean waypoint rate, before | after |",
-        "|---|---|---|---|---|",
-    ]
-    for method in (m for m in after if m in before):
-        (s0, w0, n0), (s1, w1, n1) = rates(before[method]), rates(after[method])
-        lines.append(
-            f"| {method} | {100 * s0:.1f} % ({n0}) | {100 * s1:.1f} % ({n1}) | "
-            f"{100 * w0:.1f} % | {100 * w1:.1f} % |"
-        )
-    return "\n".join(lines) + "\n"
-
-
 def plot_aggregate(results: evaluate.Results, path: Path) -> None:
     methods = list(results)
     success, waypoints = zip(*[rates(results[m])[:2] for m in methods], strict=True)
@@ -89,35 +76,33 @@ def plot_aggregate(results: evaluate.Results, path: Path) -> None:
     plt.close(fig)
 
 
-def ablation_points(
-    main: evaluate.Results, ablation: evaluate.Results, task: str
-) -> list[tuple[int, dict]]:
-    points = [
-        (int(m.removeprefix("ricl-").removesuffix("demos")), c[task]) for m, c in ablation.items()
-    ]
-    if task in main.get("ricl", {}):
-        points.append((20, main["ricl"][task]))
-    return sorted(points, key=lambda p: p[0])
+MAIN_DEMOS = 20  # the main run's buffers: the ablation's last point
 
 
-def plot_ablation(points: list[tuple[int, dict]], task: str, path: Path) -> None:
-    counts = [n for n, _ in points]
+def ablation_methods(main: evaluate.Results, ablation: evaluate.Results) -> evaluate.Results:
+    """ricl-Ndemos for each N, the main RICL run as ricl-20demos, fewest demos first."""
+    methods = dict(ablation)
+    if "ricl" in main:
+        methods[f"ricl-{MAIN_DEMOS}demos"] = main["ricl"]
+    return dict(sorted(methods.items(), key=lambda m: demo_count(m[0])))
+
+
+def demo_count(method: str) -> int:
+    return int(method.removeprefix("ricl-").removesuffix("demos"))
+
+
+def plot_ablation(methods: evaluate.Results, path: Path) -> None:
+    """Aggregate full-task success and mean waypoint rate against the demos uploaded."""
+    counts = [demo_count(m) for m in methods]
+    success, waypoints = zip(*[rates(c)[:2] for c in methods.values()], strict=True)
     fig, ax = plt.subplots(figsize=(4.2, 3.2))
-    success = [100 * c["successes"] / c["episodes"] for _, c in points]
-    ax.plot(counts, success, "o-", color="#08519c", label="full-task success")
-    for name in task_lib.get_task(task).waypoints:
-        ax.plot(
-            counts,
-            [100 * c["waypoints"].get(name, 0) / c["episodes"] for _, c in points],
-            "s--",
-            alpha=0.6,
-            label=f"waypoint: {name}",
-        )
+    ax.plot(counts, 100 * np.array(success), "o-", color="#08519c", label="full-task success")
+    ax.plot(counts, 100 * np.array(waypoints), "s--", color="#6baed6", label="mean waypoint rate")
     ax.set_xticks(counts)
-    ax.set_xlabel("retrieval demos uploaded")
+    ax.set_xlabel("retrieval demos uploaded per task")
     ax.set_ylabel("% of episodes")
     ax.set_ylim(-5, 105)
-    ax.set_title(f"RICL, {task}", fontsize=9)
+    ax.set_title("RICL, held-out tasks", fontsize=9)
     ax.legend(fontsize=7, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
@@ -226,23 +211,30 @@ def _percentiles(values: list[float], *qs: int, digits: int = 2) -> str:
 def diagnostics_row(method: str, task: str, queries: list[dict]) -> str:
     distance = [q["nearest"]["distance"] for q in queries if "nearest" in q]
     weight = [q["interpolation_weight"] for q in queries if "interpolation_weight" in q]
+    differs = [q["differs_from_neighbour"] for q in queries if "differs_from_neighbour" in q]
+    heads = sorted({q["action_head"] for q in queries if "action_head" in q})
     failures = sum(1 for q in queries if q.get("decode_ok") is False)
     eights = sum(1 for q in queries if q.get("executed") == 8)
     infer = [q["server_timing"]["infer_ms"] for q in queries if "server_timing" in q]
     return (
-        f"| {method} | {task} | {len(queries)} | {_percentiles(distance, 10, 50, 90)} | "
-        f"{_percentiles(weight, 50, 90, digits=3)} | {_share(failures, len(queries))} | "
+        f"| {method} | {task} | {'/'.join(heads) or '-'} | {len(queries)} | "
+        f"{_percentiles(distance, 10, 50, 90)} | {_percentiles(weight, 10, 50, 90, digits=4)} | "
+        f"{_percentiles(differs, 10, 50, 90)} | {_share(failures, len(queries))} | "
         f"{_share(eights, len(queries))} | {_percentiles(infer, 50)} |"
     )
 
 
 def diagnostics_table(main: Path, methods: list[str], tasks: list[str]) -> str:
     """Per method and task, over every query of every episode: how near the nearest demo
-    step was, how much the interpolation layer leaned on it, and how decoding went."""
+    step was, how much the interpolation layer leaned on it, how far the network's own
+    output was from the neighbour's (tokens head: share of decoded tokens where its argmax
+    differs from the copy; chunk head: mean |network - neighbour| of the normalised chunk),
+    and how decoding went."""
     lines = [
-        "| method | task | queries | nearest distance p10 / p50 / p90 | interpolation weight "
-        "p50 / p90 | decode failures | 8-action queries | server infer_ms p50 |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | task | head | queries | nearest distance p10 / p50 / p90 | interpolation "
+        "weight p10 / p50 / p90 | network vs neighbour p10 / p50 / p90 | decode failures | "
+        "8-action queries | server infer_ms p50 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for method in methods:
         every_task: list[dict] = []
@@ -256,68 +248,75 @@ def diagnostics_table(main: Path, methods: list[str], tasks: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def gate_table(gate: evaluate.Results) -> str:
+    """Per head: full-task success over the priming tasks, and the per-task table."""
+    return aggregate_table(gate) + "\n" + evaluate.markdown_table(gate)
+
+
 def make_all(
     main: Path,
     ablation: Path,
     no_loss: Path,
-    ablation_task: str,
+    gate: Path,
     docs: Path,
     server_data_dir: Path,
     encoder_spec: str,
     eval_seed: int,
-    sweep: Path | None = None,
-    before: Path | None = None,
-    validation: Path | None = None,
+    no_loss_tasks: tuple[str, ...],
 ) -> None:
-    """``sweep``: RICL served with other lambdas; ``before``: the main run of an earlier
-    version, compared in aggregate; ``validation``: the lambdas on priming tasks."""
     out = docs / "results"
     out.mkdir(parents=True, exist_ok=True)
-    results = ordered(evaluate.read_results(main))
-    (docs / "results.json").write_text(json.dumps({"methods": results}, indent=2) + "\n")
+    everything = ordered(evaluate.read_results(main))
+    results = {m: c for m, c in everything.items() if m in METHOD_ORDER}
+    extra = {m: c for m, c in everything.items() if m not in METHOD_ORDER}
+    gate_results = evaluate.read_results(gate)
+    selection = json.loads((gate / "selection.json").read_text()) if gate_results else {}
+    served = selection.get("serve_head")
+    ablation_results = ablation_methods(results, evaluate.read_results(ablation))
+    no_loss_results = evaluate.read_results(no_loss)
+    if served and f"base-{served}" in gate_results:  # the same seeded initial conditions
+        no_loss_results["base"] = {
+            t: gate_results[f"base-{served}"][t]
+            for t in no_loss_tasks
+            if t in gate_results[f"base-{served}"]
+        }
+    record = {
+        "methods": {**results, **ablation_results},
+        "priming": {"base": gate_results.get(f"base-{served}", {}), **gate_results},
+        "no_loss": no_loss_results,
+        "other_heads": extra,
+        "serve_head": served,
+    }
+    (docs / "results.json").write_text(json.dumps(record, indent=2) + "\n")
     evaluate.plot_results(results, out / "success.png")
     plot_aggregate(results, out / "aggregate.png")
-    sections = [
-        "## Held-out tasks, aggregate\n\n" + aggregate_table(results),
-        "## Held-out tasks, per task\n\n" + evaluate.markdown_table(results),
-    ]
-    ablation_results = evaluate.read_results(ablation)
-    if ablation_results:
-        points = ablation_points(results, ablation_results, ablation_task)
-        plot_ablation(points, ablation_task, out / "ablation.png")
+    sections = []
+    if gate_results:
         sections.append(
-            f"## Ablation: retrieval demos for {ablation_task}\n\n"
-            + evaluate.markdown_table({f"ricl-{n}demos": {ablation_task: c} for n, c in points})
+            "## The gate: the base VLA on the priming tasks\n\n" + gate_table(gate_results)
         )
-    no_loss_results = evaluate.read_results(no_loss)
+    sections += [
+        "## Held-out tasks, aggregate\n\n" + aggregate_table({**results, **extra}),
+        "## Held-out tasks, per task\n\n" + evaluate.markdown_table({**results, **extra}),
+    ]
+    if len(ablation_results) > 1:
+        plot_ablation(ablation_results, out / "ablation.png")
+        sections.append(
+            "## Ablation: retrieval demos per held-out task\n\n"
+            + aggregate_table(ablation_results)
+            + "\n"
+            + evaluate.markdown_table(ablation_results)
+        )
     if no_loss_results:
         sections.append(
-            "## No loss of capabilities (priming tasks)\n\n"
+            "## No loss of capabilities (priming tasks, other tasks' demos in the buffer)\n\n"
+            + aggregate_table(no_loss_results)
+            + "\n"
             + evaluate.markdown_table(no_loss_results)
         )
-    sweep_results = evaluate.read_results(sweep) if sweep else {}
-    if sweep_results and "ricl" in results:
-        sections.append(
-            "## RICL at each candidate serving lambda\n\n"
-            + evaluate.markdown_table({"ricl": results["ricl"], **sweep_results})
-        )
-    validation_results = evaluate.read_results(validation) if validation else {}
-    if validation_results:
-        sections.append(
-            "## Candidate lambdas on priming tasks, their own demos in the buffer (selection)\n\n"
-            + evaluate.markdown_table(validation_results)
-        )
-    before_results = evaluate.read_results(before) if before else {}
-    if before_results:
-        sections.append(
-            "## v1 and v2, aggregate\n\n" + before_after_table(ordered(before_results), results)
-        )
     tasks = list(dict.fromkeys(t for cells in results.values() for t in cells))
-    methods = [m for m in METHOD_ORDER if m in results]
+    methods = [m for m in (*METHOD_ORDER, *extra) if m in everything]
     diagnostics = diagnostics_table(main, methods, tasks)
-    if sweep_results:
-        rows = diagnostics_table(sweep, list(sweep_results), tasks).splitlines()[2:]
-        diagnostics += "\n".join(rows) + "\n"
     sections.append("## Retrieval and decoding during the rollouts\n\n" + diagnostics)
     (out / "tables.md").write_text("\n".join(sections))
     for task in gif_tasks(results):

@@ -1,29 +1,32 @@
-"""The paper's comparison in simulation, end to end, with the project's own CLIs.
+"""The paper's comparison in simulation, end to end, with the project's own CLIs (v3).
 
     python -m experiments.reproduce                 # every stage, in order
     python -m experiments.reproduce --stages evaluate figures
+    RICL_WORK_DIR=/big/disk python -m experiments.reproduce   # work files elsewhere
 
-Stages (each skips work already done, so an interrupted run can be restarted):
-  demos      sim_client.collect: 20 demos per priming and per held-out task (seed 0)
-  features   model.train features: the image-feature cache, two processes
-  train      model.train prime: the RICL-VLA and the base VLA, side by side
-  calibrate  model.train calibrate: the RICL-VLA's serving lambda, on priming demos only
-             (finetuned checkpoints inherit it)
-  select     the candidate serving lambda (CANDIDATE_LAMBDAS) that does best closed-loop
-             on two priming tasks with their own demos becomes the served one
-  finetune   model.train finetune: both, on each held-out task's 20 demos
-  upload     retrieval buffers, through a server's REST API with the `ricl` CLI:
-             every held-out task's 20 demos; copies keeping 5 / 10 demos of one task
-             (ablation); 20 random priming demos of other tasks (no-loss check); two
-             priming tasks' own demos (lambda validation)
-  evaluate   sim_client.evaluate over the websocket, seed 1, one server per entry of
-             evaluations(): base, retrieve-and-play, RICL, the ablation, the no-loss
-             check, RICL at each candidate lambda (held-out tasks), one server per
-             (finetuned checkpoint, task)
-  ship       the RICL checkpoint -> checkpoints/ricl-default (the server's default)
-  figures    docs/results.json, docs/results/*.png, side-by-side gifs, tables.md
+Stages (each skips work already done, so an interrupted run can be restarted; training
+resumes from its last periodic checkpoint):
+  demos       sim_client.collect: per priming task 25 clean demos (seed 0) and 25 with
+              DART-style noise on the executed joint velocities (seed 2); 20 demos per
+              held-out task (seed 0), the ones a user would upload
+  features    model.train features: small images + retrieval embeddings, two processes
+  train-base  model.train prime --base: the base VLA (the π0-FAST analog), both heads
+  gate        the base VLA closed-loop on every priming task (seed 1: initial conditions
+              no demo was collected from), once per action head; the head with more
+              successes (then waypoints) becomes the served one (gate/selection.json)
+  train-ricl  model.train prime --init-from base: RICL priming of the base VLA, with
+              wrong-prompt and unrelated-neighbour contexts (model.dataset.Augment)
+  finetune    model.train finetune: both networks on each held-out task's 20 demos
+  upload      retrieval buffers through a server's REST API with the `ricl` CLI: every
+              held-out task's 20 demos, copies keeping 5 / 10 (ablation), 20 random
+              demos of other priming tasks (no-loss check)
+  evaluate    sim_client.evaluate over the websocket, seed 1, one server per entry of
+              evaluations(); the same initial conditions for every method
+  ship        the RICL checkpoint -> checkpoints/ricl-default (the server's default)
+  figures     docs/results.json, docs/results/*.png, gifs, tables.md
 
-Work files live under data/ (gitignored); what the docs show goes to docs/.
+Work files live under RICL_WORK_DIR (default data/, gitignored); what the docs show goes
+to docs/.
 """
 
 from __future__ import annotations
@@ -51,27 +54,54 @@ from sim_client import tasks as task_lib
 
 REPO = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
-ENCODER = "efficientnet-lite0@160"
-DEMOS_PER_TASK = 20
+ENCODER = "efficientnet-lite0@160"  # retrieval (frozen); the policy reads pixels itself
+HEADS = ("tokens", "chunk")
 COLLECT_SEED, EVAL_SEED = 0, 1
-FINETUNE_EPOCHS = "3"
-WORK = REPO / "data"
+
+
+@dataclass(frozen=True)
+class DemoSet:
+    name: str
+    split: str
+    demos: int
+    seed: int
+    noise: float = 0.0
+
+
+PRIMING_SETS = (
+    DemoSet("priming-clean", task_lib.PRIMING, 25, COLLECT_SEED),
+    DemoSet("priming-noisy", task_lib.PRIMING, 25, 2, noise=0.08),
+)
+HELD_OUT_SET = DemoSet("held-out", task_lib.HELD_OUT, 20, COLLECT_SEED)
+BASE_TRAINING = ("--epochs", "5", "--lr", "5e-4", "--warmup", "500")
+RICL_TRAINING = ("--epochs", "2", "--lr", "3e-4", "--warmup", "200",
+                 "--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")  # fmt: skip
+FINETUNE_TRAINING = ("--epochs", "20", "--lr", "1e-4", "--warmup", "50")
+GATE_EPISODES = 10
+
+WORK = Path(os.environ.get("RICL_WORK_DIR", REPO / "data"))
 DEMOS = WORK / "demos"
+CACHE = WORK / "cache"
 CKPTS = WORK / "checkpoints"
 SERVERS = WORK / "servers"
 EVAL = WORK / "eval"
 LOGS = WORK / "logs"
 DOCS = REPO / "docs"
 SHIPPED = REPO / "checkpoints" / "ricl-default"
-ABLATION_TASK = "put-pink-egg-in-bowl"
 ABLATION_DEMOS = (5, 10)  # 20 is the main run
-NO_LOSS_TASKS = ("put-red-block-in-bowl", "move-green-can-right")
+# one priming task per family: RICL with other tasks' demos in its buffer vs the base
+NO_LOSS_TASKS = (
+    "put-red-block-in-bowl",
+    "put-green-can-in-tray",
+    "move-orange-left",
+    "move-green-can-right",
+)
 STAGES = (
     "demos",
     "features",
-    "train",
-    "calibrate",
-    "select",
+    "train-base",
+    "gate",
+    "train-ricl",
     "finetune",
     "upload",
     "evaluate",
@@ -88,15 +118,19 @@ def priming() -> list[str]:
     return [t.name for t in task_lib.tasks_in_split(task_lib.PRIMING)]
 
 
+def priming_dirs() -> list[Path]:
+    return [DEMOS / s.name for s in PRIMING_SETS]
+
+
 # --- processes -------------------------------------------------------------------------
 def run(args: list[str], log: str) -> None:
-    """Run one command to completion, output appended to data/logs/LOG.log."""
+    """Run one command to completion, output appended to LOGS/LOG.log."""
     run_side_by_side([(args, log)])
 
 
 def run_side_by_side(jobs: list[tuple[list[str], str]]) -> None:
-    """Run commands concurrently (one core each), output to data/logs/<log>.log; raise
-    if any fails."""
+    """Run commands concurrently (one core each), output to LOGS/<log>.log; raise if any
+    fails."""
     LOGS.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     processes = []
@@ -164,35 +198,37 @@ def clone_data_dir(source: str, target: str) -> Path:
     return destination
 
 
-# --- stages ----------------------------------------------------------------------------
-def complete_demo_dir(path: Path) -> bool:
-    return len(list(path.glob("demo_*.npz"))) >= DEMOS_PER_TASK
+# --- demos and features ------------------------------------------------------------------
+def complete_demo_dir(path: Path, wanted: int) -> bool:
+    return len(list(path.glob("demo_*.npz"))) >= wanted
 
 
 def stage_demos() -> None:
-    for split, names in (("priming", priming()), ("held-out", held_out())):
-        missing = [n for n in names if not complete_demo_dir(DEMOS / split / n)]
+    for demo_set in (*PRIMING_SETS, HELD_OUT_SET):
+        names = [t.name for t in task_lib.tasks_in_split(demo_set.split)]
+        out = DEMOS / demo_set.name
+        missing = [n for n in names if not complete_demo_dir(out / n, demo_set.demos)]
         if missing:
             run(
                 [PYTHON, "-m", "sim_client.collect", *[a for n in missing for a in ("--task", n)],
-                 "--demos", str(DEMOS_PER_TASK), "--out", str(DEMOS / split),
-                 "--seed", str(COLLECT_SEED), "--workers", "2"],
-                f"collect-{split}",
+                 "--demos", str(demo_set.demos), "--out", str(out), "--seed", str(demo_set.seed),
+                 "--noise", str(demo_set.noise), "--workers", "2"],
+                f"collect-{demo_set.name}",
             )  # fmt: skip
 
 
-def features_command(demos: Path, shard: str) -> list[str]:
-    return [PYTHON, "-m", "model.train", "features", "--demos", str(demos),
-            "--encoder", ENCODER, "--shard", shard, "--threads", "1"]  # fmt: skip
+def features_command(demos: list[Path], shard: str) -> list[str]:
+    return [PYTHON, "-m", "model.train", "features", "--demos", *map(str, demos),
+            "--encoder", ENCODER, "--cache-dir", str(CACHE), "--shard", shard,
+            "--threads", "1"]  # fmt: skip
 
 
 def stage_features() -> None:
-    for split in ("priming", "held-out"):
-        run_side_by_side(
-            [(features_command(DEMOS / split, f"{i}/2"), f"features-{split}-{i}") for i in (0, 1)]
-        )
+    folders = [*priming_dirs(), DEMOS / HELD_OUT_SET.name]
+    run_side_by_side([(features_command(folders, f"{i}/2"), f"features-{i}") for i in (0, 1)])
 
 
+# --- training ----------------------------------------------------------------------------
 def trained(ckpt: Path) -> bool:
     config = ckpt / "config.json"
     if not config.is_file():
@@ -207,83 +243,56 @@ def resume_flag(out: Path) -> list[str]:
 
 
 def prime_command(out: Path, *extra: str) -> list[str]:
-    return [PYTHON, "-m", "model.train", "prime", "--demos", str(DEMOS / "priming"),
-            "--encoder", ENCODER, "--out", str(out), "--threads", "1", *extra,
-            *resume_flag(out)]  # fmt: skip
+    return [PYTHON, "-m", "model.train", "prime", "--demos", *map(str, priming_dirs()),
+            "--encoder", ENCODER, "--cache-dir", str(CACHE), "--out", str(out),
+            "--threads", "2", *extra, *resume_flag(out)]  # fmt: skip
 
 
-def stage_train() -> None:
-    jobs = []
-    if not trained(CKPTS / "ricl"):
-        jobs.append((prime_command(CKPTS / "ricl"), "prime-ricl"))
+def stage_train_base() -> None:
     if not trained(CKPTS / "base"):
-        jobs.append((prime_command(CKPTS / "base", "--base"), "prime-base"))
-    if jobs:
-        run_side_by_side(jobs)
+        run(prime_command(CKPTS / "base", "--base", *BASE_TRAINING), "prime-base")
 
 
-def serve_lambda(ckpt: Path) -> float | None:
-    return json.loads((ckpt / "config.json").read_text()).get("serve_lambda")
+def stage_train_ricl() -> None:
+    base = CKPTS / "base"
+    if not trained(base):
+        raise SystemExit(f"{base} is not a finished training run; run the train-base stage")
+    if not trained(CKPTS / "ricl"):
+        run(prime_command(CKPTS / "ricl", "--init-from", str(base), *RICL_TRAINING), "prime-ricl")
+    serve_everywhere(selected_head())
 
 
-def calibrate_command(ckpt: Path, demos: Path, *extra: str) -> list[str]:
-    return [PYTHON, "-m", "model.train", "calibrate", str(ckpt), "--demos", str(demos),
-            "--threads", "1", *extra]  # fmt: skip
+def set_serving(ckpt: Path, head: str) -> None:
+    """`model.train serve`: the head the server decodes with by default."""
+    run([PYTHON, "-m", "model.train", "serve", str(ckpt), "--head", head], f"serve-{ckpt.name}")
 
 
-def stage_calibrate() -> None:
-    """Calibrate the primed RICL-VLA. Finetuning copies its lambda; a finetuned checkpoint
-    made before calibration is given the same lambda."""
-    primed = CKPTS / "ricl"
-    if not trained(primed):
-        raise SystemExit(f"{primed} is not a finished priming run; run the train stage")
-    if serve_lambda(primed) is None:
-        run(calibrate_command(primed, DEMOS / "priming"), "calibrate-ricl")
-    serve_everywhere(str(serve_lambda(primed)))
+def serving_head(ckpt: Path) -> str | None:
+    return json.loads((ckpt / "config.json").read_text()).get("serve_head")
 
 
-def serve_everywhere(lam: str) -> None:
-    """Set the primed RICL checkpoint's serving lambda and every finetuned one's to ``lam``
-    (`model.train calibrate --lambdas LAM`: a grid of one value)."""
-    checkpoints = [(CKPTS / "ricl", DEMOS / "priming")]
-    checkpoints += [(CKPTS / "ricl-ft" / t, DEMOS / "held-out" / t) for t in held_out()]
-    for ckpt, demos in checkpoints:
-        if trained(ckpt) and serve_lambda(ckpt) != float(lam):
-            extra = ("--lambdas", lam, "--queries", "16")
-            run(calibrate_command(ckpt, demos, *extra), f"serve-lambda-{ckpt.name}")
-
-
-def choose_lambda(scores: dict[str, tuple[float, float]]) -> str:
-    """The key with the highest (success rate, waypoint rate); the first of equals."""
-    return max(scores, key=scores.__getitem__)  # max keeps the first of equals
-
-
-def stage_select() -> None:
-    """Serve the RICL checkpoints with the candidate lambda that does best closed-loop on
-    the priming validation tasks; the choice is written to VALIDATION/selection.json."""
-    from experiments.figures import rates
-
-    stage_evaluate(VALIDATION_EPISODES, ["validate-*"])
-    results = evaluate_cli.read_results(VALIDATION)
-    scores = {lam: rates(results[f"ricl-lambda{lam}"])[:2] for lam in CANDIDATE_LAMBDAS}
-    best = choose_lambda(scores)
-    record = {"success_and_waypoint_rate": scores, "serve_lambda": float(best)}
-    (VALIDATION / "selection.json").write_text(json.dumps(record, indent=2) + "\n")
-    serve_everywhere(best)
+def serve_everywhere(head: str) -> None:
+    """Every trained checkpoint of this run serves ``head`` by default."""
+    checkpoints = [CKPTS / "base", CKPTS / "ricl"]
+    checkpoints += [CKPTS / f"{kind}-ft" / t for kind in ("base", "ricl") for t in held_out()]
+    for ckpt in checkpoints:
+        if trained(ckpt) and serving_head(ckpt) != head:
+            set_serving(ckpt, head)
 
 
 def finetune_command(kind: str, task: str) -> list[str]:
     out = CKPTS / f"{kind}-ft" / task
-    return [PYTHON, "-m", "model.train", "finetune", "--task-demos", str(DEMOS / "held-out" / task),
-            "--from", str(CKPTS / kind), "--out", str(out), "--epochs", FINETUNE_EPOCHS,
-            "--threads", "1", *resume_flag(out)]  # fmt: skip
+    return [PYTHON, "-m", "model.train", "finetune",
+            "--task-demos", str(DEMOS / HELD_OUT_SET.name / task), "--from", str(CKPTS / kind),
+            "--out", str(out), "--cache-dir", str(CACHE), "--threads", "1",
+            *FINETUNE_TRAINING, *resume_flag(out)]  # fmt: skip
 
 
 def stage_finetune(only: list[str] | None) -> None:
     wanted = {e.name for e in selected(only)}
     for kind in ("ricl", "base"):
         if any(w.startswith(f"{kind}-finetuned-") for w in wanted) and not trained(CKPTS / kind):
-            raise SystemExit(f"{CKPTS / kind} is not a finished priming run; run the train stage")
+            raise SystemExit(f"{CKPTS / kind} is not a finished priming run")
     for task in held_out():
         jobs = [
             (finetune_command(kind, task), f"finetune-{kind}-{task}")
@@ -292,8 +301,10 @@ def stage_finetune(only: list[str] | None) -> None:
         ]
         if jobs:
             run_side_by_side(jobs)
+    serve_everywhere(selected_head())
 
 
+# --- evaluations -------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Evaluation:
     """One server (policy + checkpoint + retrieval buffers) evaluated on some tasks."""
@@ -302,67 +313,64 @@ class Evaluation:
     method: str  # its name in the results
     out: Path
     tasks: tuple[str, ...]
-    buffers: str  # data/servers/<buffers>: the server's data dir starts as a copy of it
+    buffers: str  # SERVERS/<buffers>: the server's data dir starts as a copy of it
     settings: dict[str, str]
     video: str = "none"
     episodes: int | None = None  # per task; None: --episodes
 
 
-MAIN, ABLATION, NO_LOSS = EVAL / "main", EVAL / "ablation", EVAL / "no-loss"
-SWEEP = EVAL / "lambda-sweep"
-# the main run of v1 (index-aligned copies, no length grammar), kept for comparison
-BEFORE = WORK / "eval-v1" / "main"
-# The serving lambdas compared closed-loop: 7, what `calibrate` chose for the shipped
-# checkpoint (teacher-forced NLL on the priming demos), and 1, a lambda at which the
-# layer acts (w ~ 0.5 at a typical distance). The select stage serves the one that does
-# best on two priming tasks with their own demos in the buffer (VALIDATION; more
-# full-task successes, ties broken by the mean waypoint rate, then the first listed):
-# a choice that looks at no held-out task. SWEEP runs both on the held-out tasks.
-CANDIDATE_LAMBDAS = ("7", "1")
-VALIDATION = EVAL / "validation"
-VALIDATION_EPISODES = 30
-
-
+MAIN, ABLATION, NO_LOSS, GATE = EVAL / "main", EVAL / "ablation", EVAL / "no-loss", EVAL / "gate"
 RETRIEVE_AND_PLAY = {"policy": "retrieve-and-play", "encoder": ENCODER}
 
 
-def ricl_settings(checkpoint: Path = CKPTS / "ricl") -> dict[str, str]:
-    return {"checkpoint": str(checkpoint), "policy": "ricl"}
+def ricl_settings(checkpoint: Path = CKPTS / "ricl", head: str | None = None) -> dict[str, str]:
+    return {
+        "checkpoint": str(checkpoint),
+        "policy": "ricl",
+        **({"action_head": head} if head else {}),
+    }
 
 
-def base_settings(checkpoint: Path = CKPTS / "base") -> dict[str, str]:
-    return {"checkpoint": str(checkpoint), "policy": "base"}
+def base_settings(checkpoint: Path = CKPTS / "base", head: str | None = None) -> dict[str, str]:
+    return {
+        "checkpoint": str(checkpoint),
+        "policy": "base",
+        **({"action_head": head} if head else {}),
+    }
+
+
+def gate_evaluations() -> list[Evaluation]:
+    return [
+        Evaluation(f"gate-base-{head}", f"base-{head}", GATE, tuple(priming()),
+                   "priming-tasks-only", base_settings(head=head), episodes=GATE_EPISODES)
+        for head in HEADS
+    ]  # fmt: skip
 
 
 def evaluations() -> list[Evaluation]:
     tasks = tuple(held_out())
     runs = [
+        *gate_evaluations(),
         Evaluation("base", "base", MAIN, tasks, "tasks-only", base_settings(), "gif"),
         Evaluation(
             "retrieve-and-play", "retrieve-and-play", MAIN, tasks, "held-out", RETRIEVE_AND_PLAY
         ),
         Evaluation("ricl", "ricl", MAIN, tasks, "held-out", ricl_settings(), "gif"),
     ]  # fmt: skip
+    runs += [  # the head not served by default, for the record
+        Evaluation(f"ricl-{head}", f"ricl-{head}-head", MAIN, tasks, "held-out",
+                   ricl_settings(head=head))
+        for head in other_heads()
+    ]  # fmt: skip
     runs += [
-        Evaluation(
-            f"ricl-{n}demos", f"ricl-{n}demos", ABLATION, (ABLATION_TASK,), f"held-out-{n}demos",
-            ricl_settings(),
-        )
+        Evaluation(f"ricl-{n}demos", f"ricl-{n}demos", ABLATION, tasks, f"held-out-{n}demos",
+                   ricl_settings())
         for n in ABLATION_DEMOS
     ]  # fmt: skip
-    runs += [
+    runs.append(
         Evaluation("no-loss-ricl", "ricl-unrelated-demos", NO_LOSS, NO_LOSS_TASKS, "no-loss",
-                   ricl_settings()),
-        Evaluation("no-loss-base", "base", NO_LOSS, NO_LOSS_TASKS, "no-loss", base_settings()),
-    ]  # fmt: skip
-    for lam in CANDIDATE_LAMBDAS:
-        settings = {**ricl_settings(), "interpolation_lambda": lam}
-        runs += [
-            Evaluation(f"ricl-lambda{lam}", f"ricl-lambda{lam}", SWEEP, tasks, "held-out",
-                       settings),
-            Evaluation(f"validate-ricl-lambda{lam}", f"ricl-lambda{lam}", VALIDATION,
-                       NO_LOSS_TASKS, "priming-own", settings, episodes=VALIDATION_EPISODES),
-        ]  # fmt: skip
+                   ricl_settings())
+    )  # fmt: skip
     for kind, settings in (("ricl", ricl_settings), ("base", base_settings)):
         runs += [
             Evaluation(
@@ -375,8 +383,43 @@ def evaluations() -> list[Evaluation]:
 
 
 def selected(only: list[str] | None) -> list[Evaluation]:
-    """The evaluations named by ``only`` (shell-style patterns), or all of them."""
-    return [e for e in evaluations() if not only or any(fnmatch(e.name, o) for o in only)]
+    """The evaluations named by ``only`` (shell-style patterns), or all but the gate's."""
+    if not only:
+        return [e for e in evaluations() if e.out != GATE]
+    return [e for e in evaluations() if any(fnmatch(e.name, o) for o in only)]
+
+
+def choose(scores: dict[str, tuple[float, float]]) -> str:
+    """The key with the highest (success rate, waypoint rate); the first of equals."""
+    return max(scores, key=scores.__getitem__)  # max keeps the first of equals
+
+
+def selected_head() -> str:
+    """The head the gate chose (gate/selection.json)."""
+    record = GATE / "selection.json"
+    if not record.is_file():
+        raise SystemExit(f"no {record}: run the gate stage first")
+    return json.loads(record.read_text())["serve_head"]
+
+
+def other_heads() -> tuple[str, ...]:
+    """The heads the gate did not choose (all of them before it has run)."""
+    if not (GATE / "selection.json").is_file():
+        return HEADS
+    return tuple(h for h in HEADS if h != selected_head())
+
+
+def stage_gate(episodes: int) -> None:
+    """The base VLA on every priming task with each head; the better head is served."""
+    from experiments.figures import rates
+
+    stage_evaluate(episodes, [e.name for e in gate_evaluations()])
+    results = evaluate_cli.read_results(GATE)
+    scores = {head: rates(results[f"base-{head}"])[:2] for head in HEADS}
+    head = choose(scores)
+    record = {"success_and_waypoint_rate": scores, "serve_head": head}
+    (GATE / "selection.json").write_text(json.dumps(record, indent=2) + "\n")
+    serve_everywhere(head)
 
 
 def upload(url: str, task: str, directory: Path, prompt: str | None = None) -> None:
@@ -395,9 +438,10 @@ def server_tasks(name: str) -> dict[str, int]:
 
 
 def unrelated_demos(task: str, count: int) -> Path:
-    """``count`` priming demos of other tasks, chosen at random (seeded), as one folder."""
+    """``count`` priming demos (clean) of other tasks, chosen at random (seeded), as one folder."""
     rng = random.Random(f"no-loss/{task}")
-    pool = sorted(p for n in priming() if n != task for p in (DEMOS / "priming" / n).glob("*.npz"))
+    clean = DEMOS / PRIMING_SETS[0].name
+    pool = sorted(p for n in priming() if n != task for p in (clean / n).glob("*.npz"))
     folder = WORK / "no-loss" / task
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
@@ -408,23 +452,30 @@ def unrelated_demos(task: str, count: int) -> Path:
     return folder
 
 
+def expected_buffers(name: str) -> dict[str, int]:
+    """task id -> demo count the buffer NAME holds once built."""
+    demos = HELD_OUT_SET.demos
+    if name == "held-out":
+        return dict.fromkeys(held_out(), demos)
+    if name == "tasks-only":  # the base VLA needs each task (its prompt), never its demos
+        return dict.fromkeys(held_out(), 0)
+    if name == "priming-tasks-only":
+        return dict.fromkeys(priming(), 0)
+    if name == "no-loss":
+        return dict.fromkeys(NO_LOSS_TASKS, demos)
+    count = int(name.removeprefix("held-out-").removesuffix("demos"))
+    return dict.fromkeys(held_out(), count)
+
+
 def build_buffers(name: str) -> None:
-    """Fill data/servers/NAME through a running server's REST API (once)."""
+    """Fill SERVERS/NAME through a running server's REST API (once)."""
     # two reproduce processes (e.g. two --only sets side by side) build a buffer once
     with evaluate_cli.locked(SERVERS / f".{name}.lock"):
         _build_buffers(name)
 
 
 def _build_buffers(name: str) -> None:
-    if name == "held-out":
-        expected = dict.fromkeys(held_out(), DEMOS_PER_TASK)
-    elif name == "tasks-only":  # the base VLA needs each task (its prompt), never its demos
-        expected = dict.fromkeys(held_out(), 0)
-    elif name in ("no-loss", "priming-own"):
-        expected = dict.fromkeys(NO_LOSS_TASKS, DEMOS_PER_TASK)
-    else:
-        count = int(name.removeprefix("held-out-").removesuffix("demos"))
-        expected = {**dict.fromkeys(held_out(), DEMOS_PER_TASK), ABLATION_TASK: count}
+    expected = expected_buffers(name)
     if server_tasks(name) == expected:
         return
     if name.startswith("held-out-"):
@@ -432,28 +483,26 @@ def _build_buffers(name: str) -> None:
         clone_data_dir("held-out", name)
     else:
         shutil.rmtree(data_dir(name), ignore_errors=True)
-    # Any server with the RICL-VLA's encoder builds the same buffers (features are the
-    # encoder's); the retrieve-and-play one needs no checkpoint, so this can run while
-    # the RICL-VLA still trains. The RICL servers load the result from disk.
+    # The store's retrieval features are the encoder's alone; each RICL server adds its
+    # checkpoint's front-end features when it loads the buffer. A retrieve-and-play
+    # server needs no checkpoint, so buffers can be built while the networks train.
     with server(f"build-{name}", data_dir=str(data_dir(name)), **RETRIEVE_AND_PLAY) as url:
         with RestClient(url) as rest:
-            if name == "tasks-only":
-                for task in held_out():
+            if name.endswith("tasks-only"):
+                for task in expected:
                     rest.put_task(task, task_lib.get_task(task).prompt)
             elif name.startswith("held-out-"):
-                demos = sorted(d["demo_id"] for d in rest.list_demos(ABLATION_TASK))
-                for demo_id in demos[expected[ABLATION_TASK] :]:
-                    rest.delete_demo(ABLATION_TASK, demo_id)
+                for task, keep in expected.items():
+                    demos = sorted(d["demo_id"] for d in rest.list_demos(task))
+                    for demo_id in demos[keep:]:
+                        rest.delete_demo(task, demo_id)
         if name == "held-out":
             for task in held_out():
-                upload(url, task, DEMOS / "held-out" / task)
+                upload(url, task, DEMOS / HELD_OUT_SET.name / task)
         elif name == "no-loss":
             for task in NO_LOSS_TASKS:
                 prompt = task_lib.get_task(task).prompt
-                upload(url, task, unrelated_demos(task, DEMOS_PER_TASK), prompt)
-        elif name == "priming-own":  # priming tasks with their own (trained-on) demos
-            for task in NO_LOSS_TASKS:
-                upload(url, task, DEMOS / "priming" / task)
+                upload(url, task, unrelated_demos(task, HELD_OUT_SET.demos), prompt)
 
 
 def stage_upload(only: list[str] | None) -> None:
@@ -481,7 +530,7 @@ def stage_evaluate(default_episodes: int, only: list[str] | None) -> None:
             continue
         checkpoint = run_.settings.get("checkpoint")
         if checkpoint and not trained(Path(checkpoint)):
-            raise SystemExit(f"{run_.name}: {checkpoint} is not trained yet (train/finetune stage)")
+            raise SystemExit(f"{run_.name}: {checkpoint} is not trained yet (a training stage)")
         build_buffers(run_.buffers)
         name = f"eval-{run_.name}"
         clone_data_dir(run_.buffers, name)
@@ -493,7 +542,7 @@ def stage_evaluate(default_episodes: int, only: list[str] | None) -> None:
 def stage_ship() -> None:
     source = CKPTS / "ricl"
     if not trained(source):
-        raise SystemExit(f"{source} is not a finished training run; run the train stage")
+        raise SystemExit(f"{source} is not a finished training run; run the train-ricl stage")
     staging = SHIPPED.with_name(SHIPPED.name + ".staging")
     shutil.rmtree(staging, ignore_errors=True)
     shutil.copytree(source, staging)
@@ -506,25 +555,23 @@ def stage_figures() -> None:
 
     figures.make_all(
         main=MAIN,
-        ablation=EVAL / "ablation",
-        no_loss=EVAL / "no-loss",
-        ablation_task=ABLATION_TASK,
+        ablation=ABLATION,
+        no_loss=NO_LOSS,
+        gate=GATE,
         docs=DOCS,
         server_data_dir=data_dir("held-out"),
         encoder_spec=ENCODER,
         eval_seed=EVAL_SEED,
-        sweep=SWEEP,
-        before=BEFORE if BEFORE.is_dir() else None,
-        validation=VALIDATION,
+        no_loss_tasks=NO_LOSS_TASKS,
     )
 
 
 RUNNERS: dict[str, Callable[[argparse.Namespace], None]] = {
     "demos": lambda _: stage_demos(),
     "features": lambda _: stage_features(),
-    "train": lambda _: stage_train(),
-    "calibrate": lambda _: stage_calibrate(),
-    "select": lambda _: stage_select(),
+    "train-base": lambda _: stage_train_base(),
+    "gate": lambda args: stage_gate(args.episodes),
+    "train-ricl": lambda _: stage_train_ricl(),
     "finetune": lambda args: stage_finetune(args.only),
     "upload": lambda args: stage_upload(args.only),
     "evaluate": lambda args: stage_evaluate(args.episodes, args.only),
@@ -536,13 +583,14 @@ RUNNERS: dict[str, Callable[[argparse.Namespace], None]] = {
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
-    p.add_argument("--episodes", type=int, default=10, help="per task and method")
+    p.add_argument("--episodes", type=int, default=20, help="per task and method")
     p.add_argument(
         "--only",
         nargs="+",
         help="only these evaluations (and their finetuning), shell patterns: base, "
-        "retrieve-and-play, ricl, ricl-5demos, ricl-10demos, no-loss-ricl, no-loss-base, "
-        "ricl-finetuned-TASK, base-finetuned-TASK ('ricl-finetuned-*')",
+        "retrieve-and-play, ricl, ricl-tokens, ricl-chunk, ricl-5demos, ricl-10demos, "
+        "no-loss-ricl, ricl-finetuned-TASK, base-finetuned-TASK ('ricl-finetuned-*'), "
+        "gate-base-HEAD",
     )
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")

@@ -18,7 +18,7 @@ def cell(episodes: int, successes: int, **waypoints: int) -> dict:
 
 def test_every_method_of_the_issue_is_evaluated_on_every_held_out_task() -> None:
     main = [e for e in reproduce.evaluations() if e.out == reproduce.MAIN]
-    methods = {e.method for e in main}
+    methods = {e.method for e in main} - {f"ricl-{h}-head" for h in reproduce.HEADS}
     assert methods == {"base", "retrieve-and-play", "ricl", "ricl-finetuned", "base-finetuned"}
     for method in methods:
         covered = sorted(t for e in main if e.method == method for t in e.tasks)
@@ -52,7 +52,7 @@ def test_unrelated_demos_never_come_from_the_task_itself(
     monkeypatch.setattr(reproduce, "WORK", tmp_path)
     monkeypatch.setattr(reproduce, "DEMOS", tmp_path / "demos")
     for name in reproduce.priming()[:4]:
-        folder = tmp_path / "demos" / "priming" / name
+        folder = tmp_path / "demos" / reproduce.PRIMING_SETS[0].name / name
         folder.mkdir(parents=True)
         for i in range(3):
             (folder / f"demo_{i:04d}.npz").write_bytes(name.encode())
@@ -73,12 +73,12 @@ def test_rates_pool_episodes_and_average_waypoints() -> None:
     assert episodes == 20
 
 
-def test_ablation_points_add_the_main_run_as_20_demos() -> None:
+def test_the_ablation_adds_the_main_run_as_20_demos() -> None:
     main = {"ricl": {"t": cell(10, 6)}}
     ablation = {"ricl-10demos": {"t": cell(10, 4)}, "ricl-5demos": {"t": cell(10, 1)}}
-    points = figures.ablation_points(main, ablation, "t")
-    assert [n for n, _ in points] == [5, 10, 20]
-    assert [c["successes"] for _, c in points] == [1, 4, 6]
+    methods = figures.ablation_methods(main, ablation)
+    assert list(methods) == ["ricl-5demos", "ricl-10demos", "ricl-20demos"]
+    assert [c["t"]["successes"] for c in methods.values()] == [1, 4, 6]
 
 
 def test_side_by_side_stacks_two_rollouts_and_holds_the_shorter(tmp_path: Path) -> None:
@@ -109,33 +109,28 @@ def test_gifs_show_rolls_where_ricl_did_best_and_base_did_not(tmp_path: Path) ->
     assert figures.pick_episode(tmp_path, "t") == 2  # RICL succeeded where base failed
 
 
-def test_the_lambda_sweep_serves_the_same_checkpoint_with_an_override() -> None:
-    (ricl,) = reproduce.selected(["ricl"])
-    sweep = [e for e in reproduce.evaluations() if e.out == reproduce.SWEEP]
-    assert sweep and all(e.tasks == ricl.tasks and e.buffers == ricl.buffers for e in sweep)
-    for e in sweep:
-        assert e.settings["checkpoint"] == ricl.settings["checkpoint"]
-        assert float(e.settings["interpolation_lambda"]) > 0
-        assert e.method != "ricl"  # its own row, never merged into the issue's five
+def test_the_served_head_is_chosen_on_priming_tasks_by_success_then_waypoints() -> None:
+    assert reproduce.choose({"tokens": (0.0, 0.5), "chunk": (0.1, 0.0)}) == "chunk"
+    assert reproduce.choose({"tokens": (0.1, 0.2), "chunk": (0.1, 0.3)}) == "chunk"
+    assert reproduce.choose({"tokens": (0.1, 0.3), "chunk": (0.1, 0.3)}) == "tokens"
+    gate = reproduce.gate_evaluations()
+    assert {e.method for e in gate} == {f"base-{h}" for h in reproduce.HEADS}
+    for e in gate:
+        assert sorted(e.tasks) == sorted(reproduce.priming())  # every priming task
+        assert not set(e.tasks) & set(reproduce.held_out())  # and no held-out one
+        assert e.episodes == reproduce.GATE_EPISODES and e.settings["policy"] == "base"
+    assert reproduce.EVAL_SEED not in {s.seed for s in reproduce.PRIMING_SETS}  # unseen starts
+    assert not {e.name for e in reproduce.selected(None)} & {e.name for e in gate}
+
+
+def test_the_ablation_and_no_loss_runs() -> None:
+    ablation = [e for e in reproduce.evaluations() if e.out == reproduce.ABLATION]
+    assert {e.method for e in ablation} == {"ricl-5demos", "ricl-10demos"}
+    assert all(sorted(e.tasks) == sorted(reproduce.held_out()) for e in ablation)
+    for n in (5, 10):
+        assert set(reproduce.expected_buffers(f"held-out-{n}demos").values()) == {n}
+    (no_loss,) = reproduce.selected(["no-loss-ricl"])
+    assert set(no_loss.tasks) <= set(reproduce.priming())
+    assert no_loss.settings["policy"] == "ricl"
     # sim_client.evaluate reads --method NAME=URL: a name must not contain "="
     assert all("=" not in e.method for e in reproduce.evaluations())
-
-
-def test_before_after_compares_only_methods_in_both() -> None:
-    before = {"ricl": {"t": cell(10, 0, a=1)}, "base": {"t": cell(10, 0, a=0)}}
-    after = {"ricl": {"t": cell(10, 3, a=5)}, "retrieve-and-play": {"t": cell(10, 1, a=2)}}
-    table = figures.before_after_table(before, after)
-    assert "| ricl | 0.0 % (10) | 30.0 % (10) | 10.0 % | 50.0 % |" in table
-    assert "base" not in table and "retrieve-and-play" not in table
-
-
-def test_the_served_lambda_is_chosen_by_success_then_waypoints_then_order() -> None:
-    assert reproduce.choose_lambda({"7": (0.0, 0.5), "1": (0.1, 0.0)}) == "1"
-    assert reproduce.choose_lambda({"7": (0.1, 0.2), "1": (0.1, 0.3)}) == "1"
-    assert reproduce.choose_lambda({"7": (0.1, 0.3), "1": (0.1, 0.3)}) == "7"
-    validation = [e for e in reproduce.evaluations() if e.out == reproduce.VALIDATION]
-    assert {e.method for e in validation} == {
-        f"ricl-lambda{lam}" for lam in reproduce.CANDIDATE_LAMBDAS
-    }
-    assert all(e.episodes == reproduce.VALIDATION_EPISODES for e in validation)
-    assert not set(validation[0].tasks) & set(reproduce.held_out())  # no held-out task
