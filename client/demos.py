@@ -232,6 +232,14 @@ def write_task_file(
     return path
 
 
+def aux_labels_path(demo_path: str | os.PathLike) -> Path:
+    """``demo_0003.npz`` -> ``demo_0003.aux.npy``: a simulator's privileged per-step training
+    targets for that demo ((T, k) float32, e.g. where the task's object is), written by
+    sim_client.collect; a training-time extra that uploads and policies never see."""
+    path = Path(demo_path)
+    return path.with_name(f"{path.stem}.aux.npy")
+
+
 def demo_paths(task_dir: str | os.PathLike) -> list[Path]:
     """The ``demo_*.npz`` files of a task directory, in sorted (name) order."""
     return sorted(Path(task_dir).glob(DEMO_GLOB))

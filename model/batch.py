@@ -17,6 +17,9 @@ class Batch:
     copy_tokens: torch.Tensor  # (B, Lq) the interpolation layer's copy, aligned with targets
     distance: torch.Tensor  # (B,) L2 to the nearest neighbour (0 without neighbours)
     target_chunks: torch.Tensor  # (B, horizon, action_dim) normalised, for the chunk head
+    # (B, aux_dim) privileged targets in metres and a (B,) mask of the rows that have them
+    aux: torch.Tensor | None = None
+    has_aux: torch.Tensor | None = None
 
 
 def pad_tokens(rows: list[list[int]], length: int, value: int) -> torch.Tensor:

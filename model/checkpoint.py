@@ -98,7 +98,13 @@ def load_checkpoint(directory: str | Path) -> Checkpoint:
     raw.pop("format_version")
     meta = CheckpointMeta(**raw)
     model = RiclTransformer(config)
-    load_model(model, str(directory / "model.safetensors"))
+    missing, unexpected = load_model(model, str(directory / "model.safetensors"), strict=False)
+    # the training-only aux head may be absent (a network trained before it existed)
+    if unexpected or any(not name.startswith("aux_head.") for name in missing):
+        raise ValueError(
+            f"{directory}: weights do not fit the network (missing {sorted(missing)}, "
+            f"unexpected {sorted(unexpected)})"
+        )
     model.eval()
     words_file = directory / "prompt_words.json"
     words = WordVocabulary(json.loads(words_file.read_text())) if words_file.is_file() else None

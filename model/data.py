@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from client.demos import aux_labels_path
 from model.vision import prepare_images
 from retrieval_store.demo import CAMERAS, action_chunk, validate_demo
 from retrieval_store.encoder import ImageEncoder, retrieval_embedding
@@ -54,6 +55,7 @@ class DemoRecord:
     retrieval: np.ndarray | None  # (T, E) float16, frozen top-camera embedding
     state: np.ndarray  # (T, 8) float32, raw
     actions: np.ndarray  # (T, 8) float32, raw
+    aux: np.ndarray | None = None  # (T, aux_dim) privileged targets (client.demos.aux_labels_path)
 
     @property
     def length(self) -> int:
@@ -147,6 +149,10 @@ def load_demo(
             f"cached {folder} does not have the {len(actions)} steps of the demo {path}; "
             "delete the cache folder"
         )
+    aux_file = aux_labels_path(path)
+    aux = np.load(aux_file, allow_pickle=False) if aux_file.is_file() else None
+    if aux is not None and len(aux) != len(actions):
+        raise ValueError(f"{aux_file} has {len(aux)} steps, the demo {len(actions)}")
     return DemoRecord(
         task_id,
         prompt,
@@ -155,6 +161,7 @@ def load_demo(
         retrieval,
         np.asarray(state, np.float32),
         np.asarray(actions, np.float32),
+        aux,
     )
 
 

@@ -68,6 +68,7 @@ class RiclConfig:
     mlp_ratio: int = 4
     interpolation: bool = True  # RICL's action interpolation layer (off: ablation, base VLA)
     interpolation_lambda: float = 10.0
+    aux_dim: int = 5  # the training-only aux head's output (where the task's object is)
 
     @property
     def pad_id(self) -> int:
@@ -195,6 +196,9 @@ class RiclTransformer(nn.Module):
         self.chunk_head = nn.Sequential(
             nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, chunk_values)
         )
+        # Training only: regress privileged targets (where the task's object is and where it
+        # goes) from BOS, so the front end learns to locate objects (model.train, aux loss).
+        self.aux_head = nn.Linear(d, config.aux_dim)
         never = torch.zeros(config.vocab_size)
         never[[config.pad_id, config.bos_id]] = float("-inf")
         self.register_buffer("never_predicted", never, persistent=False)
@@ -285,10 +289,16 @@ class RiclTransformer(nn.Module):
 
     def forward(self, ctx: Context) -> tuple[torch.Tensor, torch.Tensor]:
         """Token logits (B, Lq, vocab) for the query's next tokens, and the regressed chunk."""
+        logits, chunk, _ = self.forward_with_aux(ctx)
+        return logits, chunk
+
+    def forward_with_aux(self, ctx: Context) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """forward() and the aux head's (B, aux_dim) output."""
         query_len = ctx.query_actions.shape[-1]
         x = self.embed(ctx)
         hidden = self._run(x, self.attention_mask(query_len, x.device))[:, -query_len:]
-        return self.logits_of(hidden).float(), self.chunk_of(hidden[:, 0])
+        bos = hidden[:, 0]
+        return self.logits_of(hidden).float(), self.chunk_of(bos), self.aux_head(bos).float()
 
     @torch.no_grad()
     def predict_chunk(self, ctx: Context) -> torch.Tensor:

@@ -46,6 +46,7 @@ from retrieval_store.encoder import ImageEncoder
 DEFAULT_CACHE_DIR = Path(".cache/ricl-demos")
 HORIZON = 15
 HEADS = ("both", "tokens", "chunk")
+AUX_SCALE = 10.0  # aux targets are metres; the loss reads them in decimetres
 
 
 @dataclass
@@ -63,6 +64,7 @@ class TrainConfig:
     heads: str = "both"  # which heads' losses to train: both, tokens, chunk
     token_loss_weight: float = 1.0
     chunk_loss_weight: float = 10.0
+    aux_loss_weight: float = 1.0  # demos with privileged targets only (sim priming data)
     wrong_prompt: float = 0.0  # model.dataset.Augment
     unrelated_neighbours: float = 0.0
     shift: bool = True
@@ -77,7 +79,7 @@ def compute_loss(
     """Token NLL (interpolated when the model has the layer) + weighted chunk L1."""
     mc = model.config
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-        logits, chunk = model(batch.context)
+        logits, chunk, aux = model.forward_with_aux(batch.context)
     interpolate = mc.interpolation and mc.num_neighbours > 0
     weight = (
         interpolation_weight_torch(batch.distance, d_max, mc.interpolation_lambda)
@@ -101,6 +103,13 @@ def compute_loss(
         chunk_loss = (mixed - batch.target_chunks).abs().mean()
         loss = loss + cfg.chunk_loss_weight * chunk_loss
         parts["chunk_l1"] = float(chunk_loss.detach())
+    if cfg.aux_loss_weight > 0 and batch.aux is not None and batch.has_aux is not None:
+        labelled = batch.has_aux.float()
+        # decimetres: errors of a few cm weigh about as much as the chunk's
+        squared = ((AUX_SCALE * (aux - batch.aux)) ** 2).mean(-1)
+        aux_loss = (squared * labelled).sum() / labelled.sum().clamp(min=1.0)
+        loss = loss + cfg.aux_loss_weight * aux_loss
+        parts["aux_cm"] = float(100 * aux_loss.detach().sqrt() / AUX_SCALE)
     return loss, parts
 
 
@@ -410,8 +419,11 @@ def finetune(
     resume: bool = False,
     progress: bool = True,
 ) -> Checkpoint:
-    """Continue training a primed checkpoint on one task's demos, same objective and d_max."""
+    """Continue training a primed checkpoint on one task's demos, same objective and d_max.
+
+    No aux loss: a task taught by uploading demos has no privileged labels."""
     out = Path(out)
+    train_config = dataclasses.replace(train_config, aux_loss_weight=0.0)
     source = out if resume and (out / "config.json").is_file() else Path(from_checkpoint)
     ckpt = load_checkpoint(source)
     if encoder.encoder_id != ckpt.meta.encoder_id:
@@ -523,6 +535,12 @@ def _add_train_args(p: argparse.ArgumentParser, epochs: float, lr: float, warmup
     p.add_argument("--heads", choices=HEADS, default="both", help="which heads to train")
     p.add_argument("--chunk-loss-weight", type=float, default=defaults.chunk_loss_weight)
     p.add_argument(
+        "--aux-loss-weight",
+        type=float,
+        default=defaults.aux_loss_weight,
+        help="weight of the privileged aux targets (demos with .aux.npy files)",
+    )
+    p.add_argument(
         "--wrong-prompt",
         type=float,
         default=0.0,
@@ -557,6 +575,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         max_steps=args.max_steps,
         heads=args.heads,
         chunk_loss_weight=args.chunk_loss_weight,
+        aux_loss_weight=args.aux_loss_weight,
         wrong_prompt=args.wrong_prompt,
         unrelated_neighbours=args.unrelated_neighbours,
         shift=not args.no_shift,

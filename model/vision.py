@@ -18,7 +18,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-SHIFT_PIXELS = 4  # random-shift augmentation: pad and crop back (DrQ, Diffusion Policy)
+# Random-shift augmentation: pad and crop back (DrQ, Diffusion Policy). Small: the cameras
+# are fixed, and at 96 px a 4 px shift moves the table by ~3 cm, more than a grasp allows.
+SHIFT_PIXELS = 2
 
 
 class SpatialSoftmax(nn.Module):

@@ -23,9 +23,10 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
-from client.demos import demo_paths, save_demo, write_task_file
+from client.demos import aux_labels_path, demo_paths, save_demo, write_task_file
 from sim_client import tasks as task_lib
 from sim_client.episode import make_env, run_expert_episode
 
@@ -59,12 +60,21 @@ def _collect_episode(
     if result.success:
         staged = Path(out_dir) / f"{STAGING_PREFIX}{episode:05d}.npz"
         path = str(save_demo(staged, result.demo()))
+        save_aux(aux_labels_path(staged), np.stack(result.aux))
     return EpisodeOutcome(episode, result.success, result.steps, path, time.perf_counter() - start)
 
 
+def save_aux(path: Path, aux: np.ndarray) -> None:
+    temporary = path.with_name(f".{path.name}.tmp.npy")
+    np.save(temporary, aux.astype(np.float32), allow_pickle=False)
+    os.replace(temporary, path)
+
+
 def _remove_old_demos(task_dir: Path) -> None:
-    for old in [*demo_paths(task_dir), *task_dir.glob(f"{STAGING_PREFIX}*.npz")]:
+    staged = task_dir.glob(f"{STAGING_PREFIX}*.npz")
+    for old in [*demo_paths(task_dir), *staged]:
         old.unlink()
+        aux_labels_path(old).unlink(missing_ok=True)
 
 
 def make_pool(workers: int) -> ProcessPoolExecutor | None:
@@ -114,10 +124,12 @@ def collect_task(
     paths = []
     for k, outcome in enumerate(kept):
         final = task_dir / f"demo_{k:04d}.npz"
+        os.replace(aux_labels_path(outcome.path), aux_labels_path(final))  # type: ignore[arg-type]
         os.replace(outcome.path, final)  # type: ignore[arg-type]
         paths.append(final)
     for extra in task_dir.glob(f"{STAGING_PREFIX}*.npz"):
         extra.unlink()
+        aux_labels_path(extra).unlink(missing_ok=True)
     _write_manifest(task_dir, task, seed, outcomes, kept, noise)
     return paths
 

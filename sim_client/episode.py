@@ -50,6 +50,7 @@ class EpisodeResult:
     steps: int
     observations: list[dict] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)
+    aux: list[np.ndarray] = field(default_factory=list)  # Goal.aux_target per recorded step
     info: dict = field(default_factory=dict)
 
     def demo(self) -> dict[str, np.ndarray]:
@@ -114,13 +115,14 @@ def run_expert_episode(
     obs, progress = reset_episode(env, task, seed, episode)
     expert = ScriptedExpert(env, task.goal.plan())
     noise = JointNoise(action_noise, noise_rng(task.name, seed, episode))
-    observations, actions = [], []
+    observations, actions, aux = [], [], []
     hold = 0
     while env.steps < task.max_steps and hold < EXPERT_HOLD_STEPS:
         action = expert.act().astype(np.float32)
         if record:
             observations.append(obs)
             actions.append(action)
+            aux.append(task.goal.aux_target(env).astype(np.float32))
         if on_step is not None:
             on_step(obs)
         obs = env.step(noise.perturb(action))
@@ -135,5 +137,6 @@ def run_expert_episode(
         steps=env.steps,
         observations=observations,
         actions=actions,
+        aux=aux,
         info={"timeouts": expert.timeouts, "first_step": progress.first_step},
     )

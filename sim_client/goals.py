@@ -25,6 +25,7 @@ from sim_client.objects import (
 )
 from sim_client.scene import FINGER_GEOMS
 
+AUX_DIM = 5  # Goal.aux_target: primary object (x, y, z), where it goes (x, y)
 LIFT_Z = 0.16  # TCP height for carrying
 REACH_DIST = 0.035  # a finger this close to the object counts as reached
 LIFTED_DZ = 0.04
@@ -176,6 +177,12 @@ class Goal:
         """Points the primary object (or the hand) will pass: keep other things away."""
         return []
 
+    def aux_target(self, env: FrankaEnv) -> np.ndarray:
+        """(AUX_DIM,) privileged training target: where the primary object is now (x, y, z)
+        and where it must go (x, y). model/ may regress it from the images to learn to
+        locate things; no policy ever reads it."""
+        raise NotImplementedError
+
 
 @dataclass
 class PutIn(Goal):
@@ -213,6 +220,12 @@ class PutIn(Goal):
         return pick_phases(self.obj) + place_phases(
             self.obj, lambda env: env.body_pos(self.rcp.body)[:2], floor
         )
+
+    def aux_target(self, env: FrankaEnv) -> np.ndarray:
+        return np.concatenate([env.body_pos(self.obj.body), env.body_pos(self.rcp.body)[:2]])
+
+    def done(self, env: FrankaEnv) -> bool:
+        return in_receptacle(env, self.obj, self.rcp)
 
 
 @dataclass
@@ -252,12 +265,14 @@ class MoveSide(Goal):
             "moved": self.displacement(env) > MOVED_DIST and on_table,
         }
 
-    def plan(self) -> list[ex.PhaseFactory]:
-        def target(env: FrankaEnv) -> np.ndarray:
-            xy = self.start["pos"][:2] + MOVE_DIST * DIRECTIONS[self.direction]
-            return clip_to_workspace(xy)
+    def target(self) -> np.ndarray:
+        return clip_to_workspace(self.start["pos"][:2] + MOVE_DIST * DIRECTIONS[self.direction])
 
-        return pick_phases(self.obj) + place_phases(self.obj, target, TABLE_Z)
+    def plan(self) -> list[ex.PhaseFactory]:
+        return pick_phases(self.obj) + place_phases(self.obj, lambda env: self.target(), TABLE_Z)
+
+    def aux_target(self, env: FrankaEnv) -> np.ndarray:
+        return np.concatenate([env.body_pos(self.obj.body), self.target()])
 
 
 @dataclass
@@ -283,6 +298,10 @@ class AlongTable(Goal):
         if pos[2] > self.start["pos"][2] + 0.02:
             self.start["lifted"] = np.array(True)
         return float((pos[:2] - self.start["pos"][:2]) @ DIRECTIONS[self.direction])
+
+    def aux_target(self, env: FrankaEnv) -> np.ndarray:
+        goal = self.start["pos"][:2] + PUSH_DIST * DIRECTIONS[self.direction]
+        return np.concatenate([env.body_pos(self.obj.body), goal])
 
 
 @dataclass
@@ -402,6 +421,13 @@ class Sequence(Goal):
 
     def plan(self) -> list[ex.PhaseFactory]:
         return [p for g in self.stages for p in g.plan()]
+
+    def aux_target(self, env: FrankaEnv) -> np.ndarray:
+        """The first stage whose object is not in place yet."""
+        for g in self.stages:
+            if not (isinstance(g, PutIn) and g.done(env)):
+                return g.aux_target(env)
+        return self.stages[-1].aux_target(env)
 
 
 class Progress:

@@ -10,13 +10,23 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from client.demos import aux_labels_path
 from model.checkpoint import load_checkpoint
 from model.data import load_demos, training_neighbours
 from model.dataset import Augment
 from model.inference import Predictor
 from model.model import RiclConfig
 from model.testing import TinyEncoder, write_synthetic_demos
-from model.train import TrainConfig, calibrate, finetune, main, nll_by_lambda, prime, training_set
+from model.train import (
+    TrainConfig,
+    calibrate,
+    compute_loss,
+    finetune,
+    main,
+    nll_by_lambda,
+    prime,
+    training_set,
+)
 from retrieval_store.demo import action_chunk
 
 SIDE = 16  # the front end's input in these tests
@@ -351,3 +361,24 @@ def test_augmented_contexts(demos_dir: Path, tmp_path: Path) -> None:
         assert not any(np.array_equal(chunks[i, 0], data.chunks[r]) for r in same)
     assert (unrelated.distance >= plain.distance).float().mean() > 0.9  # farther, as they are
     np.testing.assert_array_equal(unrelated.context.prompts.numpy(), plain.context.prompts.numpy())
+
+
+def test_the_aux_loss_reads_privileged_labels_where_demos_have_them(tmp_path: Path) -> None:
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
+    first = sorted((demos_dir / "task-0").glob("demo_*.npz"))[0]
+    steps = len(np.load(first)["actions"])
+    np.save(aux_labels_path(first), np.full((steps, 5), 0.3, np.float32))
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    assert demos[0].aux is not None and demos[1].aux is None
+    base_config = RiclConfig(**{**TINY.__dict__, "num_neighbours": 0, "interpolation": False})
+    base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=2, config=base_config)
+    data = training_set(demos, base, train_config())
+    batch = data.batch(np.arange(len(data)), torch.Generator(), Augment(shift=False))
+    assert int(batch.has_aux.sum()) == steps
+    with torch.no_grad():
+        _, parts = compute_loss(base.model, batch, 1.0, train_config())
+        _, chunk_only = compute_loss(base.model, batch, 1.0, train_config(aux_loss_weight=0.0))
+        _, _, aux = base.model.forward_with_aux(batch.context)
+    expected = ((aux[:steps] - 0.3) ** 2).mean().sqrt() * 100  # cm, labelled rows only
+    assert parts["aux_cm"] == pytest.approx(float(expected), rel=1e-3)
+    assert "aux_cm" not in chunk_only

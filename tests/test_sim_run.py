@@ -18,10 +18,10 @@ from conftest import TEST_ENCODER
 from live_server import running_server
 
 from client import schema
-from client.demos import load_demo, load_task_dir
+from client.demos import aux_labels_path, load_demo, load_task_dir
 from client.rest import RestClient
 from server.settings import Settings
-from sim_client import collect, evaluate, run
+from sim_client import collect, evaluate, labels, run
 from sim_client import tasks as task_lib
 
 TASK = task_lib.get_task("put-red-block-in-bowl")
@@ -84,6 +84,25 @@ def test_collect_is_reproducible(demo_root: Path, tmp_path: Path) -> None:
     ):
         np.testing.assert_array_equal(again[schema.ACTIONS], first[schema.ACTIONS])
         np.testing.assert_array_equal(again[schema.TOP_IMAGE], first[schema.TOP_IMAGE])
+
+
+def test_collect_writes_aux_labels_that_a_replay_reproduces(demo_root: Path, tmp_path) -> None:
+    """Per step, where the task's object is and where it goes; `sim_client.labels` makes the
+    same file again from collect.json by replaying the episode."""
+    demo = demo_root / TASK.name / "demo_0000.npz"
+    aux = np.load(aux_labels_path(demo), allow_pickle=False)
+    with np.load(demo, allow_pickle=False) as raw:
+        assert aux.shape == (len(raw[schema.ACTIONS]), 5) and aux.dtype == np.float32
+    assert np.abs(aux[0, :2] - aux[-1, :2]).max() > 0.05  # the object was moved
+    copy = tmp_path / TASK.name
+    copy.mkdir()
+    for name in ("demo_0000.npz", "collect.json", "task.json"):
+        (copy / name).write_bytes((demo_root / TASK.name / name).read_bytes())
+    manifest = json.loads((copy / "collect.json").read_text())
+    manifest["demos"] = manifest["demos"][:1]
+    (copy / "collect.json").write_text(json.dumps(manifest))
+    assert labels.main([str(tmp_path), "--workers", "1"]) == 0
+    np.testing.assert_allclose(np.load(aux_labels_path(copy / "demo_0000.npz")), aux, atol=1e-6)
 
 
 def test_run_loop_completes_and_records_an_episode(
