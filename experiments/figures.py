@@ -271,21 +271,17 @@ def make_all(
     extra = {m: c for m, c in everything.items() if m not in METHOD_ORDER}
     gate_results = evaluate.read_results(gate)
     selection = json.loads((gate / "selection.json").read_text()) if gate_results else {}
-    served = selection.get("serve_head")
+    served = gate_results.get(selection.get("method", ""), {})  # the base as served
     ablation_results = ablation_methods(results, evaluate.read_results(ablation))
     no_loss_results = evaluate.read_results(no_loss)
-    if served and f"base-{served}" in gate_results:  # the same seeded initial conditions
-        no_loss_results["base"] = {
-            t: gate_results[f"base-{served}"][t]
-            for t in no_loss_tasks
-            if t in gate_results[f"base-{served}"]
-        }
+    if served:  # the gate ran the same seeded initial conditions
+        no_loss_results["base"] = {t: served[t] for t in no_loss_tasks if t in served}
     record = {
         "methods": {**results, **ablation_results},
-        "priming": {"base": gate_results.get(f"base-{served}", {}), **gate_results},
+        "priming": {"base": served, **gate_results},
         "no_loss": no_loss_results,
         "other_heads": extra,
-        "serve_head": served,
+        "serving": {k: selection.get(k) for k in ("serve_head", "schedule")},
     }
     (docs / "results.json").write_text(json.dumps(record, indent=2) + "\n")
     evaluate.plot_results(results, out / "success.png")

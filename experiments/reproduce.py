@@ -317,6 +317,7 @@ class Evaluation:
     settings: dict[str, str]
     video: str = "none"
     episodes: int | None = None  # per task; None: --episodes
+    schedule: str | None = None  # ChunkExecutor's; None: the one the gate chose
 
 
 MAIN, ABLATION, NO_LOSS, GATE = EVAL / "main", EVAL / "ablation", EVAL / "no-loss", EVAL / "gate"
@@ -339,11 +340,21 @@ def base_settings(checkpoint: Path = CKPTS / "base", head: str | None = None) ->
     }
 
 
+# The gate compares each head under RICL's schedule, and the chunk head under the
+# state-based one (client.chunking); the best (head, schedule) serves every later run.
+GATE_CANDIDATES = (("tokens", "chunk"), ("chunk", "chunk"), ("chunk", "state"))
+
+
+def gate_method(head: str, schedule: str) -> str:
+    return f"base-{head}" if schedule == "chunk" else f"base-{head}-{schedule}-schedule"
+
+
 def gate_evaluations() -> list[Evaluation]:
     return [
-        Evaluation(f"gate-base-{head}", f"base-{head}", GATE, tuple(priming()),
-                   "priming-tasks-only", base_settings(head=head), episodes=GATE_EPISODES)
-        for head in HEADS
+        Evaluation(f"gate-{gate_method(head, schedule)}", gate_method(head, schedule), GATE,
+                   tuple(priming()), "priming-tasks-only", base_settings(head=head),
+                   episodes=GATE_EPISODES, schedule=schedule)
+        for head, schedule in GATE_CANDIDATES
     ]  # fmt: skip
 
 
@@ -394,12 +405,20 @@ def choose(scores: dict[str, tuple[float, float]]) -> str:
     return max(scores, key=scores.__getitem__)  # max keeps the first of equals
 
 
-def selected_head() -> str:
-    """The head the gate chose (gate/selection.json)."""
+def selection() -> dict:
     record = GATE / "selection.json"
     if not record.is_file():
         raise SystemExit(f"no {record}: run the gate stage first")
-    return json.loads(record.read_text())["serve_head"]
+    return json.loads(record.read_text())
+
+
+def selected_head() -> str:
+    """The head the gate chose (gate/selection.json)."""
+    return selection()["serve_head"]
+
+
+def selected_schedule() -> str:
+    return selection()["schedule"]
 
 
 def other_heads() -> tuple[str, ...]:
@@ -415,9 +434,17 @@ def stage_gate(episodes: int) -> None:
 
     stage_evaluate(episodes, [e.name for e in gate_evaluations()])
     results = evaluate_cli.read_results(GATE)
-    scores = {head: rates(results[f"base-{head}"])[:2] for head in HEADS}
-    head = choose(scores)
-    record = {"success_and_waypoint_rate": scores, "serve_head": head}
+    scores = {
+        f"{head}/{schedule}": rates(results[gate_method(head, schedule)])[:2]
+        for head, schedule in GATE_CANDIDATES
+    }
+    head, schedule = choose(scores).split("/")
+    record = {
+        "success_and_waypoint_rate": scores,
+        "serve_head": head,
+        "schedule": schedule,
+        "method": gate_method(head, schedule),
+    }
     (GATE / "selection.json").write_text(json.dumps(record, indent=2) + "\n")
     serve_everywhere(head)
 
@@ -512,9 +539,10 @@ def stage_upload(only: list[str] | None) -> None:
 
 def evaluate(run_: Evaluation, episodes: int, url: str) -> None:
     """sim_client.evaluate over the websocket; cells merged into OUT/results.json."""
+    schedule = run_.schedule or selected_schedule()
     run([PYTHON, "-m", "sim_client.evaluate", "--method", f"{run_.method}={url}",
          "--tasks", *run_.tasks, "--episodes", str(episodes), "--seed", str(EVAL_SEED),
-         "--out", str(run_.out), "--merge", "--video", run_.video],
+         "--out", str(run_.out), "--merge", "--video", run_.video, "--schedule", schedule],
         f"evaluate-{run_.name}")  # fmt: skip
 
 

@@ -26,6 +26,7 @@ from model.model import RiclConfig, RiclTransformer
 from model.normalize import NormStats
 from model.text import WordVocabulary
 
+TRAINING_ONLY = ("aux_head.", "slot_heads.")  # weights no prediction reads
 FORMAT_VERSION = 2  # 2: learned visual front end, chunk head (v3)
 
 
@@ -99,8 +100,8 @@ def load_checkpoint(directory: str | Path) -> Checkpoint:
     meta = CheckpointMeta(**raw)
     model = RiclTransformer(config)
     missing, unexpected = load_model(model, str(directory / "model.safetensors"), strict=False)
-    # the training-only aux head may be absent (a network trained before it existed)
-    if unexpected or any(not name.startswith("aux_head.") for name in missing):
+    # the training-only aux heads may be absent (a network trained before they existed)
+    if unexpected or any(not name.startswith(TRAINING_ONLY) for name in missing):
         raise ValueError(
             f"{directory}: weights do not fit the network (missing {sorted(missing)}, "
             f"unexpected {sorted(unexpected)})"

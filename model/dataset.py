@@ -75,7 +75,7 @@ class TrainingSet:
             self.offsets[neighbours.demo] + neighbours.step if neighbours is not None else None
         )
         self.distance = neighbours.distance[:, 0] if neighbours is not None else None
-        self.aux, self.has_aux = _aux_targets(demos, config.aux_dim)
+        self.aux, self.has_aux = _aux_targets(demos, config.aux_dim + 3 * config.aux_slots)
         self.copy_tables = self._copy_tables() if (k and copies) else None
         self.features: np.ndarray | None = None  # (N, cameras, feature_dim) float16
         prompt_of_task = {d.task_id: d.prompt for d in demos}
@@ -246,10 +246,13 @@ class TrainingSet:
 
 
 def _aux_targets(demos: list[DemoRecord], dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """(N, dim) privileged targets where a demo has them (zeros elsewhere), and the mask."""
-    rows = [
-        d.aux.astype(np.float32) if d.aux is not None else np.zeros((d.length, dim), np.float32)
-        for d in demos
-    ]
+    """(N, dim) privileged targets where a demo has them, and the mask of those rows.
+    Missing values (no labels, an item not in the scene, an older label file) are NaN."""
+    rows = []
+    for d in demos:
+        row = np.full((d.length, dim), np.nan, np.float32)
+        if d.aux is not None:
+            row[:, : min(dim, d.aux.shape[1])] = d.aux[:, :dim]
+        rows.append(row)
     has = [np.full(d.length, d.aux is not None) for d in demos]
     return np.concatenate(rows), np.concatenate(has)

@@ -69,6 +69,7 @@ class RiclConfig:
     interpolation: bool = True  # RICL's action interpolation layer (off: ablation, base VLA)
     interpolation_lambda: float = 10.0
     aux_dim: int = 5  # the training-only aux head's output (where the task's object is)
+    aux_slots: int = 12  # scene-item slots the per-camera aux heads locate (training only)
 
     @property
     def pad_id(self) -> int:
@@ -199,6 +200,11 @@ class RiclTransformer(nn.Module):
         # Training only: regress privileged targets (where the task's object is and where it
         # goes) from BOS, so the front end learns to locate objects (model.train, aux loss).
         self.aux_head = nn.Linear(d, config.aux_dim)
+        # ... and, per camera, every scene item's (x, y, z) read linearly off that camera's
+        # front-end features: the capability probe's read-out, here a loss on the keypoints.
+        self.slot_heads = nn.ModuleList(
+            nn.Linear(config.feature_dim, 3 * config.aux_slots) for _ in range(config.cameras)
+        )
         never = torch.zeros(config.vocab_size)
         never[[config.pad_id, config.bos_id]] = float("-inf")
         self.register_buffer("never_predicted", never, persistent=False)
@@ -242,6 +248,10 @@ class RiclTransformer(nn.Module):
 
     def embed(self, ctx: Context) -> torch.Tensor:
         """Context -> (B, T, d): K groups of CHUNK_SLOT + 1 tokens, then the query."""
+        return self._embed(ctx)[0]
+
+    def _embed(self, ctx: Context) -> tuple[torch.Tensor, torch.Tensor]:
+        """embed() and the query's front-end features (B, cameras, feature_dim)."""
         cfg, k = self.config, self.config.num_neighbours
         query_len = ctx.query_actions.shape[-1]
         if query_len > cfg.max_action_tokens:
@@ -261,7 +271,8 @@ class RiclTransformer(nn.Module):
             )
         parts += [prefix[:, k], self.token_emb(ctx.query_actions)]
         group, slot = self._positions(query_len, prefix.device)
-        return torch.cat(parts, dim=1) + self.slot_emb(slot) + self.group_emb(group)
+        x = torch.cat(parts, dim=1) + self.slot_emb(slot) + self.group_emb(group)
+        return x, query_features[:, 0]
 
     def attention_mask(self, query_len: int, device: torch.device) -> torch.Tensor:
         """(T, T) True where position i may attend to key j (the same for every context)."""
@@ -289,16 +300,23 @@ class RiclTransformer(nn.Module):
 
     def forward(self, ctx: Context) -> tuple[torch.Tensor, torch.Tensor]:
         """Token logits (B, Lq, vocab) for the query's next tokens, and the regressed chunk."""
-        logits, chunk, _ = self.forward_with_aux(ctx)
+        logits, chunk, _, _ = self.forward_with_aux(ctx)
         return logits, chunk
 
-    def forward_with_aux(self, ctx: Context) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """forward() and the aux head's (B, aux_dim) output."""
+    def forward_with_aux(
+        self, ctx: Context
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """forward(), the aux head's (B, aux_dim) output and the slot heads' (B, cameras,
+        aux_slots, 3) scene-item positions."""
         query_len = ctx.query_actions.shape[-1]
-        x = self.embed(ctx)
+        x, features = self._embed(ctx)
         hidden = self._run(x, self.attention_mask(query_len, x.device))[:, -query_len:]
         bos = hidden[:, 0]
-        return self.logits_of(hidden).float(), self.chunk_of(bos), self.aux_head(bos).float()
+        slots = torch.stack(
+            [head(features[:, c].float()) for c, head in enumerate(self.slot_heads)], dim=1
+        ).view(len(bos), len(self.slot_heads), -1, 3)
+        logits, chunk = self.logits_of(hidden).float(), self.chunk_of(bos)
+        return logits, chunk, self.aux_head(bos).float(), slots.float()
 
     @torch.no_grad()
     def predict_chunk(self, ctx: Context) -> torch.Tensor:

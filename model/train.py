@@ -79,7 +79,7 @@ def compute_loss(
     """Token NLL (interpolated when the model has the layer) + weighted chunk L1."""
     mc = model.config
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-        logits, chunk, aux = model.forward_with_aux(batch.context)
+        logits, chunk, aux, slots = model.forward_with_aux(batch.context)
     interpolate = mc.interpolation and mc.num_neighbours > 0
     weight = (
         interpolation_weight_torch(batch.distance, d_max, mc.interpolation_lambda)
@@ -103,14 +103,22 @@ def compute_loss(
         chunk_loss = (mixed - batch.target_chunks).abs().mean()
         loss = loss + cfg.chunk_loss_weight * chunk_loss
         parts["chunk_l1"] = float(chunk_loss.detach())
-    if cfg.aux_loss_weight > 0 and batch.aux is not None and batch.has_aux is not None:
-        labelled = batch.has_aux.float()
-        # decimetres: errors of a few cm weigh about as much as the chunk's
-        squared = ((AUX_SCALE * (aux - batch.aux)) ** 2).mean(-1)
-        aux_loss = (squared * labelled).sum() / labelled.sum().clamp(min=1.0)
-        loss = loss + cfg.aux_loss_weight * aux_loss
-        parts["aux_cm"] = float(100 * aux_loss.detach().sqrt() / AUX_SCALE)
+    if cfg.aux_loss_weight > 0 and batch.aux is not None and bool(batch.has_aux.any()):
+        task_dims = mc.aux_dim
+        task_loss = masked_mse(aux, batch.aux[:, :task_dims])
+        targets = batch.aux[:, task_dims:].view(len(aux), 1, -1, 3).expand_as(slots)
+        slot_loss = masked_mse(slots, targets)
+        loss = loss + cfg.aux_loss_weight * (task_loss + slot_loss)
+        parts["aux_cm"] = float(100 * task_loss.detach().sqrt() / AUX_SCALE)
+        parts["slots_cm"] = float(100 * slot_loss.detach().sqrt() / AUX_SCALE)
     return loss, parts
+
+
+def masked_mse(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean squared error in decimetres over the target's finite entries (NaN: no label)."""
+    known = torch.isfinite(target)
+    error = AUX_SCALE * (predicted - torch.nan_to_num(target))
+    return (error.square() * known).sum() / known.sum().clamp(min=1)
 
 
 def learning_rate(step: int, total: int, cfg: TrainConfig) -> float:

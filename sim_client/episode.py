@@ -17,7 +17,7 @@ from client import schema
 from sim_client.env import FrankaEnv
 from sim_client.expert import ScriptedExpert
 from sim_client.goals import Progress
-from sim_client.tasks import Task
+from sim_client.tasks import Task, aux_labels
 
 EXPERT_HOLD_STEPS = 3  # steps recorded after the expert's plan ends
 NOISE_CORRELATION = 0.8  # per control step: noise that persists ~5 steps moves the arm visibly
@@ -50,7 +50,7 @@ class EpisodeResult:
     steps: int
     observations: list[dict] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)
-    aux: list[np.ndarray] = field(default_factory=list)  # Goal.aux_target per recorded step
+    aux: list[np.ndarray] = field(default_factory=list)  # tasks.aux_labels per recorded step
     info: dict = field(default_factory=dict)
 
     def demo(self) -> dict[str, np.ndarray]:
@@ -122,7 +122,7 @@ def run_expert_episode(
         if record:
             observations.append(obs)
             actions.append(action)
-            aux.append(task.goal.aux_target(env).astype(np.float32))
+            aux.append(aux_labels(task, env))
         if on_step is not None:
             on_step(obs)
         obs = env.step(noise.perturb(action))

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from client.schema import TASK_ID_PATTERN
-from sim_client.env import Layout
+from sim_client.env import FrankaEnv, Layout
 from sim_client.goals import (
     WORKSPACE_X,
     WORKSPACE_Y,
@@ -267,6 +267,22 @@ def _held_out_tasks() -> list[Task]:
 
 SUITE: tuple[Task, ...] = (*_priming_tasks(), *_held_out_tasks())
 TASKS: dict[str, Task] = {t.name: t for t in SUITE}
+# Every object and receptacle of the suite, in a fixed order: the slots of the aux labels
+SCENE_ITEMS: tuple[str, ...] = tuple(
+    sorted({item.key for t in SUITE for item in (*t.objects, *t.receptacles)})
+)
+
+
+def aux_labels(task: Task, env: FrankaEnv) -> np.ndarray:
+    """Privileged per-step training targets (never a policy input): the goal's aux target
+    (where the task's object is, where it goes), then (x, y, z) of every SCENE_ITEMS slot,
+    NaN for the items not in this scene."""
+    present = {item.key: item.body for item in (*task.objects, *task.receptacles)}
+    slots = np.full((len(SCENE_ITEMS), 3), np.nan)
+    for i, key in enumerate(SCENE_ITEMS):
+        if key in present:
+            slots[i] = env.body_pos(present[key])
+    return np.concatenate([task.goal.aux_target(env), slots.ravel()]).astype(np.float32)
 
 
 def get_task(name: str) -> Task:

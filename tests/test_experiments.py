@@ -114,7 +114,8 @@ def test_the_served_head_is_chosen_on_priming_tasks_by_success_then_waypoints() 
     assert reproduce.choose({"tokens": (0.1, 0.2), "chunk": (0.1, 0.3)}) == "chunk"
     assert reproduce.choose({"tokens": (0.1, 0.3), "chunk": (0.1, 0.3)}) == "tokens"
     gate = reproduce.gate_evaluations()
-    assert {e.method for e in gate} == {f"base-{h}" for h in reproduce.HEADS}
+    assert {e.method for e in gate} >= {f"base-{h}" for h in reproduce.HEADS}
+    assert {e.schedule for e in gate} == {"chunk", "state"}  # both deploy schedules compared
     for e in gate:
         assert sorted(e.tasks) == sorted(reproduce.priming())  # every priming task
         assert not set(e.tasks) & set(reproduce.held_out())  # and no held-out one

@@ -378,7 +378,8 @@ def test_the_aux_loss_reads_privileged_labels_where_demos_have_them(tmp_path: Pa
     with torch.no_grad():
         _, parts = compute_loss(base.model, batch, 1.0, train_config())
         _, chunk_only = compute_loss(base.model, batch, 1.0, train_config(aux_loss_weight=0.0))
-        _, _, aux = base.model.forward_with_aux(batch.context)
+        _, _, aux, _ = base.model.forward_with_aux(batch.context)
     expected = ((aux[:steps] - 0.3) ** 2).mean().sqrt() * 100  # cm, labelled rows only
     assert parts["aux_cm"] == pytest.approx(float(expected), rel=1e-3)
+    assert parts["slots_cm"] == 0.0  # a label file of 5 columns: no scene-item slots
     assert "aux_cm" not in chunk_only

@@ -92,8 +92,15 @@ def test_collect_writes_aux_labels_that_a_replay_reproduces(demo_root: Path, tmp
     demo = demo_root / TASK.name / "demo_0000.npz"
     aux = np.load(aux_labels_path(demo), allow_pickle=False)
     with np.load(demo, allow_pickle=False) as raw:
-        assert aux.shape == (len(raw[schema.ACTIONS]), 5) and aux.dtype == np.float32
+        steps = len(raw[schema.ACTIONS])
+    assert aux.shape == (steps, 5 + 3 * len(task_lib.SCENE_ITEMS)) and aux.dtype == np.float32
     assert np.abs(aux[0, :2] - aux[-1, :2]).max() > 0.05  # the object was moved
+    slots = aux[:, 5:].reshape(steps, -1, 3)
+    present = {o.key for o in (*TASK.objects, *TASK.receptacles)}
+    for i, key in enumerate(task_lib.SCENE_ITEMS):  # every item of the scene, NaN otherwise
+        assert np.isfinite(slots[:, i]).all() == (key in present)
+    primary = task_lib.SCENE_ITEMS.index(TASK.objects[0].key)
+    np.testing.assert_allclose(slots[:, primary], aux[:, :3])
     copy = tmp_path / TASK.name
     copy.mkdir()
     for name in ("demo_0000.npz", "collect.json", "task.json"):
