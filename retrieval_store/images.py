@@ -38,7 +38,8 @@ def resize_with_pad(image: np.ndarray, size: int) -> np.ndarray:
         return image
     scale = size / max(h, w)
     new_h, new_w = max(1, round(h * scale)), max(1, round(w * scale))
-    factor = int(1 / scale) if scale < 0.5 else 1
+    # Never box-filter a side below its target: a thin image (8x2048) would be left empty.
+    factor = min(int(1 / scale), h // new_h, w // new_w) if scale < 0.5 else 1
     source = _area_downscale(image, factor) if factor > 1 else image
     resized = np.clip(np.rint(_bilinear(source, new_h, new_w)), 0, 255).astype(np.uint8)
     out = np.zeros((size, size, image.shape[2]), dtype=np.uint8)

@@ -43,7 +43,6 @@ class Batcher(Generic[Job, Result]):
         self._slots: asyncio.Semaphore | None = None
         self._loop_task: asyncio.Task[None] | None = None
         self.in_flight = 0
-        self.batch_sizes: list[int] = []  # recent batch sizes, for metrics and tests
 
     def _start(self) -> None:
         self._queue = asyncio.Queue(maxsize=self.max_queue)
@@ -63,10 +62,6 @@ class Batcher(Generic[Job, Result]):
                 "retry after a short back-off"
             ) from None
         return await future
-
-    @property
-    def queued(self) -> int:
-        return self._queue.qsize() if self._queue is not None else 0
 
     async def _collect_forever(self) -> None:
         assert self._queue is not None and self._slots is not None
@@ -105,12 +100,13 @@ class Batcher(Generic[Job, Result]):
             outcomes = await asyncio.get_running_loop().run_in_executor(
                 self._pool, self._run_batch, jobs
             )
+            if len(outcomes) != len(batch):
+                raise RuntimeError(f"run_batch gave {len(outcomes)} outcomes for {len(batch)} jobs")
         except BaseException as exc:  # the whole batch failed: every waiter hears why
             outcomes = [exc] * len(batch)
         finally:
             self.in_flight -= 1
             self._slots.release()
-        self.batch_sizes = [*self.batch_sizes[-999:], len(batch)]
         for (_, future), outcome in zip(batch, outcomes, strict=True):
             if future.done():  # the client went away
                 continue

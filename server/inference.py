@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -15,6 +16,8 @@ from server.adapters import RICL_STYLE, Observation
 from server.batching import Batcher
 from server.metrics import Metrics
 from server.policies.base import Neighbour, Policy, Query
+
+R = TypeVar("R")
 
 
 class TaskSelectionError(LookupError):
@@ -88,67 +91,75 @@ class InferenceEngine:
     ) -> dict[str, Any]:
         return await self.batcher.submit(self.prepare(obs, task_param, transport))
 
-    def infer_sync(
-        self, obs: Observation, task_param: str | None, transport: str
-    ) -> dict[str, Any]:
-        outcome = self.run_batch([self.prepare(obs, task_param, transport)])[0]
-        if isinstance(outcome, BaseException):
-            raise outcome
-        return outcome
-
     def run_batch(self, jobs: list[Job]) -> list[dict[str, Any] | BaseException]:
-        """One encoder call for the batch's top images, one policy call for every query."""
+        """One encoder call for the batch's top images, one policy call for every query.
+
+        Outcomes are per job, in order: a job that fails (an image its resize or the encoder
+        cannot take, a policy error on its query) gets its own exception, and its batchmates
+        are still answered. A batched call that raises is retried one job at a time to find
+        which job it was."""
         start = time.perf_counter()
-        features = self._retrieval_features(jobs)
+        errors: list[BaseException | None] = [None] * len(jobs)
+        tops = _each(errors, lambda i: self._resized_top(jobs[i]))
+        features = _together(errors, lambda live: self._retrieval_features([tops[i] for i in live]))
         encoded = time.perf_counter()
-        neighbours, retrieval_ms = [], []
-        for job, job_features in zip(jobs, features, strict=True):
+        retrieval_ms = [0.0] * len(jobs)
+
+        def retrieve(i: int) -> list[Neighbour]:
             found_at = time.perf_counter()
-            neighbours.append(self._retrieve(job.buffer, job_features))
-            retrieval_ms.append(1e3 * (time.perf_counter() - found_at))
+            found = self._retrieve(jobs[i].buffer, features[i])
+            retrieval_ms[i] = 1e3 * (time.perf_counter() - found_at)
+            return found
+
+        neighbours = _each(errors, retrieve)
         retrieved = time.perf_counter()
-        queries = [
-            Query(
-                features=f,
-                state=job.obs.state,
-                prompt=job.obs.prompt or job.buffer.info.prompt,
-                images=job.obs.images(),
-            )
-            for job, f in zip(jobs, features, strict=True)
-        ]
-        results = self.policy.infer_batch(queries, neighbours)
+        results = _together(
+            errors,
+            lambda live: self.policy.infer_batch(
+                [self._query(jobs[i], features[i]) for i in live], [neighbours[i] for i in live]
+            ),
+        )
         done = time.perf_counter()
         self.metrics.batch_size.observe(len(jobs))
-        replies: list[dict[str, Any] | BaseException] = []
-        for job, result, found, ms in zip(jobs, results, neighbours, retrieval_ms, strict=True):
-            self.metrics.infer_seconds.labels(job.transport).observe(done - start)
-            self.metrics.retrieval_seconds.observe(ms / 1e3)
-            replies.append(
-                self._reply(
-                    job,
-                    result.actions,
-                    result.info,
-                    found,
-                    {
-                        "infer_ms": 1e3 * (done - start),
-                        "queue_ms": 1e3 * (start - job.submitted),
-                        "encode_ms": 1e3 * (encoded - start),
-                        "retrieval_ms": ms,
-                        "policy_ms": 1e3 * (done - retrieved),
-                        "batch_size": len(jobs),
-                    },
-                )
-            )
-        return replies
 
-    def _retrieval_features(self, jobs: list[Job]) -> np.ndarray:
-        """(jobs, tokens, dim) frozen features of the top images; nothing for a policy that
-        retrieves nothing (the base VLA reads pixels through its own front end)."""
+        def reply(i: int) -> dict[str, Any]:
+            job, result = jobs[i], results[i]
+            self.metrics.infer_seconds.labels(job.transport).observe(done - start)
+            self.metrics.retrieval_seconds.observe(retrieval_ms[i] / 1e3)
+            timing = {
+                "infer_ms": 1e3 * (done - start),
+                "queue_ms": 1e3 * (start - job.submitted),
+                "encode_ms": 1e3 * (encoded - start),
+                "retrieval_ms": retrieval_ms[i],
+                "policy_ms": 1e3 * (done - retrieved),
+                "batch_size": len(jobs),
+            }
+            return self._reply(job, result.actions, result.info, neighbours[i], timing)
+
+        replies = _each(errors, reply)
+        return [replies[i] if error is None else error for i, error in enumerate(errors)]
+
+    @staticmethod
+    def _query(job: Job, features: np.ndarray) -> Query:
+        return Query(
+            features=features,
+            state=job.obs.state,
+            prompt=job.obs.prompt or job.buffer.info.prompt,
+            images=job.obs.images(),
+        )
+
+    def _resized_top(self, job: Job) -> np.ndarray | None:
+        """The top image at the encoder's size; none for a policy that retrieves nothing (the
+        base VLA reads pixels through its own front end)."""
         if self.policy.num_neighbours <= 0:
-            return np.zeros((len(jobs), 0, 0), dtype=np.float32)
-        size = self.encoder.image_size
-        tops = np.stack([resize_with_pad(job.obs.top_image, size) for job in jobs])
-        return self.encoder.encode(tops)
+            return None
+        return resize_with_pad(job.obs.top_image, self.encoder.image_size)
+
+    def _retrieval_features(self, tops: list[np.ndarray | None]) -> np.ndarray:
+        """(jobs, tokens, dim) frozen features of the resized top images."""
+        if self.policy.num_neighbours <= 0:
+            return np.zeros((len(tops), 0, 0), dtype=np.float32)
+        return self.encoder.encode(np.stack(tops))
 
     def _retrieve(self, buffer: TaskBuffer, features: np.ndarray) -> list[Neighbour]:
         if self.policy.num_neighbours <= 0:
@@ -180,3 +191,38 @@ class InferenceEngine:
         if job.obs.warnings:
             reply["warnings"] = list(job.obs.warnings)
         return reply
+
+
+def _each(errors: list[BaseException | None], fn: Callable[[int], R]) -> list[R]:
+    """fn(i) for every job i that has not failed yet; a job whose call raises fails alone."""
+    out: list[Any] = [None] * len(errors)
+    for i, error in enumerate(errors):
+        if error is None:
+            try:
+                out[i] = fn(i)
+            except Exception as exc:
+                errors[i] = exc
+    return out
+
+
+def _together(
+    errors: list[BaseException | None], fn: Callable[[list[int]], Sequence[R]]
+) -> list[R]:
+    """fn over every job not failed yet in one call (one forward pass); if that call raises,
+    over each job alone, so that only the jobs whose own call raises fail."""
+    live = [i for i, error in enumerate(errors) if error is None]
+    out: list[Any] = [None] * len(errors)
+    if not live:
+        return out
+    try:
+        results = fn(live)
+        if len(results) != len(live):
+            raise RuntimeError(f"{len(results)} results for a batch of {len(live)}")
+    except Exception as exc:
+        if len(live) == 1:
+            errors[live[0]] = exc
+            return out
+        return _each(errors, lambda i: fn([i])[0])
+    for i, result in zip(live, results, strict=True):
+        out[i] = result
+    return out
