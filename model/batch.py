@@ -29,3 +29,14 @@ def pad_tokens(rows: list[list[int]], length: int, value: int) -> torch.Tensor:
         row = row[:length]
         out[i, : len(row)] = torch.tensor(row, dtype=torch.long)
     return out
+
+
+STATE_HIDDEN = 3.0  # outside the normalised range [-1, 1]: never a real joint position
+JOINTS = 7  # the state's joint positions; the gripper's closure stays visible
+
+
+def hide_joints(states: torch.Tensor) -> torch.Tensor:
+    """Normalised states (..., 8) with the joint positions replaced by ``STATE_HIDDEN``."""
+    hidden = states.clone()
+    hidden[..., :JOINTS] = STATE_HIDDEN
+    return hidden

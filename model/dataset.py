@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.batch import Batch, pad_tokens
+from model.batch import Batch, hide_joints, pad_tokens
 from model.data import DemoRecord, Neighbours, step_chunks
 from model.decoding import copy_table
 from model.fast import FastTokenizer
@@ -41,6 +41,7 @@ class Augment:
     shift: bool = True  # random shifts of the query's images
     wrong_prompt: float = 0.0
     unrelated_neighbours: float = 0.0
+    state_dropout: float = 0.0  # chance per context that the query's joint positions are hidden
 
 
 class TrainingSet:
@@ -225,11 +226,15 @@ class TrainingSet:
             if tokens and k and self.copy_tables is not None
             else torch.full_like(targets, cfg.eos_id)
         )
+        states = torch.from_numpy(self.states[groups])
+        if augment.state_dropout > 0:
+            hide = torch.rand(len(rows), generator=generator) < augment.state_dropout
+            states[hide, -1] = hide_joints(states[hide, -1])
         context = Context(
             query_images=images,
             neighbour_features=features,
             prompts=prompts,
-            states=torch.from_numpy(self.states[groups]),
+            states=states,
             neighbour_chunks=neighbour_chunks,
             query_actions=query_actions,
         )

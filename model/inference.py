@@ -23,7 +23,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from model.batch import pad_tokens
+from model.batch import hide_joints, pad_tokens
 from model.checkpoint import Checkpoint, checkpoint_id, load_checkpoint
 from model.decoding import ActionGrammar, copy_table
 from model.interpolation import interpolation_weight
@@ -73,7 +73,10 @@ class Predictor:
         ckpt: Checkpoint,
         interpolation_lambda: float | None = None,
         head: str | None = None,
+        hide_joints: bool = False,
     ) -> None:
+        """``hide_joints``: the query's joint positions are hidden as in state-dropout
+        training (model.dataset.hide_joints): the network acts from its images alone."""
         if interpolation_lambda is not None and interpolation_lambda <= 0:
             raise ValueError(f"interpolation_lambda must be positive, got {interpolation_lambda}")
         self.head = head or ckpt.meta.serve_head
@@ -81,6 +84,7 @@ class Predictor:
             raise ValueError(f"unknown action head {self.head!r}; use one of {HEADS}")
         self.ckpt = ckpt
         self._lambda_override = interpolation_lambda
+        self.hide_joints = hide_joints
         self.config = ckpt.config
         self.model = ckpt.model.eval()
         self._prompt_cache: OrderedDict[str, np.ndarray] = OrderedDict()
@@ -182,11 +186,17 @@ class Predictor:
             query_images=torch.from_numpy(images),
             neighbour_features=torch.from_numpy(features),
             prompts=torch.from_numpy(prompts),
-            states=torch.from_numpy(states.astype(np.float32)),
+            states=self._states(states),
             neighbour_chunks=torch.from_numpy(chunks.astype(np.float32)),
             query_actions=torch.full((len(queries), 1), cfg.bos_id, dtype=torch.long),
         )
         return context, used
+
+    def _states(self, states: np.ndarray) -> torch.Tensor:
+        tensor = torch.from_numpy(states.astype(np.float32))
+        if self.hide_joints:
+            tensor[:, -1] = hide_joints(tensor[:, -1])
+        return tensor
 
     @torch.inference_mode()
     def predict(

@@ -67,6 +67,7 @@ class TrainConfig:
     aux_loss_weight: float = 1.0  # demos with privileged targets only (sim priming data)
     wrong_prompt: float = 0.0  # model.dataset.Augment
     unrelated_neighbours: float = 0.0
+    state_dropout: float = 0.0
     shift: bool = True
     refresh_every: int = 0  # steps between neighbour-feature refreshes; 0: once per epoch
     pool_size: int | None = 25  # training retrieval pools (demos per task and pool)
@@ -173,7 +174,7 @@ def train(
         start = int(state["step"])
     model.train()
     rows = batch_rows(len(data), cfg.batch_size, cfg.seed, start)
-    augment = Augment(cfg.shift, cfg.wrong_prompt, cfg.unrelated_neighbours)
+    augment = Augment(cfg.shift, cfg.wrong_prompt, cfg.unrelated_neighbours, cfg.state_dropout)
     history: list[dict[str, float]] = []
     began = time.perf_counter()
     bar = tqdm(range(start, stop), desc="train", unit="step", disable=not progress,
@@ -556,6 +557,8 @@ def _add_train_args(p: argparse.ArgumentParser, epochs: float, lr: float, warmup
     )
     p.add_argument("--unrelated-neighbours", type=float, default=0.0,
                    help="chance per context that the neighbours come from other tasks")  # fmt: skip
+    p.add_argument("--state-dropout", type=float, default=defaults.state_dropout,
+                   help="chance per context of hiding the query joint positions")  # fmt: skip
     p.add_argument("--no-shift", action="store_true", help="no random-shift augmentation")
     p.add_argument("--refresh-every", type=int, default=0,
                    help="steps between neighbour-feature refreshes (0: each epoch)")  # fmt: skip
@@ -586,6 +589,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         aux_loss_weight=args.aux_loss_weight,
         wrong_prompt=args.wrong_prompt,
         unrelated_neighbours=args.unrelated_neighbours,
+        state_dropout=args.state_dropout,
         shift=not args.no_shift,
         refresh_every=args.refresh_every,
         pool_size=args.pool_size or None,

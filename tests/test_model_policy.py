@@ -14,6 +14,7 @@ from client import schema
 from client.wire import packb, unpackb
 from model.checkpoint import load_checkpoint
 from model.encoders import make_encoder
+from model.inference import Predictor
 from model.model import RiclConfig
 from model.testing import synthetic_actions, write_synthetic_demos
 from model.train import TrainConfig, prime
@@ -201,3 +202,21 @@ def test_the_serving_lambda_can_be_overridden(checkpoints: dict[str, Path]) -> N
     assert policy.metadata()["interpolation_lambda"] == 2.0
     with pytest.raises(ValueError, match="positive"):
         load_policy("ricl", checkpoints["ricl"], -1.0)
+
+
+def test_hidden_joints_make_the_prediction_independent_of_them(
+    checkpoints: dict[str, Path],
+) -> None:
+    ckpt = load_checkpoint(checkpoints["base"])
+    query, _ = _query_and_neighbours(0)
+    moved = dataclasses.replace(query, state=query.state + np.r_[np.full(7, 0.3), 0.0])
+    regrip = dataclasses.replace(query, state=query.state + np.r_[np.zeros(7), 0.5])
+
+    def chunk(predictor: Predictor, q: Query) -> np.ndarray:
+        return predictor.predict([q], [[]])[0].actions
+
+    blind = Predictor(ckpt, head="chunk", hide_joints=True)
+    np.testing.assert_array_equal(chunk(blind, query), chunk(blind, moved))
+    assert not np.array_equal(chunk(blind, query), chunk(blind, regrip))  # the gripper stays
+    seeing = Predictor(ckpt, head="chunk")
+    assert not np.array_equal(chunk(seeing, query), chunk(seeing, moved))

@@ -11,6 +11,7 @@ import torch
 from safetensors.torch import load_file
 
 from client.demos import aux_labels_path
+from model.batch import STATE_HIDDEN
 from model.checkpoint import load_checkpoint
 from model.data import load_demos, training_neighbours
 from model.dataset import Augment
@@ -361,6 +362,11 @@ def test_augmented_contexts(demos_dir: Path, tmp_path: Path) -> None:
         assert not any(np.array_equal(chunks[i, 0], data.chunks[r]) for r in same)
     assert (unrelated.distance >= plain.distance).float().mean() > 0.9  # farther, as they are
     np.testing.assert_array_equal(unrelated.context.prompts.numpy(), plain.context.prompts.numpy())
+    hidden = data.batch(rows, torch.Generator().manual_seed(0), Augment(False, state_dropout=1.0))
+    states, plain_states = hidden.context.states.numpy(), plain.context.states.numpy()
+    assert (states[:, -1, :7] == STATE_HIDDEN).all()  # the query's joints
+    np.testing.assert_array_equal(states[:, -1, 7], plain_states[:, -1, 7])  # its gripper
+    np.testing.assert_array_equal(states[:, :-1], plain_states[:, :-1])  # the neighbours'
 
 
 def test_the_aux_loss_reads_privileged_labels_where_demos_have_them(tmp_path: Path) -> None:
