@@ -200,7 +200,7 @@ class TaskDir:
 
 
 def check_task_id(task_id: str) -> str:
-    if not re.match(TASK_ID_PATTERN, task_id):
+    if not isinstance(task_id, str) or not re.fullmatch(TASK_ID_PATTERN, task_id):
         raise DemoFormatError(
             f"task id {task_id!r} is not valid: use 1-64 characters of a-z, 0-9, '.', '_', '-', "
             "starting with a letter or digit (e.g. 'stack-cubes')"

@@ -11,7 +11,7 @@ HTTP status; a server that cannot be reached raises ``ServerUnreachable``.
 from __future__ import annotations
 
 import os
-import urllib.parse
+import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -20,8 +20,9 @@ import httpx
 from tqdm import tqdm
 
 from client import wire
-from client.demos import check_task_id, load_demo, validate_demo
+from client.demos import DemoFormatError, check_task_id, load_demo, validate_demo
 from client.errors import ServerError, ServerUnreachable
+from client.schema import TASK_ID_PATTERN
 
 MSGPACK = "application/msgpack"
 NPZ = "application/x-npz"
@@ -142,7 +143,7 @@ class RestClient:
         return self._request("GET", f"{_task_path(task_id)}/demos").json()["demos"]
 
     def delete_demo(self, task_id: str, demo_id: str) -> None:
-        self._request("DELETE", f"{_task_path(task_id)}/demos/{urllib.parse.quote(demo_id, '')}")
+        self._request("DELETE", f"{_task_path(task_id)}/demos/{check_demo_id(demo_id)}")
 
     # -- inference ------------------------------------------------------------------------
 
@@ -177,6 +178,17 @@ class RestClient:
 
 def _task_path(task_id: str) -> str:
     return f"/v1/tasks/{check_task_id(task_id)}"
+
+
+def check_demo_id(demo_id: str) -> str:
+    """Demo ids (`demo-000001`, assigned by the server) use the task ids' alphabet, so a
+    valid one is one plain URL segment: never '..', which would address the task itself."""
+    if not isinstance(demo_id, str) or not re.fullmatch(TASK_ID_PATTERN, demo_id):
+        raise DemoFormatError(
+            f"demo id {demo_id!r} is not valid: demo ids look like 'demo-000001' "
+            "(list them with `ricl demos TASK`)"
+        )
+    return demo_id
 
 
 def _detail(response: httpx.Response) -> str:

@@ -220,7 +220,8 @@ class WebsocketPolicy:
 
 def _handshake_error(url: str, status: int, exc: Exception) -> ServerError:
     hints = {
-        401: "the server needs an API key: pass api_key= or set RICL_API_KEY",
+        401: "the server needs an API key: pass api_key= (the ricl CLI and sim_client "
+        "read it from RICL_API_KEY)",
         403: "the server refused the connection",
         404: "unknown task (see `ricl tasks`) or no websocket at this path: use "
         "ws://host:port/infer?task=<id> or ws://host:port/",

@@ -9,6 +9,7 @@ the server imports it too.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -71,7 +72,7 @@ def _decode_ndarray(obj: dict) -> np.ndarray:
         raise WireError("array 'shape' must be a list of non-negative integers")
     if not isinstance(data, bytes):
         raise WireError("array 'data' must be raw bytes")
-    expected = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    expected = math.prod(shape) * dtype.itemsize  # Python ints: no overflow for huge shapes
     if len(data) != expected:
         raise WireError(
             f"array data is {len(data)} bytes but shape {list(shape)} of {dtype.str} "

@@ -6,12 +6,16 @@ Validation errors say which key is wrong and what it should be.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from client import schema
+from retrieval_store.demo import MAX_ABS_VALUE
+
+MAX_PROMPT_CHARS = 1000  # task prompts (PUT /v1/tasks) and observation prompts alike
 
 DROID_STYLE, RICL_STYLE, CANONICAL_STYLE = "droid", "ricl", "canonical"
 
@@ -98,6 +102,8 @@ def check_vector(key: str, value: Any, size: int) -> np.ndarray:
     array = array.astype(np.float32)
     if not np.isfinite(array).all():
         raise ObservationError(f"{key} contains NaN or infinity")
+    if np.abs(array).max(initial=0) > MAX_ABS_VALUE:  # the same bound as demo state
+        raise ObservationError(f"{key} has values beyond +-{MAX_ABS_VALUE:g}; is it in radians?")
     return array
 
 
@@ -110,6 +116,26 @@ def _optional_str(obs: dict[str, Any], key: str) -> str | None:
     if not isinstance(value, str):
         raise ObservationError(f"{key} must be a string, got {type(value).__name__}")
     return value
+
+
+def _prompt(obs: dict[str, Any], key: str) -> str | None:
+    prompt = _optional_str(obs, key)
+    if prompt is not None and len(prompt) > MAX_PROMPT_CHARS:
+        raise ObservationError(
+            f"{key} is {len(prompt)} characters; the limit is {MAX_PROMPT_CHARS} "
+            "(as for task prompts): send the task's prompt, or select the task with ?task=<id>"
+        )
+    return prompt
+
+
+def _task(obs: dict[str, Any]) -> str | None:
+    task = _optional_str(obs, schema.TASK)
+    if task is not None and re.fullmatch(schema.TASK_ID_PATTERN, task) is None:
+        raise ObservationError(
+            f"{schema.TASK} {task[:80]!r} is not a task id: 1-64 characters of a-z, 0-9, "
+            "'.', '_' or '-', starting with a letter or digit"
+        )
+    return task
 
 
 def _state(obs: dict[str, Any], style: str) -> np.ndarray:
@@ -148,8 +174,8 @@ def parse_observation(obs: Any, max_image_side: int = 2048) -> Observation:
         side_image=images[1],
         wrist_image=images[2],
         state=_state(obs, style),
-        prompt=_optional_str(obs, _PROMPT_KEYS[style]),
-        task=_optional_str(obs, schema.TASK),
+        prompt=_prompt(obs, _PROMPT_KEYS[style]),
+        task=_task(obs),
         style=style,
         warnings=tuple(warnings),
     )

@@ -1,12 +1,16 @@
-"""The FastAPI app: `uvicorn server.app:app`. Reads like a table of contents.
+"""The FastAPI app: `python -m server` (or `uvicorn server.app:app`). Reads like a table of
+contents.
 
-Importing this module is cheap and touches nothing on disk: the encoder, the
-policy and the tasks are loaded when the app starts (its lifespan).
+Importing this module is cheap and touches nothing on disk: the encoder, the policy and
+the tasks are loaded when the app starts (its lifespan). `python -m server` (server/serve.py)
+adds the limits only the HTTP server can enforce: header and idle deadlines, a connection
+limit, the websocket frame size; plain `uvicorn server.app:app` warns that they are off.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -14,16 +18,38 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, Request
 
 from server.errors import ERROR_RESPONSES, install_handlers
+from server.guards import RequestGuard
+from server.metrics import method_label, route_label
 from server.routers import demos, health, infer, tasks, websocket
-from server.settings import Settings
+from server.settings import Settings, misnamed_key_warning
 from server.state import VERSION, build_state
 
+log = logging.getLogger("ricl.server")
+DEFAULT_BODY_TIMEOUT_S: float = Settings.model_fields["body_timeout_s"].default
+UNGUARDED_WARNING = (
+    "started without `python -m server`: no header or idle-connection deadline, no "
+    "connection limit, and websocket frames are capped by uvicorn's --ws-max-size (16 MiB "
+    "unless set) whatever RICL_MAX_MESSAGE_BYTES says; start it with `python -m server`"
+)
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+
+def startup_warnings(settings: Settings, guarded_transport: bool) -> list[str]:
+    warnings = [w for w in [misnamed_key_warning(os.environ)] if w]
+    if not guarded_transport:
+        warnings.append(UNGUARDED_WARNING)
+    return warnings
+
+
+def create_app(settings: Settings | None = None, guarded_transport: bool = False) -> FastAPI:
+    """`guarded_transport`: the app is served by server/serve.py's uvicorn config."""
+
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-        app.state.ricl = build_state(settings or Settings())
+        resolved = settings or Settings()
+        for warning in startup_warnings(resolved, guarded_transport):
+            log.warning(warning)
+        app.state.ricl = build_state(resolved)
         yield
         app.state.ricl.close()
 
@@ -47,12 +73,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             status = response.status_code
             return response
         finally:
-            route = getattr(request.scope.get("route"), "path", "unmatched")
+            route = route_label(request.scope.get("route"))
             state = getattr(request.app.state, "ricl", None)
             if state is not None:
-                state.metrics.requests.labels(f"{request.method} {route}", str(status)).inc()
+                label = f"{method_label(request.method)} {route}"
+                state.metrics.requests.labels(label, str(status)).inc()
                 state.metrics.request_seconds.labels(route).observe(time.perf_counter() - started)
 
+    def body_timeout_s() -> float:
+        state = getattr(app.state, "ricl", None)
+        return state.settings.body_timeout_s if state is not None else DEFAULT_BODY_TIMEOUT_S
+
+    # Outermost: dot segments are refused and the body deadline runs before anything else.
+    app.add_middleware(RequestGuard, body_timeout_s=body_timeout_s)
     return app
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -55,6 +56,20 @@ class Settings(BaseSettings):
     max_demo_steps: int = Field(3000, description="longest demo accepted (steps)")
     max_tasks: int = Field(1000, description="most tasks the server holds")
     max_image_side: int = Field(2048, description="largest image side accepted")
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        description="seconds a connection may take to send a request's headers (idle "
+        "connections are closed after it); enforced by `python -m server`",
+    )
+    body_timeout_s: float = Field(
+        120.0, gt=0, description="seconds a request may take to send its whole body (408 after)"
+    )
+    max_connections: int = Field(
+        256,
+        ge=1,
+        description="open connections (websockets included) before new ones get 503",
+    )
 
     def keys(self) -> frozenset[str]:
         return frozenset(k.strip() for k in self.api_keys.split(",") if k.strip())
@@ -78,4 +93,22 @@ class Settings(BaseSettings):
             "max_image_side": self.max_image_side,
             "max_batch": self.max_batch,
             "max_queue": self.max_queue,
+            "max_connections": self.max_connections,
         }
+
+
+# The clients read their one key from RICL_API_KEY; the server reads its list from
+# RICL_API_KEYS. A server started with only the clients' name would run open.
+CLIENT_KEY_VARIABLE = "RICL_API_KEY"
+SERVER_KEYS_VARIABLE = "RICL_API_KEYS"
+
+
+def misnamed_key_warning(environ: Mapping[str, str]) -> str | None:
+    """A warning when the clients' variable is set for the server but the server's is not."""
+    if environ.get(CLIENT_KEY_VARIABLE) and not environ.get(SERVER_KEYS_VARIABLE):
+        return (
+            f"{CLIENT_KEY_VARIABLE} is set but {SERVER_KEYS_VARIABLE} is not: the server reads "
+            f"its keys from {SERVER_KEYS_VARIABLE} (comma-separated) and is running WITHOUT "
+            f"auth; {CLIENT_KEY_VARIABLE} is the clients' variable"
+        )
+    return None

@@ -215,18 +215,20 @@ def test_npz_with_object_arrays_is_refused(taught: TestClient, demo: dict, tmp_p
     assert response.status_code == 422 and "object" in response.json()["detail"]
 
 
-@pytest.mark.parametrize("task_id", ["..", "UPPER", "has space", "a" * 65, "-lead", "dot%2F.."])
+@pytest.mark.parametrize(
+    "task_id", ["..", "UPPER", "has space", "a" * 65, "-lead", "dot%2F..", "cube%0A"]
+)
 def test_invalid_task_ids(client: TestClient, task_id: str, settings: Settings) -> None:
     response = client.put(f"/v1/tasks/{task_id}", json={"prompt": "p"})
-    assert response.status_code in (404, 422), response.text
+    assert response.status_code in (400, 404, 422), response.text
     assert not any(p.name != "tasks" for p in settings.data_dir.iterdir())
     assert list((settings.data_dir / "tasks").iterdir()) == []
 
 
 def test_path_characters_do_not_escape(client: TestClient, settings: Settings) -> None:
     response = client.put("/v1/tasks/..%2F..%2Fetc", json={"prompt": "p"})
-    assert response.status_code in (404, 422)
-    assert "invalid task id" in response.json()["detail"] or response.status_code == 404
+    assert response.status_code in (400, 404, 422)
+    assert "invalid task id" in response.json()["detail"] or response.status_code in (400, 404)
     assert sorted(p.name for p in settings.data_dir.iterdir()) == ["tasks"]
 
 

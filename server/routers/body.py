@@ -1,8 +1,18 @@
-"""Reading request bodies with a size limit (413 before the whole body is in memory)."""
+"""Reading request bodies with a size limit (413 before the whole body is in memory).
+
+Handlers read their bodies themselves, after the route's dependencies (the API key):
+FastAPI reads and parses a body parameter before any dependency runs.
+"""
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 from fastapi import HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, ValidationError
+
+Model = TypeVar("Model", bound=BaseModel)
 
 
 async def read_body(request: Request, limit: int, what: str) -> bytes:
@@ -19,3 +29,15 @@ async def read_body(request: Request, limit: int, what: str) -> bytes:
     if not body:
         raise HTTPException(400, f"empty body: send the {what} in the request body")
     return body
+
+
+async def read_json(request: Request, model: type[Model], limit: int, what: str) -> Model:
+    """A JSON body of at most `limit` bytes as `model`; errors read like FastAPI's own (422)."""
+    body = await read_body(request, limit, what)
+    try:
+        return model.model_validate_json(body)
+    except ValidationError as exc:
+        errors = exc.errors(include_url=False, include_context=False)
+        raise RequestValidationError(
+            [{**error, "loc": ("body", *error["loc"])} for error in errors]
+        ) from None

@@ -2,26 +2,50 @@
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
 
-from retrieval_store.store import TaskBuffer
+from client.schema import TASK_ID_PATTERN
+from retrieval_store.store import InvalidTaskId, TaskBuffer, validate_task_id
+from server.adapters import MAX_PROMPT_CHARS
 from server.auth import require_api_key
+from server.routers.body import read_json
 from server.state import StateDep
 
 router = APIRouter(prefix="/v1", tags=["tasks"], dependencies=[Depends(require_api_key)])
+
+
+MAX_DESCRIPTION_CHARS = 10_000
 
 
 class TaskSpec(BaseModel):
     prompt: str = Field(
         ...,
         min_length=1,
-        max_length=1000,
+        max_length=MAX_PROMPT_CHARS,
         description="the instruction robots send, e.g. 'pick up the cube'",
     )
-    description: str = Field("", max_length=10_000)
+    description: str = Field("", max_length=MAX_DESCRIPTION_CHARS)
+
+
+# What the schema needs: every character at its longest JSON escape (12 bytes: a
+# surrogate pair, \ud83d\ude00), plus the keys and punctuation around them.
+TASK_BODY_LIMIT = 12 * (MAX_PROMPT_CHARS + MAX_DESCRIPTION_CHARS) + 1024
+
+
+def check_task_id(task_id: str) -> str:
+    """The whole id must match (a trailing newline passes `re.match` with '$')."""
+    validate_task_id(task_id)
+    if re.fullmatch(TASK_ID_PATTERN, task_id) is None:
+        raise InvalidTaskId(
+            f"invalid task id {task_id!r}: no trailing newline or other whitespace; use "
+            "1-64 characters of a-z, 0-9, '.', '_' or '-', starting with a letter or digit"
+        )
+    return task_id
 
 
 def task_json(buffer: TaskBuffer) -> dict[str, Any]:
@@ -41,9 +65,20 @@ def info(state: StateDep) -> dict[str, Any]:
     return state.info()
 
 
-@router.put("/tasks/{task_id}")
-def put_task(task_id: str, spec: TaskSpec, state: StateDep) -> dict[str, Any]:
-    buffer = state.store.put_task(task_id, spec.prompt, spec.description)
+@router.put(
+    "/tasks/{task_id}",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": TaskSpec.model_json_schema()}},
+        }
+    },
+)
+async def put_task(task_id: str, request: Request, state: StateDep) -> dict[str, Any]:
+    """Body: JSON `{"prompt": ..., "description": ...}` (read after the API key is checked)."""
+    check_task_id(task_id)
+    spec = await read_json(request, TaskSpec, TASK_BODY_LIMIT, "task JSON")
+    buffer = await run_in_threadpool(state.store.put_task, task_id, spec.prompt, spec.description)
     return task_json(buffer)
 
 
