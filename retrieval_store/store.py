@@ -8,6 +8,7 @@ half-built one. See docs/DESIGN.md for the layout.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -18,6 +19,7 @@ import time
 import uuid
 import zipfile
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -35,8 +37,14 @@ DEMO_ID_RE = re.compile(r"^demo-(\d{6})$")
 STAGING_PREFIX = ".staging-"
 TRASH_PREFIX = ".trash-"
 CORRUPT_PREFIX = ".corrupt-"  # unreadable tasks/demos moved aside at start-up, never loaded
+STORE_JSON = "store.json"  # store-wide: the demo-number high-water mark of deleted tasks
 # What reading a damaged task.json, meta.json, demo.npz or features.npy raises.
 _LOAD_ERRORS = (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile)
+# OSErrors that say the machine is short of something (or forbids it), not that data is damaged.
+RESOURCE_ERRNOS = frozenset(
+    {errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.ENOSPC, errno.EDQUOT, errno.EAGAIN}
+    | {errno.EACCES, errno.EPERM}
+)
 
 
 class StoreError(Exception):
@@ -61,6 +69,34 @@ class StoreFull(StoreError):
     pass
 
 
+class StoreUnavailable(StoreError):
+    """The machine is out of a resource (file descriptors, memory, disk) or forbids access:
+    nothing is wrong with the data or the request; retry once the operator has fixed it."""
+
+
+class IdempotencyConflict(StoreError):
+    """An Idempotency-Key already used for a different upload body."""
+
+
+def is_resource_error(exc: BaseException) -> bool:
+    return isinstance(exc, MemoryError) or (
+        isinstance(exc, OSError) and exc.errno in RESOURCE_ERRNOS
+    )
+
+
+def _unavailable(exc: BaseException, doing: str) -> StoreUnavailable:
+    reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else type(exc).__name__
+    hint = {
+        errno.EMFILE: "raise the open-file limit (ulimit -n)",
+        errno.ENFILE: "the system's open-file table is full",
+        errno.ENOSPC: "free disk space under RICL_DATA_DIR",
+        errno.EDQUOT: "raise the disk quota of RICL_DATA_DIR",
+        errno.EACCES: "check the permissions of RICL_DATA_DIR",
+        errno.EPERM: "check the permissions of RICL_DATA_DIR",
+    }.get(getattr(exc, "errno", None), "free memory or retry later")
+    return StoreUnavailable(f"{doing} failed: {reason}; the data is intact: {hint}, then retry")
+
+
 @dataclass(frozen=True)
 class TaskInfo:
     task_id: str
@@ -68,6 +104,8 @@ class TaskInfo:
     description: str
     created_at: float
     next_demo: int = 1  # demo ids are never reused, even after a delete
+    # Which life of this task id: an upload commits only into the one it started against.
+    incarnation: str = ""
 
 
 @dataclass(frozen=True)
@@ -76,8 +114,11 @@ class StoredDemo:
     created_at: float
     state: np.ndarray  # (T, 8) float32
     actions: np.ndarray  # (T, 8) float32
-    features: np.ndarray  # (T, tokens, dim) float16: the top camera's (memory-mapped from disk)
+    # (T, tokens, dim) float16: the top camera's, in memory (no file descriptor per demo)
+    features: np.ndarray
     policy_features: np.ndarray | None = None  # (T, cameras, dim) float16, the policy's own
+    idempotency_key: str | None = None  # the client's key for the upload that stored it
+    body_digest: str = ""  # sha256 of that upload's body: a reused key must send the same body
 
     @property
     def steps(self) -> int:
@@ -110,6 +151,9 @@ class TaskBuffer:
     @property
     def num_steps(self) -> int:
         return sum(d.steps for d in self.demos)
+
+    def find_upload(self, idempotency_key: str) -> StoredDemo | None:
+        return next((d for d in self.demos if d.idempotency_key == idempotency_key), None)
 
     def query(self, embeddings: np.ndarray, k: int) -> list[list[Neighbour]]:
         """k nearest demo steps for each (N, D) retrieval embedding, nearest first."""
@@ -199,12 +243,17 @@ class RetrievalStore:
         self._buffers: dict[str, TaskBuffer] = {}
         self._registry_lock = threading.Lock()
         self._task_locks: dict[str, threading.Lock] = {}
+        self._counter_lock = threading.Lock()
+        # The first demo number a new task gets: past every deleted task's, so a task id
+        # deleted and created again never hands out a demo id it handed out before.
+        self._demo_high_water = 1
 
     # ---- loading -------------------------------------------------------------------------
 
     def load(self) -> None:
         """Read every task from disk, dropping leftovers of interrupted writes."""
         self.tasks_dir.mkdir(parents=True, exist_ok=True)
+        self._demo_high_water = self._read_high_water()
         for entry in sorted(self.tasks_dir.iterdir()):
             if entry.name.startswith((STAGING_PREFIX, TRASH_PREFIX)):
                 shutil.rmtree(entry, ignore_errors=True)
@@ -217,13 +266,19 @@ class RetrievalStore:
             try:
                 self._buffers[entry.name] = self._load_task(entry)
             except _LOAD_ERRORS as exc:
+                if is_resource_error(exc):  # never quarantine good data for want of a resource
+                    raise _unavailable(exc, f"loading task {entry.name}") from exc
                 _quarantine(entry, f"unreadable task.json ({exc})")
         log.info("loaded %d tasks from %s", len(self._buffers), self.tasks_dir)
 
     def _load_task(self, task_dir: Path) -> TaskBuffer:
         meta = json.loads((task_dir / "task.json").read_text())
         info = TaskInfo(
-            task_dir.name, meta["prompt"], meta.get("description", ""), meta.get("created_at", 0.0)
+            task_dir.name,
+            meta["prompt"],
+            meta.get("description", ""),
+            meta.get("created_at", 0.0),
+            incarnation=str(meta.get("incarnation") or uuid.uuid4().hex),
         )
         demos_dir = task_dir / "demos"
         demos_dir.mkdir(exist_ok=True)
@@ -236,6 +291,8 @@ class RetrievalStore:
             try:
                 stored = self._load_demo(demo_dir)
             except _LOAD_ERRORS as exc:
+                if is_resource_error(exc):
+                    raise _unavailable(exc, f"loading {demo_dir}") from exc
                 _quarantine(demo_dir, f"unreadable demo ({exc})")
                 continue
             if stored is None:
@@ -264,11 +321,11 @@ class RetrievalStore:
                 log.info("computing %s's policy features (%s)", demo_dir, policy_id)
                 policy = self._policy_features([npz[f"{c}_image"] for c in CAMERAS])
                 meta = self._replace(demo_dir, "policy_features", policy, meta, "policy_encoder_id")
-        features = np.load(demo_dir / "features.npy", mmap_mode="r", allow_pickle=False)
+        # Read into memory, not memory-mapped: a mapping holds a file descriptor per demo.
+        features = np.load(demo_dir / "features.npy", allow_pickle=False)
         if features.ndim == 4:  # written before v3: every camera's; retrieval reads the top's
             features = np.ascontiguousarray(features[:, CAMERAS.index("top")])
             meta = self._replace(demo_dir, "features", features, meta, "encoder_id")
-            features = np.load(demo_dir / "features.npy", mmap_mode="r", allow_pickle=False)
         if len(features) != len(actions) or len(state) != len(actions):
             raise ValueError(f"features {features.shape} do not fit {len(actions)} steps")
         policy = None
@@ -277,7 +334,35 @@ class RetrievalStore:
             if len(policy) != len(actions):
                 raise ValueError(f"policy features {policy.shape} do not fit {len(actions)} steps")
         created = meta.get("created_at", 0.0)
-        return StoredDemo(demo_dir.name, created, state, actions, features, policy)
+        return StoredDemo(
+            demo_dir.name,
+            created,
+            state,
+            actions,
+            features,
+            policy,
+            meta.get("idempotency_key"),
+            meta.get("body_digest", ""),
+        )
+
+    def _read_high_water(self) -> int:
+        path = self.root / STORE_JSON
+        try:
+            return max(1, int(json.loads(path.read_text())["demo_high_water"]))
+        except FileNotFoundError:
+            return 1
+        except _LOAD_ERRORS as exc:
+            if is_resource_error(exc):
+                raise _unavailable(exc, f"reading {path}") from exc
+            log.error("%s unreadable (%s); demo ids of re-created tasks may repeat", path, exc)
+            return 1
+
+    def _raise_high_water(self, next_demo: int) -> None:
+        """Persisted before a task goes, so a crash right after cannot forget it."""
+        with self._counter_lock:
+            if next_demo > self._demo_high_water:
+                _write_json_atomic(self.root / STORE_JSON, {"demo_high_water": next_demo})
+                self._demo_high_water = next_demo
 
     def _replace(
         self, demo_dir: Path, name: str, array: np.ndarray, meta: dict, id_key: str
@@ -332,16 +417,24 @@ class RetrievalStore:
     def put_task(self, task_id: str, prompt: str, description: str = "") -> TaskBuffer:
         """Create a task, or change the prompt/description of an existing one."""
         validate_task_id(task_id)
-        with self._lock(task_id):
+        with self._lock(task_id), _as_unavailable(f"writing task {task_id!r}"):
             existing = self._buffers.get(task_id)
             if existing is None and len(self._buffers) >= self.max_tasks:
                 raise StoreFull(
                     f"the server holds {self.max_tasks} tasks, its limit; "
                     "delete one or raise RICL_MAX_TASKS"
                 )
-            created = existing.info.created_at if existing else time.time()
-            next_demo = existing.info.next_demo if existing else 1
-            info = TaskInfo(task_id, prompt, description, created, next_demo)
+            if existing is not None:
+                info = replace(existing.info, prompt=prompt, description=description)
+            else:
+                info = TaskInfo(
+                    task_id,
+                    prompt,
+                    description,
+                    time.time(),
+                    self._demo_high_water,
+                    uuid.uuid4().hex,
+                )
             task_dir = self.tasks_dir / task_id
             if existing is None:
                 staging = self.tasks_dir / f"{STAGING_PREFIX}{uuid.uuid4().hex}"
@@ -357,57 +450,99 @@ class RetrievalStore:
             return buffer
 
     def delete_task(self, task_id: str) -> None:
-        with self._lock(task_id):
-            self.get(task_id)
+        with self._lock(task_id), _as_unavailable(f"deleting task {task_id!r}"):
+            self._raise_high_water(self.get(task_id).info.next_demo)
             trash = self.tasks_dir / f"{TRASH_PREFIX}{task_id}-{uuid.uuid4().hex}"
             os.rename(self.tasks_dir / task_id, trash)
             _fsync_dir(self.tasks_dir)
             del self._buffers[task_id]
         shutil.rmtree(trash, ignore_errors=True)
 
-    def add_demo(self, task_id: str, demo: Demo) -> StoredDemo:
-        """Embed, store and index one demo; visible to queries only once all of it is stored."""
-        self.get(task_id)
+    def find_upload(
+        self, task_id: str, idempotency_key: str, body_digest: str
+    ) -> StoredDemo | None:
+        """The demo an earlier upload with this key stored, if any (a retry gets it back)."""
+        return _replay(self.get(task_id), idempotency_key, body_digest)
+
+    def add_demo(
+        self,
+        task_id: str,
+        demo: Demo,
+        *,
+        incarnation: str | None = None,
+        idempotency_key: str | None = None,
+        body_digest: str = "",
+    ) -> StoredDemo:
+        """Embed, store and index one demo; visible to queries only once all of it is stored.
+
+        ``incarnation``: the task's when the upload started (default: now); if the task was
+        deleted, or deleted and created again, since then, nothing is stored (TaskNotFound).
+        ``idempotency_key``: an upload that already stored a demo under this key returns
+        that demo instead of storing a second one."""
+        buffer = self.get(task_id)
+        incarnation = incarnation or buffer.info.incarnation
+        _check_incarnation(buffer, incarnation)
+        if idempotency_key and (found := _replay(buffer, idempotency_key, body_digest)):
+            return found
+        task_dir = self.tasks_dir / task_id
+        staging = task_dir / f"{STAGING_PREFIX}{uuid.uuid4().hex}"
+        try:
+            with _as_unavailable(f"storing a demo in task {task_id!r}"):
+                stored = self._stage(staging, demo, task_id, idempotency_key, body_digest)
+                with self._lock(task_id):
+                    stored = self._commit(task_id, incarnation, staging, stored)
+        except FileNotFoundError as exc:
+            current = self._buffers.get(task_id)
+            if current is None or current.info.incarnation != incarnation:
+                raise TaskNotFound(f"task {task_id!r} was deleted during the upload") from exc
+            raise
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)  # gone already once committed
+        log.info("task %s: stored %s (%d steps)", task_id, stored.demo_id, demo.length)
+        return stored
+
+    def _stage(
+        self, staging: Path, demo: Demo, task_id: str, key: str | None, digest: str
+    ) -> StoredDemo:
+        """Everything slow, outside the task's lock: resize, embed, write and fsync."""
         size = self.encoder.image_size
         images = {c: resize_batch_with_pad(demo.images(c), size) for c in CAMERAS}
         features = self._embed(images["top"], f"{task_id} (new demo)")
         policy = self._policy_features([demo.images(c) for c in CAMERAS])
         created = time.time()
-        task_dir = self.tasks_dir / task_id
-        staging = task_dir / f"{STAGING_PREFIX}{uuid.uuid4().hex}"
         staging.mkdir()
+        upload = {"idempotency_key": key, "body_digest": digest} if key else {}
+        self._write_demo(staging, images, demo, features, policy, {"created_at": created, **upload})
+        return StoredDemo("", created, demo.state, demo.actions, features, policy, key, digest)
+
+    def _commit(
+        self, task_id: str, incarnation: str, staging: Path, stored: StoredDemo
+    ) -> StoredDemo:
+        """Under the task's lock: name the staged demo and rename it into place."""
+        buffer = self.get(task_id)  # the task may have been deleted meanwhile
+        _check_incarnation(buffer, incarnation)
+        if stored.idempotency_key and (
+            found := _replay(buffer, stored.idempotency_key, stored.body_digest)
+        ):
+            return found  # a concurrent retry of the same upload won
+        stored = replace(stored, demo_id=f"demo-{buffer.info.next_demo:06d}")
+        info = replace(buffer.info, next_demo=buffer.info.next_demo + 1)
+        task_dir = self.tasks_dir / task_id
+        # The counter first: if this write fails, nothing was committed.
+        _write_json_atomic(task_dir / "task.json", _task_json(info))
+        self._buffers[task_id] = replace(buffer, info=info)
+        final = task_dir / "demos" / stored.demo_id
+        os.rename(staging, final)
         try:
-            self._write_demo(staging, images, demo, features, policy, created)
-            with self._lock(task_id):
-                buffer = self.get(task_id)  # the task may have been deleted meanwhile
-                demo_id = f"demo-{buffer.info.next_demo:06d}"
-                final = task_dir / "demos" / demo_id
-                os.rename(staging, final)
-                _fsync_dir(final.parent)
-                info = replace(buffer.info, next_demo=buffer.info.next_demo + 1)
-                _write_json_atomic(task_dir / "task.json", _task_json(info))
-                stored = StoredDemo(
-                    demo_id,
-                    created,
-                    demo.state,
-                    demo.actions,
-                    np.load(final / "features.npy", mmap_mode="r"),
-                    policy,
-                )
-                self._buffers[task_id] = _build_buffer(info, (*buffer.demos, stored), self.horizon)
-        except FileNotFoundError as exc:
-            shutil.rmtree(staging, ignore_errors=True)
-            if task_id not in self._buffers or not task_dir.exists():
-                raise TaskNotFound(f"task {task_id!r} was deleted during the upload") from exc
+            _fsync_dir(final.parent)
+            self._buffers[task_id] = _build_buffer(info, (*buffer.demos, stored), self.horizon)
+        except BaseException:  # the client hears of a failure: the demo must not stay stored
+            _discard(final)
             raise
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
-        log.info("task %s: stored %s (%d steps)", task_id, demo_id, demo.length)
         return stored
 
     def delete_demo(self, task_id: str, demo_id: str) -> None:
-        with self._lock(task_id):
+        with self._lock(task_id), _as_unavailable(f"deleting {demo_id!r} of task {task_id!r}"):
             buffer = self.get(task_id)
             remaining = tuple(d for d in buffer.demos if d.demo_id != demo_id)
             if len(remaining) == len(buffer.demos):
@@ -449,7 +584,7 @@ class RetrievalStore:
         demo: Demo,
         features: np.ndarray,
         policy: np.ndarray | None,
-        created: float,
+        extra_meta: dict,
     ) -> None:
         with open(staging / "demo.npz", "wb") as f:
             np.savez_compressed(
@@ -461,7 +596,7 @@ class RetrievalStore:
             f.flush()
             os.fsync(f.fileno())
         _save_npy(staging / "features.npy", features)
-        meta = {"steps": demo.length, "encoder_id": self.encoder.encoder_id, "created_at": created}
+        meta = {"steps": demo.length, "encoder_id": self.encoder.encoder_id, **extra_meta}
         if policy is not None:
             assert self.policy_encoder is not None
             _save_npy(staging / "policy_features.npy", policy)
@@ -478,6 +613,41 @@ def _quarantine(path: Path, reason: str) -> None:
     os.rename(path, target)
 
 
+def _discard(path: Path) -> None:
+    trash = path.with_name(f"{TRASH_PREFIX}{path.name}-{uuid.uuid4().hex}")
+    os.rename(path, trash)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+@contextmanager
+def _as_unavailable(doing: str) -> Iterator[None]:
+    """Resource errors (EMFILE, ENOSPC, ENOMEM...) as StoreUnavailable; others unchanged."""
+    try:
+        yield
+    except (OSError, MemoryError) as exc:
+        if is_resource_error(exc):
+            raise _unavailable(exc, doing) from exc
+        raise
+
+
+def _check_incarnation(buffer: TaskBuffer, incarnation: str) -> None:
+    if buffer.info.incarnation != incarnation:
+        raise TaskNotFound(
+            f"task {buffer.info.task_id!r} was deleted and created again during the upload; "
+            "nothing was stored: upload the demo again"
+        )
+
+
+def _replay(buffer: TaskBuffer, key: str, digest: str) -> StoredDemo | None:
+    found = buffer.find_upload(key)
+    if found is not None and found.body_digest != digest:
+        raise IdempotencyConflict(
+            f"Idempotency-Key {key!r} was used for a different upload ({found.demo_id}); "
+            "use a new key for every demo and the same key only to retry the same body"
+        )
+    return found
+
+
 def _demo_number(demo_id: str) -> int:
     match = DEMO_ID_RE.match(demo_id)
     return int(match.group(1)) if match else 0
@@ -490,6 +660,7 @@ def _task_json(info: TaskInfo) -> dict:
         "description": info.description,
         "created_at": info.created_at,
         "next_demo": info.next_demo,
+        "incarnation": info.incarnation,
     }
 
 

@@ -5,56 +5,87 @@ from __future__ import annotations
 import io
 import zipfile
 import zlib
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from client import schema
 from client.wire import WireError, unpackb
-from retrieval_store.demo import Demo, DemoError, validate_demo
+from retrieval_store.demo import ACTION_DIM, CAMERAS, STATE_DIM, Demo, DemoError, validate_demo
 
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 NPZ_TYPES = ("application/x-npz", "application/npz", "application/zip")
 
 
-# The most an .npz upload may inflate to: a 3000-step demo of three 224x224 cameras is ~1.4 GB.
-MAX_NPZ_UNCOMPRESSED_BYTES = 4 * 2**30
+def inflation_cap(max_steps: int, stored_side: int) -> int:
+    """The most an .npz upload may inflate to: the longest demo the server accepts, with every
+    frame at the size the store keeps (a 3000-step demo at 224 px: ~1.35 GB). Larger frames
+    are fine in a shorter demo; the store downsizes them anyway."""
+    frame = len(CAMERAS) * stored_side * stored_side * 3
+    return max_steps * (frame + (STATE_DIM + ACTION_DIM) * np.dtype(np.float64).itemsize)
 
 
-def _check_npz_members(archive: zipfile.ZipFile, max_uncompressed: int) -> None:
-    """Refuse zip bombs and .npy headers that claim more data than their member holds.
+def _member_header(archive: zipfile.ZipFile, info: zipfile.ZipInfo) -> tuple[tuple, np.dtype]:
+    """Shape and dtype from a member's .npy header: a few bytes inflated, not the array.
 
     np.load allocates the array a header describes before reading its data, so a
     tiny member claiming shape (10**12,) would raise MemoryError (or eat the RAM).
     """
-    total = sum(info.file_size for info in archive.infolist())
-    if total > max_uncompressed:
-        raise DemoError(f"the .npz inflates to {total} bytes; the limit is {max_uncompressed}")
-    for info in archive.infolist():
-        if not info.filename.endswith(".npy"):
-            continue
-        with archive.open(info) as member:
-            version = np.lib.format.read_magic(member)
-            if version == (1, 0):
-                shape, _, dtype = np.lib.format.read_array_header_1_0(member)
-            elif version == (2, 0):
-                shape, _, dtype = np.lib.format.read_array_header_2_0(member)
-            else:
-                raise DemoError(f"{info.filename}: unsupported .npy format version {version}")
-        needed = int(np.prod(shape, dtype=object)) * dtype.itemsize
-        if needed > info.file_size:
-            raise DemoError(
-                f"{info.filename} claims shape {shape} ({needed} bytes) but holds "
-                f"{info.file_size} bytes"
-            )
+    with archive.open(info) as member:
+        version = np.lib.format.read_magic(member)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+        elif version == (2, 0):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+        else:
+            raise DemoError(f"{info.filename}: unsupported .npy format version {version}")
+    needed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if needed > info.file_size:
+        raise DemoError(
+            f"{info.filename} claims shape {shape} ({needed} bytes) but holds "
+            f"{info.file_size} bytes"
+        )
+    return shape, dtype
 
 
-def _read_npz(body: bytes, max_uncompressed: int = MAX_NPZ_UNCOMPRESSED_BYTES) -> dict[str, Any]:
+def _placeholder(shape: tuple, dtype: np.dtype) -> np.ndarray:
+    """An array of that shape and dtype taking no memory, for validating a header."""
+    return np.lib.stride_tricks.as_strided(
+        np.zeros(1, dtype=dtype), shape=shape, strides=(0,) * len(shape), writeable=False
+    )
+
+
+def _read_npz(
+    body: bytes,
+    max_uncompressed: int,
+    check: Callable[[dict[str, np.ndarray]], object] | None = None,
+) -> dict[str, Any]:
+    """The demo's members of an .npz; ``check`` sees placeholders of their declared shapes
+    and dtypes first, so that a demo over the limits is refused before anything inflates.
+    Other members (a prompt, anything else) are never inflated."""
     try:
         with zipfile.ZipFile(io.BytesIO(body)) as archive:
-            _check_npz_members(archive, max_uncompressed)
-        with np.load(io.BytesIO(body), allow_pickle=False) as npz:
-            return {key: npz[key] for key in npz.files}
+            arrays = {
+                info.filename[: -len(".npy")]: info
+                for info in archive.infolist()
+                if info.filename.endswith(".npy")
+            }
+            declared = {key: _member_header(archive, info) for key, info in arrays.items()}
+            for key, (_, dtype) in declared.items():  # refuse pickles wherever they are
+                if dtype.hasobject:
+                    raise DemoError(f"{key} is an object array (a pickle); send plain arrays")
+            headers = {key: h for key, h in declared.items() if key in schema.DEMO_KEYS}
+            if check is not None:
+                check({key: _placeholder(*header) for key, header in headers.items()})
+            total = sum(int(np.prod(s, dtype=object)) * d.itemsize for s, d in headers.values())
+            if total > max_uncompressed:
+                raise DemoError(
+                    f"the .npz inflates to {total} bytes; the limit is {max_uncompressed} "
+                    "(the step limit at the image size the server stores): send fewer steps "
+                    "or smaller frames"
+                )
+            return {key: _read_member(archive, arrays[key]) for key in headers}
     except DemoError:
         raise
     except (
@@ -65,9 +96,15 @@ def _read_npz(body: bytes, max_uncompressed: int = MAX_NPZ_UNCOMPRESSED_BYTES) -
         zlib.error,  # corrupt deflate stream
         NotImplementedError,  # compression method zipfile cannot read
         RuntimeError,  # encrypted member
+        TypeError,  # a header naming a dtype numpy cannot build
     ) as exc:
         # allow_pickle=False makes object arrays fail here, as they should.
         raise DemoError(f"not a readable .npz file (np.savez, no object arrays): {exc}") from exc
+
+
+def _read_member(archive: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:
+    with archive.open(info) as member:
+        return np.lib.format.read_array(member, allow_pickle=False)
 
 
 def _read_msgpack(body: bytes) -> dict[str, Any]:
@@ -80,27 +117,14 @@ def _read_msgpack(body: bytes) -> dict[str, Any]:
     return payload
 
 
-def parse_demo_body(
-    body: bytes, content_type: str, max_steps: int, max_image_side: int = 2048
-) -> tuple[Demo, str | None]:
-    """Decode and validate; returns the demo and its optional prompt."""
-    kind = content_type.split(";")[0].strip().lower()
-    if kind in MSGPACK_TYPES:
-        payload = _read_msgpack(body)
-    elif kind in NPZ_TYPES or (kind in ("", "application/octet-stream") and body[:2] == b"PK"):
-        payload = _read_npz(body)
-    else:
-        raise DemoError(
-            f"unsupported Content-Type {content_type!r}: send application/msgpack "
-            "(openpi encoding) or application/x-npz"
-        )
+def _validate(payload: dict[str, Any], max_steps: int, max_image_side: int) -> Demo:
     missing = [key for key in schema.DEMO_KEYS if key not in payload]
     if missing:
         raise DemoError(f"demo is missing {missing}; a demo needs {list(schema.DEMO_KEYS)}")
     for key in schema.DEMO_KEYS:
         if not isinstance(payload[key], np.ndarray):
             raise DemoError(f"{key} must be an array, got {type(payload[key]).__name__}")
-    demo = validate_demo(
+    return validate_demo(
         top_image=payload[schema.TOP_IMAGE],
         side_image=payload[schema.SIDE_IMAGE],
         wrist_image=payload[schema.WRIST_IMAGE],
@@ -109,7 +133,26 @@ def parse_demo_body(
         max_length=max_steps,
         max_image_side=max_image_side,
     )
-    prompt = payload.get(schema.PROMPT)
-    if isinstance(prompt, np.ndarray) and prompt.dtype.kind == "U" and prompt.size == 1:
-        prompt = str(prompt.item())
-    return demo, prompt if isinstance(prompt, str) else None
+
+
+def parse_demo_body(
+    body: bytes, content_type: str, max_steps: int, *, stored_side: int, max_image_side: int = 2048
+) -> Demo:
+    """Decode and validate (CPU-bound: call it off the event loop). ``stored_side``: the
+    image size the store keeps, which with ``max_steps`` bounds what an .npz may inflate to.
+    Keys other than the demo's (an optional prompt: the task has one) are ignored."""
+    kind = content_type.split(";")[0].strip().lower()
+    if kind in MSGPACK_TYPES:
+        payload = _read_msgpack(body)
+    elif kind in NPZ_TYPES or (kind in ("", "application/octet-stream") and body[:2] == b"PK"):
+        payload = _read_npz(
+            body,
+            inflation_cap(max_steps, stored_side),
+            lambda declared: _validate(declared, max_steps, max_image_side),
+        )
+    else:
+        raise DemoError(
+            f"unsupported Content-Type {content_type!r}: send application/msgpack "
+            "(openpi encoding) or application/x-npz"
+        )
+    return _validate(payload, max_steps, max_image_side)

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 from typing import Annotated, Any
 
 import torch
@@ -20,6 +21,8 @@ from server.settings import Settings
 
 log = logging.getLogger("ricl.server")
 VERSION = "0.1.0"
+# Demo uploads stored at once (each holds its body and decoded frames); more get a 503.
+MAX_CONCURRENT_UPLOADS = 2
 
 
 @dataclass
@@ -31,6 +34,9 @@ class ServerState:
     engine: InferenceEngine
     metrics: Metrics
     api_keys: frozenset[str]
+    upload_slots: threading.Semaphore = field(
+        default_factory=lambda: threading.BoundedSemaphore(MAX_CONCURRENT_UPLOADS)
+    )
 
     def info(self) -> dict[str, Any]:
         """Model and server metadata: /v1/info and the websocket's first frame."""
@@ -85,7 +91,17 @@ def build_state(settings: Settings) -> ServerState:
         batch_window_s=settings.batch_window_ms / 1e3,
         max_queue=settings.max_queue,
     )
-    state = ServerState(settings, encoder, store, policy, engine, metrics, settings.keys())
+    uploads = getattr(settings, "max_concurrent_uploads", MAX_CONCURRENT_UPLOADS)
+    state = ServerState(
+        settings,
+        encoder,
+        store,
+        policy,
+        engine,
+        metrics,
+        settings.keys(),
+        threading.BoundedSemaphore(uploads),
+    )
     state.refresh_gauges()
     log.info(
         "serving policy %s with encoder %s; %d tasks in %s",

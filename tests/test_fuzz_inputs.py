@@ -34,6 +34,7 @@ FAST = fuzz_settings(120)
 LONG = fuzz_settings(2000)
 MAX_SIDE = 40  # a small image limit, so generated images straddle it
 MAX_STEPS = 6
+STORED_SIDE = 32  # the image size a store keeps: with MAX_STEPS, what an .npz may inflate to
 
 OBS_KEYS = [
     *schema.IMAGE_KEYS,
@@ -243,12 +244,11 @@ def _npz_bytes(payload: dict[str, Any]) -> bytes | None:
 
 def parse_or_demo_error(body: bytes, content_type: str) -> None:
     try:
-        demo, prompt = parse_demo_body(body, content_type, MAX_STEPS)
+        demo = parse_demo_body(body, content_type, MAX_STEPS, stored_side=STORED_SIDE)
     except DemoError as exc:
         assert str(exc)
         return
     check_demo(demo)
-    assert prompt is None or isinstance(prompt, str)
 
 
 @FAST
@@ -327,7 +327,12 @@ def _npy_header(shape: tuple[int, ...], descr: str = "<f8") -> bytes:
 )
 def test_hostile_npz_members_are_demo_errors(member: bytes) -> None:
     with pytest.raises(DemoError):
-        parse_demo_body(_npz_with_member(schema.ACTIONS, member), "application/x-npz", MAX_STEPS)
+        parse_demo_body(
+            _npz_with_member(schema.ACTIONS, member),
+            "application/x-npz",
+            MAX_STEPS,
+            stored_side=STORED_SIDE,
+        )
 
 
 def test_npy_header_claiming_more_than_its_member_is_refused() -> None:
@@ -335,7 +340,7 @@ def test_npy_header_claiming_more_than_its_member_is_refused() -> None:
     body = _npz_with_member(schema.ACTIONS, member, zipfile.ZIP_DEFLATED)
     assert len(body) < 10_000
     with pytest.raises(DemoError, match="claims shape"):
-        parse_demo_body(body, "application/x-npz", MAX_STEPS)
+        parse_demo_body(body, "application/x-npz", MAX_STEPS, stored_side=STORED_SIDE)
 
 
 def test_npz_bomb_is_refused_before_inflating() -> None:
@@ -345,14 +350,14 @@ def test_npz_bomb_is_refused_before_inflating() -> None:
     assert len(body) < 10_000
     with pytest.raises(DemoError, match="inflates to"):
         _read_npz(body, max_uncompressed=100_000)
-    assert _read_npz(body)[schema.ACTIONS].shape == (20_000, 8)  # under the default limit
+    assert _read_npz(body, 200_000)[schema.ACTIONS].shape == (20_000, 8)  # under that limit
 
 
 def test_plain_npy_body_is_a_demo_error() -> None:
     buffer = io.BytesIO()
     np.save(buffer, np.zeros((2, 8), np.float32))
     with pytest.raises(DemoError, match="npz"):
-        parse_demo_body(buffer.getvalue(), "application/x-npz", MAX_STEPS)
+        parse_demo_body(buffer.getvalue(), "application/x-npz", MAX_STEPS, stored_side=STORED_SIDE)
 
 
 @FAST
