@@ -161,6 +161,18 @@ def summary(result: dict) -> str:
     )
 
 
+def parse_server_args(parser: argparse.ArgumentParser) -> argparse.Namespace:
+    """The server and teaching options every soak shares; makes the output folder."""
+    parser.add_argument("--policy", default="retrieve-and-play")
+    parser.add_argument("--checkpoint", default=None)
+    parser.add_argument("--demos", type=int, default=20)
+    parser.add_argument("--demo-steps", type=int, default=30)
+    parser.add_argument("--out", type=Path, default=Path("docs/benchmarks"))
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    return args
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--robots", type=int, default=8)
@@ -169,13 +181,7 @@ def main() -> None:
     parser.add_argument(
         "--saturate", action="store_true", help="back-to-back queries, batched vs serial"
     )
-    parser.add_argument("--policy", default="retrieve-and-play")
-    parser.add_argument("--checkpoint", default=None)
-    parser.add_argument("--demos", type=int, default=20)
-    parser.add_argument("--demo-steps", type=int, default=30)
-    parser.add_argument("--out", type=Path, default=Path("docs/benchmarks"))
-    args = parser.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
+    args = parse_server_args(parser)
 
     with tempfile.TemporaryDirectory() as data_dir:
         runs = [("batched", False), ("serial", True)] if args.saturate else [("paced", False)]
