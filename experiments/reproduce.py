@@ -229,11 +229,18 @@ def stage_features() -> None:
 
 
 # --- training ----------------------------------------------------------------------------
+def checkpoint_config(ckpt: Path) -> dict | None:
+    """CKPT's config.json (through model.checkpoint, its one reader), or None."""
+    from model.checkpoint import read_config
+
+    return read_config(ckpt) if (ckpt / "config.json").is_file() else None
+
+
 def trained(ckpt: Path) -> bool:
-    config = ckpt / "config.json"
-    if not config.is_file():
+    config = checkpoint_config(ckpt)
+    if config is None:
         return False
-    training = json.loads(config.read_text()).get("training", {})
+    training = config.get("training", {})
     return training.get("step") is not None and training.get("step") == training.get("total_steps")
 
 
@@ -262,13 +269,18 @@ def stage_train_ricl() -> None:
     serve_everywhere(selected_head())
 
 
+GATE_REASON = "closed-loop gate: the best success rate on the priming tasks (gate/selection.json)"
+
+
 def set_serving(ckpt: Path, head: str) -> None:
     """`model.train serve`: the head the server decodes with by default."""
-    run([PYTHON, "-m", "model.train", "serve", str(ckpt), "--head", head], f"serve-{ckpt.name}")
+    run([PYTHON, "-m", "model.train", "serve", str(ckpt), "--head", head,
+         "--reason", GATE_REASON], f"serve-{ckpt.name}")  # fmt: skip
 
 
 def serving_head(ckpt: Path) -> str | None:
-    return json.loads((ckpt / "config.json").read_text()).get("serve_head")
+    config = checkpoint_config(ckpt)
+    return None if config is None else config.get("serve_head")
 
 
 def serve_everywhere(head: str) -> None:

@@ -45,6 +45,13 @@ class CheckpointMeta:
     # the action head the server decodes with by default ("tokens": FAST, the paper's;
     # "chunk": the regressed chunk); chosen by closed-loop measurement
     serve_head: str = "tokens"
+    # serve with the query's joint positions hidden (trained with state dropout)
+    serve_hide_joints: bool = False
+    # how each serve_* value was chosen, in words ("not chosen": a default nobody measured)
+    serve_choices: dict[str, str] = field(default_factory=dict)
+
+    def choice(self, key: str) -> str:
+        return self.serve_choices.get(key, "not chosen: the default")
 
 
 @dataclass
@@ -82,14 +89,20 @@ def save_checkpoint(directory: str | Path, ckpt: Checkpoint) -> Path:
     return directory
 
 
-def load_checkpoint(directory: str | Path) -> Checkpoint:
+def read_config(directory: str | Path) -> dict[str, Any]:
+    """A checkpoint's config.json, the one place it is read."""
     directory = Path(directory)
     if not (directory / "config.json").is_file():
         raise FileNotFoundError(
             f"{directory} is not a checkpoint (no config.json); train one "
             "with `python -m model.train prime ...`"
         )
-    raw = json.loads((directory / "config.json").read_text())
+    return json.loads((directory / "config.json").read_text())
+
+
+def load_checkpoint(directory: str | Path) -> Checkpoint:
+    directory = Path(directory)
+    raw = read_config(directory)
     if raw.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"{directory}: checkpoint format {raw.get('format_version')}, "

@@ -73,10 +73,10 @@ class Predictor:
         ckpt: Checkpoint,
         interpolation_lambda: float | None = None,
         head: str | None = None,
-        hide_joints: bool = False,
+        hide_joints: bool | None = None,
     ) -> None:
         """``hide_joints``: the query's joint positions are hidden as in state-dropout
-        training (model.dataset.hide_joints): the network acts from its images alone."""
+        training (model.batch.hide_joints); None: the checkpoint's serve_hide_joints."""
         if interpolation_lambda is not None and interpolation_lambda <= 0:
             raise ValueError(f"interpolation_lambda must be positive, got {interpolation_lambda}")
         self.head = head or ckpt.meta.serve_head
@@ -84,7 +84,7 @@ class Predictor:
             raise ValueError(f"unknown action head {self.head!r}; use one of {HEADS}")
         self.ckpt = ckpt
         self._lambda_override = interpolation_lambda
-        self.hide_joints = hide_joints
+        self.hide_joints = ckpt.meta.serve_hide_joints if hide_joints is None else hide_joints
         self.config = ckpt.config
         self.model = ckpt.model.eval()
         self._prompt_cache: OrderedDict[str, np.ndarray] = OrderedDict()

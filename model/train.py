@@ -33,7 +33,13 @@ import torch
 from tqdm import tqdm
 
 from model.batch import Batch
-from model.checkpoint import Checkpoint, CheckpointMeta, load_checkpoint, save_checkpoint
+from model.checkpoint import (
+    Checkpoint,
+    CheckpointMeta,
+    load_checkpoint,
+    read_config,
+    save_checkpoint,
+)
 from model.data import DemoRecord, load_demos, step_chunks, training_neighbours
 from model.dataset import Augment, TrainingSet
 from model.fast import FastTokenizer
@@ -501,6 +507,12 @@ def calibrate(
         rows = rng.choice(len(data), size=min(len(data), queries), replace=False)
         scores = nll_by_lambda(ckpt, data, rows, lambdas)
     ckpt.meta.serve_lambda = min(scores, key=scores.__getitem__)
+    ckpt.meta.serve_choices["serve_lambda"] = (
+        f"set by hand to {lambdas[0]} (model.train calibrate with one lambda)"
+        if len(lambdas) == 1
+        else f"lowest teacher-forced NLL per token over {list(lambdas)} on {len(rows)} "
+        f"queries from {Path(demos_dir).name}"
+    )
     ckpt.meta.training.setdefault("calibrations", []).append(
         {
             "demos_dir": str(demos_dir),
@@ -514,16 +526,25 @@ def calibrate(
 
 
 def set_serving(
-    checkpoint: str | Path, head: str | None = None, lam: float | None = None
+    checkpoint: str | Path,
+    reason: str,
+    head: str | None = None,
+    lam: float | None = None,
+    hide_joints: bool | None = None,
 ) -> Checkpoint:
-    """Write the serving head and/or lambda into CHECKPOINT's config; weights untouched."""
+    """Write serving defaults into CHECKPOINT's config, with ``reason`` (how they were
+    chosen, e.g. "closed-loop gate, 10 episodes per priming task") recorded beside each
+    value set; weights untouched."""
+    if not reason.strip():
+        raise ValueError("say how the serving values were chosen (reason)")
     ckpt = load_checkpoint(checkpoint)
-    if head is not None:
-        ckpt.meta.serve_head = head
-    if lam is not None:
-        if lam <= 0:
-            raise ValueError(f"the serving lambda must be positive, got {lam}")
-        ckpt.meta.serve_lambda = lam
+    if lam is not None and lam <= 0:
+        raise ValueError(f"the serving lambda must be positive, got {lam}")
+    for key, value in (("serve_head", head), ("serve_lambda", lam),
+                       ("serve_hide_joints", hide_joints)):  # fmt: skip
+        if value is not None:
+            setattr(ckpt.meta, key, value)
+            ckpt.meta.serve_choices[key] = reason
     save_checkpoint(checkpoint, ckpt)
     return ckpt
 
@@ -646,6 +667,10 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("checkpoint", type=Path)
     v.add_argument("--head", choices=("tokens", "chunk"), help="the action head served")
     v.add_argument("--lambda", dest="lam", type=float, help="the interpolation lambda served")
+    v.add_argument("--hide-joints", choices=("yes", "no"),
+                   help="serve with the query joints hidden (state dropout)")  # fmt: skip
+    v.add_argument("--reason", required=True,
+                   help="how the values were chosen (recorded in the checkpoint)")  # fmt: skip
     k = sub.add_parser("calibrate", help="set the interpolation layer's serving lambda")
     k.add_argument("checkpoint", type=Path)
     k.add_argument("--demos", required=True, type=Path, help="DIR/<task_id>/demo_*.npz")
@@ -664,13 +689,12 @@ def main(argv: list[str] | None = None) -> None:
     from model.encoders import make_encoder
 
     if args.command == "serve":
-        ckpt = set_serving(args.checkpoint, head=args.head, lam=args.lam)
-        print(
-            json.dumps({"serve_head": ckpt.meta.serve_head, "serve_lambda": ckpt.meta.serve_lambda})
-        )
+        hide = None if args.hide_joints is None else args.hide_joints == "yes"
+        ckpt = set_serving(args.checkpoint, args.reason, args.head, args.lam, hide)
+        print(json.dumps(ckpt.meta.serve_choices, indent=2))
         return
     if args.command == "calibrate":
-        spec = json.loads((args.checkpoint / "config.json").read_text())["encoder_spec"]
+        spec = read_config(args.checkpoint)["encoder_spec"]
         ckpt = calibrate(
             args.checkpoint,
             args.demos,
@@ -710,7 +734,7 @@ def main(argv: list[str] | None = None) -> None:
             resume=args.resume,
         )
     else:
-        spec = json.loads((args.from_checkpoint / "config.json").read_text())["encoder_spec"]
+        spec = read_config(args.from_checkpoint)["encoder_spec"]
         ckpt = finetune(
             args.task_demos,
             args.from_checkpoint,

@@ -26,6 +26,7 @@ from model.train import (
     main,
     nll_by_lambda,
     prime,
+    set_serving,
     training_set,
 )
 from retrieval_store.demo import action_chunk
@@ -314,6 +315,8 @@ def test_calibrate_picks_the_lowest_nll_lambda(demos_dir: Path, tmp_path: Path) 
     assert len(set(scores.values())) == len(scores)  # lambda changes the objective
     best = min(scores, key=scores.__getitem__)
     assert calibrated.meta.serve_lambda == float(best)
+    assert primed.meta.choice("serve_lambda").startswith("not chosen")
+    assert "lowest teacher-forced NLL" in calibrated.meta.choice("serve_lambda")
     reloaded = load_checkpoint(tmp_path / "primed")
     assert Predictor(reloaded).interpolation_lambda == float(best)
     assert torch.equal(weights(tmp_path / "primed")["head.weight"], primed.model.head.weight)
@@ -321,6 +324,7 @@ def test_calibrate_picks_the_lowest_nll_lambda(demos_dir: Path, tmp_path: Path) 
         tmp_path / "primed", demos_dir, TinyEncoder(), lambdas=(3.0,), cache_dir=tmp_path / "cache"
     )
     assert again.meta.serve_lambda == 3.0 and len(again.meta.training["calibrations"]) == 2
+    assert "by hand" in again.meta.choice("serve_lambda")
     reloaded = load_checkpoint(tmp_path / "primed")
     # the score is the interpolated NLL: copies that are always right favour a small lambda
     demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
@@ -335,6 +339,25 @@ def test_calibrate_picks_the_lowest_nll_lambda(demos_dir: Path, tmp_path: Path) 
     data.batch = perfect_copies  # type: ignore[method-assign]
     perfect = nll_by_lambda(reloaded, data, np.arange(10), (10.0, 0.5))
     assert perfect[0.5] < perfect[10.0]
+
+
+def test_serving_defaults_record_how_they_were_chosen(
+    demos_dir: Path, tmp_path: Path, capsys
+) -> None:
+    quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
+    with pytest.raises(SystemExit):  # no --reason
+        main(["serve", str(tmp_path / "base"), "--head", "chunk"])
+    with pytest.raises(ValueError, match="how the serving values were chosen"):
+        set_serving(tmp_path / "base", " ", head="chunk")
+    main(["serve", str(tmp_path / "base"), "--head", "chunk", "--hide-joints", "yes",
+          "--reason", "closed-loop gate"])  # fmt: skip
+    ckpt = load_checkpoint(tmp_path / "base")
+    assert ckpt.meta.serve_head == "chunk" and ckpt.meta.serve_hide_joints
+    assert ckpt.meta.choice("serve_head") == ckpt.meta.choice("serve_hide_joints")
+    assert ckpt.meta.choice("serve_head") == "closed-loop gate"
+    assert ckpt.meta.choice("serve_lambda").startswith("not chosen")
+    assert Predictor(ckpt).hide_joints and not Predictor(ckpt, hide_joints=False).hide_joints
+    assert "closed-loop gate" in capsys.readouterr().out
 
 
 def test_augmented_contexts(demos_dir: Path, tmp_path: Path) -> None:
