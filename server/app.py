@@ -11,15 +11,14 @@ from __future__ import annotations
 
 import logging
 import os
-import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 
 from server.errors import ERROR_RESPONSES, install_handlers
 from server.guards import RequestGuard
-from server.metrics import method_label, route_label
+from server.metrics import RequestMetrics
 from server.routers import demos, health, infer, tasks, websocket
 from server.settings import Settings, misnamed_key_warning
 from server.state import VERSION, build_state
@@ -63,22 +62,7 @@ def create_app(settings: Settings | None = None, guarded_transport: bool = False
     for module in (health, tasks, demos, infer, websocket):
         app.include_router(module.router)
     install_handlers(app)
-
-    @app.middleware("http")
-    async def count_requests(request: Request, call_next):  # type: ignore[no-untyped-def]
-        started = time.perf_counter()
-        status = 500  # unless call_next returns: an unhandled error becomes a 500 outside
-        try:
-            response = await call_next(request)
-            status = response.status_code
-            return response
-        finally:
-            route = route_label(request.scope.get("route"))
-            state = getattr(request.app.state, "ricl", None)
-            if state is not None:
-                label = f"{method_label(request.method)} {route}"
-                state.metrics.requests.labels(label, str(status)).inc()
-                state.metrics.request_seconds.labels(route).observe(time.perf_counter() - started)
+    app.add_middleware(RequestMetrics)
 
     def body_timeout_s() -> float:
         state = getattr(app.state, "ricl", None)

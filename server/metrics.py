@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import time
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0)
 # Label values come from these fixed sets only: a client-chosen string as a label would
@@ -61,3 +64,37 @@ class Metrics:
         self.connections = Gauge(
             "ricl_websocket_connections", "Open websocket connections", registry=self.registry
         )
+
+
+class RequestMetrics:
+    """Pure ASGI middleware counting HTTP requests by method, route template and status.
+
+    Pure ASGI, not BaseHTTPMiddleware: that one reads `receive` in a task group, which
+    turns an HTTPException raised while reading the body (a 408) into an ExceptionGroup.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = 500  # unless a response starts: an unhandled error becomes a 500 outside
+
+        async def send_and_note(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_note)
+        finally:
+            state = getattr(scope["app"].state, "ricl", None)
+            if state is not None:
+                route = route_label(scope.get("route"))
+                label = f"{method_label(scope['method'])} {route}"
+                state.metrics.requests.labels(label, str(status)).inc()
+                state.metrics.request_seconds.labels(route).observe(time.perf_counter() - started)

@@ -16,6 +16,7 @@ import httpx
 import uvicorn
 
 from server.app import create_app
+from server.serve import uvicorn_config
 from server.settings import Settings
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -29,15 +30,11 @@ def free_port() -> int:
 
 @contextmanager
 def running_server(settings: Settings, startup_timeout_s: float = 60.0) -> Iterator[str]:
-    """Serve create_app(settings) on 127.0.0.1; yields 'http://127.0.0.1:PORT'."""
+    """Serve create_app(settings) on 127.0.0.1 as `python -m server` does (server/serve.py);
+    yields 'http://127.0.0.1:PORT'."""
     port = free_port()
-    config = uvicorn.Config(
-        create_app(settings),
-        host="127.0.0.1",
-        port=port,
-        log_level="warning",
-        ws_max_size=settings.max_message_bytes,
-    )
+    app = create_app(settings, guarded_transport=True)
+    config = uvicorn_config(app, settings, host="127.0.0.1", port=port, log_level="warning")
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -55,19 +52,23 @@ def running_server(settings: Settings, startup_timeout_s: float = 60.0) -> Itera
 
 @contextmanager
 def server_process(
-    env: dict[str, str], startup_timeout_s: float = 120.0, log_path: Path | None = None
+    env: dict[str, str],
+    startup_timeout_s: float = 120.0,
+    log_path: Path | None = None,
+    entry_point: bool = False,
 ) -> Iterator[tuple[str, subprocess.Popen]]:
-    """`uvicorn server.app:app` as a child process (RICL_* settings in `env`).
+    """`uvicorn server.app:app` (or with `entry_point`, `python -m server`) as a child
+    process (RICL_* settings in `env`).
 
     Yields (base URL, process). The process is killed on exit if still running.
     Its output goes to `log_path` (appended), whose tail start-up errors quote.
     """
     port = free_port()
+    server = ["server"] if entry_point else ["uvicorn", "server.app:app"]
     command = [
         sys.executable,
         "-m",
-        "uvicorn",
-        "server.app:app",
+        *server,
         "--host",
         "127.0.0.1",
         "--port",

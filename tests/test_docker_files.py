@@ -1,5 +1,5 @@
 """Lint of docker/ (no Docker engine runs here): what the images copy exists, the entry
-point is `uvicorn server.app:app` on the exposed port, health checks hit /healthz, the
+point is `python -m server` on the exposed port, health checks hit /healthz, the
 torch pin matches pyproject.toml, and compose parses and points at these files.
 """
 
@@ -111,7 +111,8 @@ def test_entry_point_port_volume_and_healthcheck(name: str) -> None:
     assert len(cmd) == 1
     command = yaml.safe_load(cmd[0])  # the exec (JSON array) form
     assert isinstance(command, list), "use the exec form so uvicorn gets the signals"
-    assert command[:2] == ["uvicorn", "server.app:app"]
+    # server/serve.py: plain `uvicorn server.app:app` lacks the slow-client deadlines
+    assert command[:3] == ["python", "-m", "server"]
     assert command[command.index("--host") + 1] == "0.0.0.0"
     assert int(command[command.index("--port") + 1]) == PORT
     assert [rest for keyword, rest in steps if keyword == "EXPOSE"] == [str(PORT)]

@@ -52,12 +52,26 @@ async def _serve(websocket: WebSocket, state: ServerState, task: str | None) -> 
         prev_total_ms = 1e3 * (time.perf_counter() - started)
 
 
+def _over_connection_limit(websocket: WebSocket, state: ServerState) -> bool:
+    # uvicorn's limit_concurrency refuses HTTP requests, never websocket upgrades.
+    return getattr(websocket.app.state, "open_websockets", 0) >= state.settings.max_connections
+
+
 async def policy_socket(websocket: WebSocket, task: str | None = None) -> None:
-    """Refusals happen at the handshake as plain HTTP (401 bad key, 404 unknown task)."""
+    """Refusals happen at the handshake as plain HTTP (401 bad key, 404 unknown task,
+    503 at the connection limit)."""
     state = get_ws_state(websocket)
     if not key_is_valid(websocket.headers, state.api_keys):
         state.metrics.errors.labels("auth").inc()
         await websocket.send_denial_response(JSONResponse({"detail": AUTH_DETAIL}, 401))
+        return
+    if _over_connection_limit(websocket, state):
+        state.metrics.errors.labels("busy").inc()
+        detail = (
+            f"the server holds {state.settings.max_connections} websocket connections "
+            "(RICL_MAX_CONNECTIONS); retry after a back-off"
+        )
+        await websocket.send_denial_response(JSONResponse({"detail": detail}, 503))
         return
     if task is not None:
         try:
@@ -67,15 +81,20 @@ async def policy_socket(websocket: WebSocket, task: str | None = None) -> None:
             state.metrics.errors.labels(kind).inc()
             await websocket.send_denial_response(JSONResponse({"detail": str(exc)}, status))
             return
-    await websocket.accept()
-    state.metrics.connections.inc()
+    app_state = websocket.app.state  # counted before any await: no race past the limit
+    app_state.open_websockets = getattr(app_state, "open_websockets", 0) + 1
     try:
-        await websocket.send_bytes(packb({**state.info(), "task": task}))
-        await _serve(websocket, state, task)
-    except WebSocketDisconnect:
-        pass
+        await websocket.accept()
+        state.metrics.connections.inc()
+        try:
+            await websocket.send_bytes(packb({**state.info(), "task": task}))
+            await _serve(websocket, state, task)
+        except WebSocketDisconnect:
+            pass
+        finally:
+            state.metrics.connections.dec()
     finally:
-        state.metrics.connections.dec()
+        app_state.open_websockets -= 1
 
 
 router.add_api_websocket_route("/infer", policy_socket)
