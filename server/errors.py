@@ -45,13 +45,14 @@ class ErrorBody(BaseModel):
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     status: {"model": ErrorBody, "description": text}
     for status, text in [
-        (400, "malformed body"),
+        (400, "malformed body, or a '.' / '..' path segment"),
         (401, "missing or wrong API key"),
         (404, "unknown task or demo"),
+        (408, "the body did not arrive within RICL_BODY_TIMEOUT_S"),
         (409, "the server is at its task limit"),
         (413, "body over the size limit"),
         (422, "invalid task id, observation or demo"),
-        (503, "inference queue full: retry after a back-off"),
+        (503, "inference queue full or connection limit reached: retry after a back-off"),
     ]
 }
 
