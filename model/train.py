@@ -683,7 +683,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = _parser().parse_args(argv)
-    if args.threads:
+    if getattr(args, "threads", None):  # serve has no --threads
         torch.set_num_threads(args.threads)
 
     from model.encoders import make_encoder
