@@ -26,108 +26,38 @@ from typing import Any
 
 import numpy as np
 
-from client.schema import (
-    ACTION_DIM,
-    ACTIONS,
-    DEMO_KEYS,
-    IMAGE_KEYS,
-    PROMPT,
-    SIDE_IMAGE,
-    STATE,
-    STATE_DIM,
-    TASK_ID_PATTERN,
-    TOP_IMAGE,
-    WRIST_IMAGE,
-)
+from client import contract
+from client.contract import DemoError, DemoLimits, task_id_problem
+from client.schema import ACTIONS, IMAGE_KEYS, PROMPT, RICL_DEMO_KEYS, STATE
 
 TASK_FILE = "task.json"
 DEMO_GLOB = "demo_*.npz"
 RICL_DEMO_FILE = "processed_demo.npz"
-RICL_KEYS = {
-    "top_image": TOP_IMAGE,
-    "right_image": SIDE_IMAGE,
-    "wrist_image": WRIST_IMAGE,
-    "state": STATE,
-    "actions": ACTIONS,
-}
-MIN_IMAGE_SIZE = 8
+RICL_KEYS = RICL_DEMO_KEYS
 _DATE_PREFIX = re.compile(r"^\d{4}-\d{2}-\d{2}$")
 
 Demo = dict[str, Any]  # DEMO_KEYS -> arrays, optional PROMPT -> str
 
-
-class DemoFormatError(ValueError):
-    """A demo or demo directory that cannot be uploaded; the message says how to fix it."""
+# One error type for every demo problem, the server's too (the name predates the contract).
+DemoFormatError = DemoError
 
 
 # -- validation -------------------------------------------------------------------------
 
 
-def validate_demo(demo: Mapping[str, Any], source: str = "demo") -> Demo:
-    """Check keys, shapes and dtypes; return the demo with only our keys, arrays as numpy.
+def validate_demo(
+    demo: Mapping[str, Any], source: str | None = None, limits: DemoLimits | None = None
+) -> Demo:
+    """The contract's check (client.contract.validate_demo: what the server refuses, with
+    the same message) plus the optional prompt of a demo file; only our keys are kept.
 
-    Images stay uint8 (T,H,W,3) of any size (the server resizes); state and actions
-    become float32 (T,8). Raises DemoFormatError naming ``source`` and the problem.
+    Images stay uint8 (T,H,W,3) of any size up to the limit (the server resizes); state and
+    actions become float32 (T,8). Raises DemoFormatError naming ``source`` and the problem.
     """
-    missing = [key for key in DEMO_KEYS if key not in demo]
-    if missing:
-        hint = ""
-        if all(key in demo for key in RICL_KEYS):
-            hint = " This looks like RICL's processed_demo.npz: use --ricl-layout / load_ricl_demo."
-        raise DemoFormatError(
-            f"{source}: missing keys {missing}; a demo needs {list(DEMO_KEYS)} "
-            f"(optional {PROMPT!r}), it has {sorted(demo)}.{hint}"
-        )
-    actions = _vectors(source, ACTIONS, demo[ACTIONS], None, ACTION_DIM)
-    steps = len(actions)
-    if steps == 0:
-        raise DemoFormatError(f"{source}: the demo has no steps (T = 0); record at least one")
-    checked: Demo = {
-        **{key: _images(source, key, demo[key], steps) for key in IMAGE_KEYS},
-        STATE: _vectors(source, STATE, demo[STATE], steps, STATE_DIM),
-        ACTIONS: actions,
-    }
+    checked: Demo = contract.validate_demo(demo, limits or contract.DEFAULT_LIMITS, source)
     if demo.get(PROMPT) is not None:
-        checked[PROMPT] = _prompt(source, demo[PROMPT])
+        checked[PROMPT] = _prompt(source or "demo", demo[PROMPT])
     return checked
-
-
-def _images(source: str, key: str, value: Any, steps: int) -> np.ndarray:
-    images = np.asarray(value)
-    if images.ndim != 4 or images.shape[-1] != 3:
-        raise DemoFormatError(f"{source}: {key} must have shape (T, H, W, 3), got {images.shape}")
-    if images.dtype != np.uint8:
-        raise DemoFormatError(
-            f"{source}: {key} must be uint8 (0-255), got {images.dtype}; for floats in [0, 1] "
-            "use (images * 255).round().astype(np.uint8)"
-        )
-    if images.shape[0] != steps:
-        raise DemoFormatError(
-            f"{source}: {key} has {images.shape[0]} steps but {ACTIONS} has {steps}; "
-            "every key needs the same number of steps T"
-        )
-    if min(images.shape[1:3]) < MIN_IMAGE_SIZE:
-        raise DemoFormatError(
-            f"{source}: {key} frames are {images.shape[1]}x{images.shape[2]}; "
-            f"need at least {MIN_IMAGE_SIZE}x{MIN_IMAGE_SIZE}"
-        )
-    return images
-
-
-def _vectors(source: str, key: str, value: Any, steps: int | None, dim: int) -> np.ndarray:
-    values = np.asarray(value)
-    if values.dtype.kind not in "fiu":
-        raise DemoFormatError(f"{source}: {key} must be numeric, got dtype {values.dtype}")
-    if values.ndim != 2 or values.shape[1] != dim:
-        raise DemoFormatError(f"{source}: {key} must have shape (T, {dim}), got {values.shape}")
-    if steps is not None and values.shape[0] != steps:
-        raise DemoFormatError(
-            f"{source}: {key} has {values.shape[0]} steps but {ACTIONS} has {steps}"
-        )
-    values = values.astype(np.float32)
-    if not np.isfinite(values).all():
-        raise DemoFormatError(f"{source}: {key} contains NaN or infinity")
-    return values
 
 
 def _prompt(source: str, value: Any) -> str:
@@ -200,11 +130,9 @@ class TaskDir:
 
 
 def check_task_id(task_id: str) -> str:
-    if not isinstance(task_id, str) or not re.fullmatch(TASK_ID_PATTERN, task_id):
-        raise DemoFormatError(
-            f"task id {task_id!r} is not valid: use 1-64 characters of a-z, 0-9, '.', '_', '-', "
-            "starting with a letter or digit (e.g. 'stack-cubes')"
-        )
+    problem = task_id_problem(task_id)
+    if problem is not None:
+        raise DemoFormatError(problem)
     return task_id
 
 

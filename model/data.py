@@ -33,16 +33,19 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from client import schema
 from client.demos import aux_labels_path
 from model.vision import prepare_images
-from retrieval_store.demo import CAMERAS, action_chunk, validate_demo
+from retrieval_store.demo import action_chunk, validate_demo
 from retrieval_store.encoder import ImageEncoder, retrieval_embedding
 from retrieval_store.images import resize_batch_with_pad
 from retrieval_store.index import StepIndex
 
-IMAGE_KEYS = tuple(f"observation/{camera}_image" for camera in CAMERAS)
-STATE_KEY = "observation/state"
-ACTIONS_KEY = "actions"
+IMAGE_KEYS = schema.IMAGE_KEYS
+STATE_KEY = schema.STATE
+ACTIONS_KEY = schema.ACTIONS
+# Training demos are recorded locally, not uploaded: longer than the upload limit is fine.
+TRAINING_MAX_STEPS = 10_000
 ENCODE_BATCH = 32
 
 
@@ -136,7 +139,7 @@ def load_demo(
         state, actions = npz[STATE_KEY], npz[ACTIONS_KEY]
         if missing:
             frames = [npz[key] for key in IMAGE_KEYS]
-            validate_demo(*frames, state, actions)
+            validate_demo(*frames, state, actions, max_length=TRAINING_MAX_STEPS)
             if not images_file.is_file():
                 _save_atomic(images_file, prepare_images(frames, image_size))
             if retrieval_file and not retrieval_file.is_file():

@@ -12,28 +12,27 @@ import errno
 import json
 import logging
 import os
-import re
 import shutil
 import threading
 import time
 import uuid
 import zipfile
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from retrieval_store.demo import CAMERAS, Demo, action_chunk
+from client.contract import task_id_problem
+from client.schema import CAMERAS, DEMO_ID_RE, HORIZON, is_demo_id, is_task_id
+from retrieval_store.demo import Demo, action_chunk
 from retrieval_store.encoder import ImageEncoder, StepEncoder, retrieval_embedding
 from retrieval_store.images import resize_batch_with_pad
 from retrieval_store.index import StepIndex
 
 log = logging.getLogger("ricl.store")
 
-TASK_ID_RE = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
-DEMO_ID_RE = re.compile(r"^demo-(\d{6})$")
 STAGING_PREFIX = ".staging-"
 TRASH_PREFIX = ".trash-"
 CORRUPT_PREFIX = ".corrupt-"  # unreadable tasks/demos moved aside at start-up, never loaded
@@ -211,12 +210,38 @@ def _save_npy(path: Path, array: np.ndarray) -> None:
 
 
 def validate_task_id(task_id: str) -> str:
-    if not isinstance(task_id, str) or not TASK_ID_RE.match(task_id):
-        raise InvalidTaskId(
-            f"invalid task id {task_id!r}: use 1-64 characters of a-z, 0-9, '.', '_' or '-', "
-            "starting with a letter or digit (no slashes or spaces)"
-        )
+    problem = task_id_problem(task_id)
+    if problem is not None:
+        raise InvalidTaskId(problem)
     return task_id
+
+
+class _TaskLocks:
+    """One lock per task id, kept only while someone holds or waits for it: ids that
+    callers merely name (a DELETE of a random id) leave nothing behind."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._locks: dict[str, tuple[threading.Lock, int]] = {}  # id -> (lock, users)
+
+    def __len__(self) -> int:
+        return len(self._locks)
+
+    @contextmanager
+    def hold(self, task_id: str) -> Iterator[None]:
+        with self._guard:
+            lock, users = self._locks.get(task_id, (threading.Lock(), 0))
+            self._locks[task_id] = (lock, users + 1)
+        try:
+            with lock:
+                yield
+        finally:
+            with self._guard:
+                users = self._locks[task_id][1] - 1
+                if users:
+                    self._locks[task_id] = (lock, users)
+                else:
+                    del self._locks[task_id]
 
 
 class RetrievalStore:
@@ -226,7 +251,7 @@ class RetrievalStore:
         self,
         root: Path,
         encoder: ImageEncoder,
-        horizon: int = 15,
+        horizon: int = HORIZON,
         max_tasks: int = 1000,
         encode_batch: int = 16,
         policy_encoder: StepEncoder | None = None,
@@ -241,8 +266,7 @@ class RetrievalStore:
         self.max_tasks = max_tasks
         self.encode_batch = encode_batch
         self._buffers: dict[str, TaskBuffer] = {}
-        self._registry_lock = threading.Lock()
-        self._task_locks: dict[str, threading.Lock] = {}
+        self._task_locks = _TaskLocks()
         self._counter_lock = threading.Lock()
         # The first demo number a new task gets: past every deleted task's, so a task id
         # deleted and created again never hands out a demo id it handed out before.
@@ -258,7 +282,7 @@ class RetrievalStore:
             if entry.name.startswith((STAGING_PREFIX, TRASH_PREFIX)):
                 shutil.rmtree(entry, ignore_errors=True)
                 continue
-            if not entry.is_dir() or not TASK_ID_RE.match(entry.name):
+            if not entry.is_dir() or not is_task_id(entry.name):
                 continue
             if not (entry / "task.json").exists():
                 _quarantine(entry, "no task.json")
@@ -287,7 +311,7 @@ class RetrievalStore:
         for leftover in demos_dir.glob(f"{TRASH_PREFIX}*"):
             shutil.rmtree(leftover, ignore_errors=True)
         demos: list[StoredDemo] = []
-        for demo_dir in sorted(p for p in demos_dir.iterdir() if DEMO_ID_RE.match(p.name)):
+        for demo_dir in sorted(p for p in demos_dir.iterdir() if is_demo_id(p.name)):
             try:
                 stored = self._load_demo(demo_dir)
             except _LOAD_ERRORS as exc:
@@ -410,9 +434,8 @@ class RetrievalStore:
 
     # ---- writing -------------------------------------------------------------------------
 
-    def _lock(self, task_id: str) -> threading.Lock:
-        with self._registry_lock:
-            return self._task_locks.setdefault(task_id, threading.Lock())
+    def _lock(self, task_id: str) -> AbstractContextManager[None]:
+        return self._task_locks.hold(task_id)
 
     def put_task(self, task_id: str, prompt: str, description: str = "") -> TaskBuffer:
         """Create a task, or change the prompt/description of an existing one."""
@@ -649,7 +672,7 @@ def _replay(buffer: TaskBuffer, key: str, digest: str) -> StoredDemo | None:
 
 
 def _demo_number(demo_id: str) -> int:
-    match = DEMO_ID_RE.match(demo_id)
+    match = DEMO_ID_RE.fullmatch(demo_id)
     return int(match.group(1)) if match else 0
 
 

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from client import schema
+from client import contract, schema
 from client.wire import WireError, unpackb
-from retrieval_store.demo import ACTION_DIM, CAMERAS, STATE_DIM, Demo, DemoError, validate_demo
+from retrieval_store.demo import Demo, DemoError
 
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 NPZ_TYPES = ("application/x-npz", "application/npz", "application/zip")
@@ -22,8 +22,9 @@ def inflation_cap(max_steps: int, stored_side: int) -> int:
     """The most an .npz upload may inflate to: the longest demo the server accepts, with every
     frame at the size the store keeps (a 3000-step demo at 224 px: ~1.35 GB). Larger frames
     are fine in a shorter demo; the store downsizes them anyway."""
-    frame = len(CAMERAS) * stored_side * stored_side * 3
-    return max_steps * (frame + (STATE_DIM + ACTION_DIM) * np.dtype(np.float64).itemsize)
+    frame = len(schema.CAMERAS) * stored_side * stored_side * 3
+    vectors = (schema.STATE_DIM + schema.ACTION_DIM) * np.dtype(np.float64).itemsize
+    return max_steps * (frame + vectors)
 
 
 def _member_header(archive: zipfile.ZipFile, info: zipfile.ZipInfo) -> tuple[tuple, np.dtype]:
@@ -118,21 +119,8 @@ def _read_msgpack(body: bytes) -> dict[str, Any]:
 
 
 def _validate(payload: dict[str, Any], max_steps: int, max_image_side: int) -> Demo:
-    missing = [key for key in schema.DEMO_KEYS if key not in payload]
-    if missing:
-        raise DemoError(f"demo is missing {missing}; a demo needs {list(schema.DEMO_KEYS)}")
-    for key in schema.DEMO_KEYS:
-        if not isinstance(payload[key], np.ndarray):
-            raise DemoError(f"{key} must be an array, got {type(payload[key]).__name__}")
-    return validate_demo(
-        top_image=payload[schema.TOP_IMAGE],
-        side_image=payload[schema.SIDE_IMAGE],
-        wrist_image=payload[schema.WRIST_IMAGE],
-        state=payload[schema.STATE],
-        actions=payload[schema.ACTIONS],
-        max_length=max_steps,
-        max_image_side=max_image_side,
-    )
+    limits = contract.DemoLimits(max_steps, max_image_side)
+    return Demo.from_checked(contract.validate_demo(payload, limits))
 
 
 def parse_demo_body(

@@ -9,10 +9,16 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
+from client.contract import DemoError, ObservationError
 from client.wire import WireError
-from retrieval_store.demo import DemoError
-from retrieval_store.store import DemoNotFound, InvalidTaskId, StoreFull, TaskNotFound
-from server.adapters import ObservationError
+from retrieval_store.store import (
+    DemoNotFound,
+    IdempotencyConflict,
+    InvalidTaskId,
+    StoreFull,
+    StoreUnavailable,
+    TaskNotFound,
+)
 from server.batching import ServerBusy
 from server.inference import TaskSelectionError
 
@@ -24,6 +30,8 @@ CLIENT_ERRORS: tuple[tuple[type[Exception], int, str], ...] = (
     (DemoNotFound, 404, "unknown_demo"),
     (InvalidTaskId, 422, "invalid_task_id"),
     (StoreFull, 409, "store_full"),
+    (IdempotencyConflict, 409, "idempotency_conflict"),
+    (StoreUnavailable, 503, "store_unavailable"),
     (TaskSelectionError, 404, "no_task"),
     (WireError, 400, "malformed_message"),
     (ObservationError, 422, "bad_observation"),
@@ -31,6 +39,7 @@ CLIENT_ERRORS: tuple[tuple[type[Exception], int, str], ...] = (
     (ServerBusy, 503, "busy"),
 )
 CLIENT_ERROR_TYPES = tuple(exc for exc, _, _ in CLIENT_ERRORS)
+RETRY_AFTER_S = 5  # what a 503 tells the client to wait before retrying
 
 
 class ErrorBody(BaseModel):
@@ -49,10 +58,14 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         (401, "missing or wrong API key"),
         (404, "unknown task or demo"),
         (408, "the body did not arrive within RICL_BODY_TIMEOUT_S"),
-        (409, "the server is at its task limit"),
+        (409, "the server is at its task limit, or an Idempotency-Key reused for another body"),
         (413, "body over the size limit"),
         (422, "invalid task id, observation or demo"),
-        (503, "inference queue full or connection limit reached: retry after a back-off"),
+        (
+            503,
+            "inference queue full, connection or upload limit reached, or the machine short "
+            "of a resource (disk, memory, file descriptors): retry after a back-off",
+        ),
     ]
 }
 
@@ -68,7 +81,8 @@ def install_handlers(app: FastAPI) -> None:
     async def client_error(request: Request, exc: Exception) -> JSONResponse:
         status, kind = classify(exc)
         request.app.state.ricl.metrics.errors.labels(kind).inc()
-        return JSONResponse({"detail": str(exc)}, status_code=status)
+        headers = {"Retry-After": str(RETRY_AFTER_S)} if status == 503 else None
+        return JSONResponse({"detail": str(exc)}, status_code=status, headers=headers)
 
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:
         log.exception("internal error on %s %s", request.method, request.url.path)

@@ -9,6 +9,8 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from client import schema
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_CHECKPOINT = REPO_ROOT / "checkpoints" / "ricl-default"
 
@@ -38,7 +40,7 @@ class Settings(BaseSettings):
         "efficientnet-lite0", description="image encoder when the policy has no checkpoint"
     )
     num_neighbours: int = Field(4, ge=1, le=16, description="k of the k-NN query (RICL uses 4)")
-    horizon: int = Field(15, ge=1, le=64)
+    horizon: int = Field(schema.HORIZON, ge=1, le=64)
     inference_workers: int = Field(2, ge=1, le=32, description="batches running at once")
     torch_threads: int = Field(
         1,
@@ -53,9 +55,15 @@ class Settings(BaseSettings):
     max_queue: int = Field(64, ge=1, description="queued queries before 'server busy'")
     max_message_bytes: int = Field(16 * 2**20, description="largest websocket/HTTP infer body")
     max_demo_bytes: int = Field(512 * 2**20, description="largest demo upload body")
-    max_demo_steps: int = Field(3000, description="longest demo accepted (steps)")
+    max_demo_steps: int = Field(schema.MAX_DEMO_STEPS, description="longest demo accepted (steps)")
     max_tasks: int = Field(1000, description="most tasks the server holds")
-    max_image_side: int = Field(2048, description="largest image side accepted")
+    max_image_side: int = Field(schema.MAX_IMAGE_SIDE, description="largest image side accepted")
+    max_concurrent_uploads: int = Field(
+        2,
+        ge=1,
+        description="demo uploads parsed and stored at once (each holds its body and decoded "
+        "frames); more get 503 with Retry-After",
+    )
     header_timeout_s: float = Field(
         10.0,
         gt=0,
@@ -94,6 +102,7 @@ class Settings(BaseSettings):
             "max_batch": self.max_batch,
             "max_queue": self.max_queue,
             "max_connections": self.max_connections,
+            "max_concurrent_uploads": self.max_concurrent_uploads,
         }
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 import torch
@@ -21,8 +21,6 @@ from server.settings import Settings
 
 log = logging.getLogger("ricl.server")
 VERSION = "0.1.0"
-# Demo uploads stored at once (each holds its body and decoded frames); more get a 503.
-MAX_CONCURRENT_UPLOADS = 2
 
 
 @dataclass
@@ -34,9 +32,8 @@ class ServerState:
     engine: InferenceEngine
     metrics: Metrics
     api_keys: frozenset[str]
-    upload_slots: threading.Semaphore = field(
-        default_factory=lambda: threading.BoundedSemaphore(MAX_CONCURRENT_UPLOADS)
-    )
+    # Demo uploads stored at once (RICL_MAX_CONCURRENT_UPLOADS); more get a 503.
+    upload_slots: threading.Semaphore
 
     def info(self) -> dict[str, Any]:
         """Model and server metadata: /v1/info and the websocket's first frame."""
@@ -91,7 +88,6 @@ def build_state(settings: Settings) -> ServerState:
         batch_window_s=settings.batch_window_ms / 1e3,
         max_queue=settings.max_queue,
     )
-    uploads = getattr(settings, "max_concurrent_uploads", MAX_CONCURRENT_UPLOADS)
     state = ServerState(
         settings,
         encoder,
@@ -100,7 +96,7 @@ def build_state(settings: Settings) -> ServerState:
         engine,
         metrics,
         settings.keys(),
-        threading.BoundedSemaphore(uploads),
+        threading.BoundedSemaphore(settings.max_concurrent_uploads),
     )
     state.refresh_gauges()
     log.info(

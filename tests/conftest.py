@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -78,3 +79,19 @@ def settings(tmp_path: Path) -> Settings:
 def client(settings: Settings) -> Iterator[TestClient]:
     with TestClient(create_app(settings)) as test_client:
         yield test_client
+
+
+Forward = Callable[[httpx.Request], httpx.Response]
+
+
+def served_by(test_client: TestClient, wrap: Callable[[Forward], Forward] | None = None):  # type: ignore[no-untyped-def]
+    """An httpx transport that serves a RestClient's requests with the app behind
+    ``test_client``; ``wrap`` may tamper with the exchange (drop an answer, say)."""
+
+    def forward(request: httpx.Request) -> httpx.Response:
+        answer = test_client.request(
+            request.method, request.url.path, content=request.read(), headers=request.headers
+        )
+        return httpx.Response(answer.status_code, headers=answer.headers, content=answer.content)
+
+    return httpx.MockTransport(wrap(forward) if wrap else forward)

@@ -77,7 +77,10 @@ def test_save_and_load_round_trip(tmp_path: Path) -> None:
         (lambda d: d.update({schema.STATE: d[schema.STATE][:3]}), "has 3 steps but actions has 5"),
         (lambda d: d.update({schema.WRIST_IMAGE: d[schema.WRIST_IMAGE][:4]}), "same number"),
         (lambda d: d.update({schema.ACTIONS: np.full((5, 8), np.nan)}), "NaN"),
-        (lambda d: d.update({schema.TOP_IMAGE: d[schema.TOP_IMAGE][:, :4, :4]}), "at least 8x8"),
+        (
+            lambda d: d.update({schema.TOP_IMAGE: d[schema.TOP_IMAGE][:, :4, :4]}),
+            "sides must be between 8 and",
+        ),
         (lambda d: d.update({schema.PROMPT: 3}), "prompt must be a string"),
     ],
 )
@@ -137,7 +140,7 @@ def test_task_dir_lists_demos_sorted(tmp_path: Path) -> None:
 def test_task_ids_checked() -> None:
     assert check_task_id("stack-cubes.v2_a") == "stack-cubes.v2_a"
     for bad in ("Stack", "-x", "a/b", "", "x" * 65):
-        with pytest.raises(DemoFormatError, match="not valid"):
+        with pytest.raises(DemoFormatError, match="invalid task id"):
             check_task_id(bad)
 
 

@@ -206,7 +206,7 @@ def test_infer_over_http(rest: RestClient, api: FakeApi) -> None:
 
 
 def test_invalid_task_id_refused_locally(rest: RestClient, api: FakeApi) -> None:
-    with pytest.raises(ValueError, match="task id 'Bad/Task' is not valid"):
+    with pytest.raises(ValueError, match="invalid task id 'Bad/Task'"):
         rest.get_task("Bad/Task")
     assert api.requests == []
 

@@ -18,8 +18,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from client import schema
+from client.schema import MAX_ABS_VALUE
 from client.wire import packb
-from retrieval_store.demo import MAX_ABS_VALUE, Demo, DemoError, validate_demo
+from retrieval_store.demo import Demo, DemoError, validate_demo
 from server.adapters import (
     CANONICAL_STYLE,
     DROID_STYLE,

@@ -22,9 +22,8 @@ from fastapi.testclient import TestClient
 from client import cli, schema
 from client.demos import DemoFormatError
 from client.rest import RestClient
+from client.schema import MAX_ABS_VALUE, MAX_PROMPT_CHARS
 from client.wire import WireError, packb, unpackb
-from retrieval_store.demo import MAX_ABS_VALUE
-from server.adapters import MAX_PROMPT_CHARS
 from server.app import UNGUARDED_WARNING, create_app, startup_warnings
 from server.routers.tasks import TASK_BODY_LIMIT
 from server.settings import Settings, misnamed_key_warning

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -237,3 +239,60 @@ def test_demo_ids_are_never_reused(tmp_path: Path) -> None:
     third = RetrievalStore(tmp_path, CountingEncoder())
     third.load()
     assert third.add_demo("t", as_demo(make_demo(steps=3, size=32))).demo_id == "demo-000005"
+
+
+def test_task_ids_must_match_whole(store: RetrievalStore, tmp_path: Path) -> None:
+    """`re.match` with '$' let a trailing newline through, in ids and in start-up's scan."""
+    with pytest.raises(InvalidTaskId):
+        store.put_task("cube\n", "p")
+    (tmp_path / "tasks" / "cube\n" / "demos").mkdir(parents=True)
+    (tmp_path / "tasks" / "cube\n" / "task.json").write_text('{"prompt": "p"}')
+    reloaded = RetrievalStore(tmp_path, CountingEncoder())
+    reloaded.load()
+    assert reloaded.task_ids() == ["t"]
+
+
+def test_naming_unknown_tasks_leaves_no_lock_behind(store: RetrievalStore) -> None:
+    for number in range(50):
+        with pytest.raises(TaskNotFound):
+            store.delete_task(f"no-such-task-{number}")
+        with pytest.raises(TaskNotFound):
+            store.delete_demo(f"no-such-task-{number}", "demo-000001")
+    store.add_demo("t", as_demo(make_demo(steps=3, size=32)))
+    store.delete_task("t")
+    assert len(store._task_locks) == 0
+
+
+def test_a_task_lock_is_shared_while_anyone_waits_for_it(store: RetrievalStore) -> None:
+    """The lock is dropped only when its last user lets go: a waiter never gets a fresh
+    lock of its own while another thread holds the task's."""
+    locks = store._task_locks
+    inside, release, second_in = threading.Event(), threading.Event(), threading.Event()
+
+    def first() -> None:
+        with locks.hold("t"):
+            inside.set()
+            release.wait(timeout=30)
+
+    def second() -> None:
+        with locks.hold("t"):
+            second_in.set()
+
+    threads = [threading.Thread(target=first), threading.Thread(target=second)]
+    threads[0].start()
+    assert inside.wait(timeout=30)
+    threads[1].start()
+    _wait_for(lambda: locks._locks["t"][1] == 2)  # the second has joined the first's lock
+    assert not second_in.is_set()
+    release.set()
+    for thread in threads:
+        thread.join(timeout=30)
+    assert second_in.is_set() and len(locks) == 0
+
+
+def _wait_for(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
+    """Poll a condition another thread makes true; the timeout only stops a hang."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "condition never became true"
+        time.sleep(0.001)

@@ -10,9 +10,10 @@ from typing import Any
 from fastapi import APIRouter, Depends, HTTPException, Request
 from starlette.concurrency import run_in_threadpool
 
-from retrieval_store.store import IdempotencyConflict, StoredDemo, StoreUnavailable
+from retrieval_store.store import StoredDemo
 from server.auth import require_api_key
 from server.demo_upload import parse_demo_body
+from server.errors import RETRY_AFTER_S
 from server.routers.body import read_body
 from server.state import ServerState, StateDep
 
@@ -21,7 +22,6 @@ router = APIRouter(
 )
 
 IDEMPOTENCY_KEY_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
-RETRY_AFTER_S = 5
 
 
 @router.post("", status_code=201)
@@ -43,10 +43,6 @@ async def upload_demo(task_id: str, request: Request, state: StateDep) -> dict[s
         body = await read_body(request, state.settings.max_demo_bytes, "demo upload")
         upload = _Upload(task_id, incarnation, key, body, request.headers.get("content-type", ""))
         stored = await run_in_threadpool(_store, state, upload)
-    except StoreUnavailable as exc:
-        raise HTTPException(503, str(exc), headers={"Retry-After": str(RETRY_AFTER_S)}) from exc
-    except IdempotencyConflict as exc:
-        raise HTTPException(409, str(exc)) from exc
     finally:
         state.upload_slots.release()
     state.refresh_gauges()

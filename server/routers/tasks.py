@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import re
 from typing import Any
 
 from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
-from client.schema import TASK_ID_PATTERN
-from retrieval_store.store import InvalidTaskId, TaskBuffer, validate_task_id
-from server.adapters import MAX_PROMPT_CHARS
+from client.schema import MAX_PROMPT_CHARS
+from retrieval_store.store import TaskBuffer, validate_task_id
 from server.auth import require_api_key
 from server.routers.body import read_json
 from server.state import StateDep
@@ -35,17 +33,6 @@ class TaskSpec(BaseModel):
 # What the schema needs: every character at its longest JSON escape (12 bytes: a
 # surrogate pair, \ud83d\ude00), plus the keys and punctuation around them.
 TASK_BODY_LIMIT = 12 * (MAX_PROMPT_CHARS + MAX_DESCRIPTION_CHARS) + 1024
-
-
-def check_task_id(task_id: str) -> str:
-    """The whole id must match (a trailing newline passes `re.match` with '$')."""
-    validate_task_id(task_id)
-    if re.fullmatch(TASK_ID_PATTERN, task_id) is None:
-        raise InvalidTaskId(
-            f"invalid task id {task_id!r}: no trailing newline or other whitespace; use "
-            "1-64 characters of a-z, 0-9, '.', '_' or '-', starting with a letter or digit"
-        )
-    return task_id
 
 
 def task_json(buffer: TaskBuffer) -> dict[str, Any]:
@@ -76,7 +63,7 @@ def info(state: StateDep) -> dict[str, Any]:
 )
 async def put_task(task_id: str, request: Request, state: StateDep) -> dict[str, Any]:
     """Body: JSON `{"prompt": ..., "description": ...}` (read after the API key is checked)."""
-    check_task_id(task_id)
+    validate_task_id(task_id)
     spec = await read_json(request, TaskSpec, TASK_BODY_LIMIT, "task JSON")
     buffer = await run_in_threadpool(state.store.put_task, task_id, spec.prompt, spec.description)
     return task_json(buffer)
