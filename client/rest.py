@@ -11,8 +11,9 @@ HTTP status; a server that cannot be reached raises ``ServerUnreachable``.
 from __future__ import annotations
 
 import os
-import re
-from collections.abc import Iterable, Mapping
+import time
+import uuid
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +23,14 @@ from tqdm import tqdm
 from client import wire
 from client.demos import DemoFormatError, check_task_id, load_demo, validate_demo
 from client.errors import ServerError, ServerUnreachable
-from client.schema import TASK_ID_PATTERN
+from client.schema import is_demo_id
 
 MSGPACK = "application/msgpack"
 NPZ = "application/x-npz"
+IDEMPOTENCY_KEY = "Idempotency-Key"
+UPLOAD_RETRIES = 3  # tries after the first, for an upload whose answer never came
+RETRY_DELAY_S = 1.0  # the first back-off; doubled each try, or the server's Retry-After
+MAX_RETRY_DELAY_S = 30.0
 
 DemoSource = Mapping[str, Any] | str | os.PathLike
 
@@ -40,8 +45,12 @@ class RestClient:
         timeout_s: float = 60,
         *,
         transport: httpx.BaseTransport | None = None,
+        upload_retries: int = UPLOAD_RETRIES,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         self.base_url = base_url.rstrip("/")
+        self.upload_retries = upload_retries
+        self._sleep = sleep
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else {}
         self._http = httpx.Client(
             base_url=self.base_url, headers=headers, timeout=timeout_s, transport=transport
@@ -98,8 +107,11 @@ class RestClient:
     def upload_demo(self, task_id: str, demo: DemoSource) -> dict[str, Any]:
         """Add one demo: a dict of arrays (sent as msgpack) or a path to a ``.npz`` (sent as is).
 
-        The demo is validated here first, so shape mistakes fail before any upload.
-        Returns the server's answer (``demo_id``, ``steps``, ...).
+        The demo is validated here first (the server's own check), so mistakes fail before
+        any upload. The upload carries a fresh Idempotency-Key, reused when the answer is
+        lost (connection dropped, timeout) or the server is busy (503): the retry gets the
+        demo the first try stored, never a second copy. Returns the server's answer
+        (``demo_id``, ``steps``, ...).
         """
         if isinstance(demo, str | os.PathLike):
             path = Path(demo)
@@ -107,13 +119,17 @@ class RestClient:
             content, content_type = path.read_bytes(), NPZ
         else:
             content, content_type = wire.packb(validate_demo(demo)), MSGPACK
-        response = self._request(
-            "POST",
-            f"{_task_path(task_id)}/demos",
-            content=content,
-            headers={"Content-Type": content_type},
-        )
-        return response.json()
+        headers = {"Content-Type": content_type, IDEMPOTENCY_KEY: uuid.uuid4().hex}
+        path = f"{_task_path(task_id)}/demos"
+        for attempt in range(self.upload_retries + 1):
+            try:
+                return self._request("POST", path, content=content, headers=headers).json()
+            except (ServerUnreachable, ServerError) as exc:
+                delay = _retry_delay(exc, attempt)
+                if delay is None or attempt == self.upload_retries:
+                    raise
+                self._sleep(delay)
+        raise AssertionError("unreachable: the last try returns or raises")
 
     def upload_demos(
         self, task_id: str, demos: Iterable[DemoSource], progress: bool = True
@@ -164,15 +180,22 @@ class RestClient:
             response = self._http.request(method, path, **kwargs)
         except httpx.TimeoutException as exc:
             raise ServerUnreachable(
-                f"{method} {self.base_url}{path} timed out ({exc}); raise timeout_s for big demos"
+                f"{method} {self.base_url}{path} timed out ({exc}); raise timeout_s for big demos",
+                connected=not isinstance(exc, httpx.ConnectTimeout),
             ) from exc
         except httpx.TransportError as exc:
             raise ServerUnreachable(
                 f"cannot reach the server at {self.base_url} ({exc}); is it running? "
-                "Set the address with --server or RICL_SERVER"
+                "Set the address with --server or RICL_SERVER",
+                connected=not isinstance(exc, httpx.ConnectError),
             ) from exc
         if response.is_error:
-            raise ServerError(_detail(response), response.status_code, context=f"{method} {path}")
+            raise ServerError(
+                _detail(response),
+                response.status_code,
+                context=f"{method} {path}",
+                retry_after=response.headers.get("Retry-After"),
+            )
         return response
 
 
@@ -183,12 +206,25 @@ def _task_path(task_id: str) -> str:
 def check_demo_id(demo_id: str) -> str:
     """Demo ids (`demo-000001`, assigned by the server) use the task ids' alphabet, so a
     valid one is one plain URL segment: never '..', which would address the task itself."""
-    if not isinstance(demo_id, str) or not re.fullmatch(TASK_ID_PATTERN, demo_id):
+    if not is_demo_id(demo_id):
         raise DemoFormatError(
             f"demo id {demo_id!r} is not valid: demo ids look like 'demo-000001' "
             "(list them with `ricl demos TASK`)"
         )
     return demo_id
+
+
+def _retry_delay(exc: ServerUnreachable | ServerError, attempt: int) -> float | None:
+    """Seconds to wait before retrying an upload, or None when a retry cannot help."""
+    backoff = min(RETRY_DELAY_S * 2**attempt, MAX_RETRY_DELAY_S)
+    if isinstance(exc, ServerUnreachable):
+        return backoff if exc.connected else None  # refused: nothing was sent
+    if exc.status != 503:
+        return None
+    try:
+        return min(float(exc.retry_after or backoff), MAX_RETRY_DELAY_S)
+    except ValueError:
+        return backoff
 
 
 def _detail(response: httpx.Response) -> str:
