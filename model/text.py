@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections import OrderedDict
 from functools import lru_cache
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from tokenizers import Tokenizer
 MINILM_ID = "all-MiniLM-L6-v2"
 MINILM_DIM = 384
 MAX_PROMPT_WORDS = 16
+MINILM_CACHE_SIZE = 256  # prompts kept embedded (least recently used dropped)
 
 
 def minilm_dir() -> Path:
@@ -36,7 +38,12 @@ def minilm_dir() -> Path:
 class MiniLM:
     """Frozen sentence encoder: ``embed(prompts) -> (N, 384)`` float32, unit length."""
 
-    def __init__(self, model_dir: str | Path | None = None, max_tokens: int = 64) -> None:
+    def __init__(
+        self,
+        model_dir: str | Path | None = None,
+        max_tokens: int = 64,
+        cache_size: int = MINILM_CACHE_SIZE,
+    ) -> None:
         model_dir = Path(model_dir) if model_dir else minilm_dir()
         config = json.loads((model_dir / "config.json").read_text())
         self.heads = config["num_attention_heads"]
@@ -46,7 +53,9 @@ class MiniLM:
         self.tokenizer = Tokenizer.from_file(str(model_dir / "tokenizer.json"))
         self.tokenizer.no_padding()
         self.tokenizer.enable_truncation(max_tokens)
-        self._cache: dict[str, np.ndarray] = {}
+        # Bounded: robots may send any prompt, and each entry outlives its request.
+        self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
+        self.cache_size = cache_size
 
     def _layer_norm(self, x: torch.Tensor, name: str) -> torch.Tensor:
         return F.layer_norm(
@@ -91,17 +100,25 @@ class MiniLM:
 
     def embed(self, prompts: list[str]) -> np.ndarray:
         missing = sorted({p for p in prompts if p not in self._cache})
+        found = {p: self._cache[p] for p in prompts if p in self._cache}
         if missing:
-            encodings = self.tokenizer.encode_batch(missing)
-            length = max(len(e.ids) for e in encodings)
-            ids = torch.zeros(len(missing), length, dtype=torch.long)
-            mask = torch.zeros(len(missing), length, dtype=torch.long)
-            for row, e in enumerate(encodings):
-                ids[row, : len(e.ids)] = torch.tensor(e.ids)
-                mask[row, : len(e.ids)] = 1
-            for prompt, vector in zip(missing, self._forward(ids, mask).numpy(), strict=True):
-                self._cache[prompt] = vector
-        return np.stack([self._cache[p] for p in prompts]).astype(np.float32)
+            found.update(zip(missing, self._encode(missing), strict=True))
+        for prompt, vector in found.items():
+            self._cache[prompt] = vector
+            self._cache.move_to_end(prompt)
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return np.stack([found[p] for p in prompts]).astype(np.float32)
+
+    def _encode(self, prompts: list[str]) -> np.ndarray:
+        encodings = self.tokenizer.encode_batch(prompts)
+        length = max(len(e.ids) for e in encodings)
+        ids = torch.zeros(len(prompts), length, dtype=torch.long)
+        mask = torch.zeros(len(prompts), length, dtype=torch.long)
+        for row, e in enumerate(encodings):
+            ids[row, : len(e.ids)] = torch.tensor(e.ids)
+            mask[row, : len(e.ids)] = 1
+        return self._forward(ids, mask).numpy()
 
 
 @lru_cache(maxsize=1)
