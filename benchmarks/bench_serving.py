@@ -12,16 +12,13 @@ separately too.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from live_server import running_server
+from tqdm import tqdm
 
 from client import schema
 from client.rest import RestClient

@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_serving import synthetic_demo
 from live_server import server_process
@@ -49,6 +48,20 @@ def rss_mb(pid: int) -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def sample_memory(
+    pid: int, threads: list[threading.Thread], start: float, every_s: float = 1.0
+) -> list[tuple[float, float]]:
+    """(seconds since ``start``, the server's RSS in MB) every ``every_s`` until every
+    thread has finished (they are joined on return)."""
+    memory = []
+    while any(t.is_alive() for t in threads):
+        memory.append((time.perf_counter() - start, rss_mb(pid)))
+        time.sleep(every_s)
+    for thread in threads:
+        thread.join()
+    return memory
 
 
 def robot(
@@ -86,12 +99,7 @@ def run_load(url: str, pid: int, robots: int, hz: float | None, seconds: float) 
     ]
     for thread in threads:
         thread.start()
-    memory = []
-    while any(t.is_alive() for t in threads):
-        memory.append((time.perf_counter() - start, rss_mb(pid)))
-        time.sleep(1.0)
-    for thread in threads:
-        thread.join()
+    memory = sample_memory(pid, threads, start)
     latencies = np.concatenate([log.latency_ms for log in logs])
     batches = np.concatenate([log.batch_size for log in logs])
     return {

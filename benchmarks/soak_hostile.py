@@ -17,7 +17,15 @@ from collections.abc import Callable
 
 import msgpack
 import numpy as np
-from soak import RobotLog, parse_server_args, robot, rss_mb, start_server, summary, teach
+from soak import (
+    RobotLog,
+    parse_server_args,
+    robot,
+    sample_memory,
+    start_server,
+    summary,
+    teach,
+)
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -91,10 +99,7 @@ def run(url: str, pid: int, robots: int, hz: float, seconds: float) -> dict:
     threads.append(threading.Thread(target=hostile_robot, args=(url, hz, stop_at, replies)))
     for thread in threads:
         thread.start()
-    memory = []
-    while any(t.is_alive() for t in threads):
-        memory.append((time.perf_counter() - start, rss_mb(pid)))
-        time.sleep(1.0)
+    memory = sample_memory(pid, threads, start)
     latencies = np.concatenate([log.latency_ms for log in logs])
     return {
         "robots": robots - 1,

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from doubles import random_context
 from test_model_fast import smooth_chunks
 
 from model.batch import pad_tokens
 from model.decoding import ActionGrammar, aligned_copies, copy_table, fewest_tokens
 from model.fast import FastTokenizer
 from model.model import RiclConfig, RiclTransformer
-from model.testing import random_context
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

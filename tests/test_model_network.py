@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from doubles import random_context
 
 from model.batch import Batch, pad_tokens
 from model.interpolation import (
@@ -13,7 +14,6 @@ from model.interpolation import (
     interpolation_weight_torch,
 )
 from model.model import BOS_SLOT, RiclConfig, RiclTransformer
-from model.testing import random_context
 from model.train import TrainConfig, compute_loss, transfer_weights
 from model.vision import SHIFT_PIXELS, SpatialSoftmax, random_shift, resize_frames
 

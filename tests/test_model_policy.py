@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import TEST_ENCODER, make_demo, observation_from
+from doubles import synthetic_actions, write_synthetic_demos
 from fastapi.testclient import TestClient
 
 from client import schema
@@ -16,7 +17,6 @@ from model.checkpoint import load_checkpoint
 from model.encoders import make_encoder
 from model.inference import Predictor
 from model.model import RiclConfig
-from model.testing import synthetic_actions, write_synthetic_demos
 from model.train import TrainConfig, prime
 from retrieval_store.demo import action_chunk
 from server.app import create_app

@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from doubles import TinyEncoder, write_synthetic_demos
 from safetensors.torch import load_file
 
 from client.demos import aux_labels_path
@@ -17,7 +18,6 @@ from model.data import load_demos, training_neighbours
 from model.dataset import Augment
 from model.inference import Predictor
 from model.model import RiclConfig
-from model.testing import TinyEncoder, write_synthetic_demos
 from model.train import (
     TrainConfig,
     calibrate,

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import make_demo
+from doubles import TinyEncoder
 
 from client import schema
-from model.testing import TinyEncoder
 from retrieval_store.demo import DemoError, action_chunk, validate_demo
 from retrieval_store.images import resize_with_pad
 from retrieval_store.store import (
@@ -24,7 +24,7 @@ from retrieval_store.store import (
 
 
 class CountingEncoder(TinyEncoder):
-    """model.testing's cheap deterministic encoder (4 tokens x 8), named, counting its calls."""
+    """tests/doubles.py's cheap deterministic encoder (4 tokens x 8), named, counting its calls."""
 
     def __init__(self, name: str = "counting") -> None:
         super().__init__(image_size=32)

@@ -1,4 +1,6 @@
-"""A real uvicorn server on loopback in a background thread, for protocol-level tests."""
+"""A real uvicorn server on loopback, in a background thread or a child process: for the
+benchmarks and for the protocol-level tests (which import it from here; benchmarks never
+import test modules). Not part of the installed packages."""
 
 from __future__ import annotations
 
