@@ -1,34 +1,59 @@
-"""The dynamic batcher: batches form under load, an idle server adds no wait, queue bounded."""
+"""The dynamic batcher: batches form under load, an idle server adds no wait, queue bounded.
+
+Ordered by events, not sleeps: the 'model' blocks until the test releases it, and the
+test waits for conditions (jobs queued, a call started); timeouts only stop a hang.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
+from collections.abc import Callable
 
 import pytest
 
 from server.batching import Batcher, ServerBusy
 
+HANG_S = 30.0  # generous: only a broken batcher gets near it
 
-class SlowDoubler:
-    """A 'model' whose cost is mostly per call, not per item (like a forward pass)."""
 
-    def __init__(self, call_s: float = 0.05) -> None:
-        self.call_s = call_s
+class GatedDoubler:
+    """A 'model' that doubles its jobs once ``release`` is set; ``calls`` records batches."""
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
         self.calls: list[list[int]] = []
 
     def __call__(self, jobs: list[int]) -> list[int | BaseException]:
         self.calls.append(list(jobs))
-        time.sleep(self.call_s)
+        assert self.release.wait(HANG_S), "the test never released the model"
         return [ValueError("odd one out") if job == -1 else 2 * job for job in jobs]
 
 
+async def until(condition: Callable[[], bool]) -> None:
+    """Yield to the loop (and the worker threads) until ``condition`` holds."""
+    deadline = time.monotonic() + HANG_S
+    while not condition():
+        assert time.monotonic() < deadline, "condition never held"
+        await asyncio.sleep(0.001)
+
+
+def _queued(batcher: Batcher) -> int:
+    return batcher._queue.qsize() if batcher._queue is not None else 0
+
+
 def test_concurrent_requests_share_forward_passes() -> None:
-    model = SlowDoubler()
+    model = GatedDoubler()
     batcher = Batcher(model, max_batch=8, window_s=0.005, workers=1)
 
     async def scenario() -> list[int]:
-        return await asyncio.gather(*(batcher.submit(i) for i in range(16)))
+        jobs = [asyncio.ensure_future(batcher.submit(i)) for i in range(16)]
+        # The first call holds the only worker; the collector holds the next request
+        # (waiting for the worker) and the rest queue up.
+        await until(lambda: bool(model.calls) and len(model.calls[0]) + _queued(batcher) == 15)
+        model.release.set()
+        return await asyncio.wait_for(asyncio.gather(*jobs), HANG_S)
 
     results = asyncio.run(scenario())
     batcher.close()
@@ -38,33 +63,43 @@ def test_concurrent_requests_share_forward_passes() -> None:
 
 
 def test_idle_server_runs_a_lone_request_at_once() -> None:
-    model = SlowDoubler(call_s=0.0)
-    batcher = Batcher(model, max_batch=8, window_s=0.5, workers=2)
+    """The window applies only while other batches run: with an hour's window, a lone
+    request that waited for it would hit the timeout."""
+    model = GatedDoubler()
+    model.release.set()
+    batcher = Batcher(model, max_batch=8, window_s=3600.0, workers=2)
 
-    async def scenario() -> float:
-        start = time.perf_counter()
-        await batcher.submit(1)
-        return time.perf_counter() - start
+    async def scenario() -> int:
+        return await asyncio.wait_for(batcher.submit(1), HANG_S)
 
-    elapsed = asyncio.run(scenario())
+    assert asyncio.run(scenario()) == 2
     batcher.close()
-    assert elapsed < 0.25  # the 0.5 s window only applies while other batches run
 
 
 def test_full_queue_says_busy_and_errors_reach_their_own_request() -> None:
-    model = SlowDoubler(call_s=0.2)
-    batcher = Batcher(model, max_batch=1, window_s=0.0, max_queue=2, workers=1)
+    model = GatedDoubler()
+    batcher = Batcher(model, max_batch=1, window_s=0.0, max_queue=1, workers=1)
 
     async def scenario() -> list:
         first = asyncio.ensure_future(batcher.submit(1))
-        await asyncio.sleep(0.05)  # the first is running; two more fill the queue
-        queued = [asyncio.ensure_future(batcher.submit(n)) for n in (-1, 3)]
-        await asyncio.sleep(0)
+        await until(lambda: len(model.calls) == 1)  # running, holding the only worker
+        failing = asyncio.ensure_future(batcher.submit(-1))
+        await until(lambda: failing_taken(failing))  # the collector holds it, waiting
+        third = asyncio.ensure_future(batcher.submit(3))
+        await until(lambda: _queued(batcher) == 1)  # the queue is full
         with pytest.raises(ServerBusy, match="server busy"):
             await batcher.submit(4)
-        return await asyncio.gather(first, *queued, return_exceptions=True)
+        model.release.set()
+        return await asyncio.wait_for(
+            asyncio.gather(first, failing, third, return_exceptions=True), HANG_S
+        )
+
+    def failing_taken(task: asyncio.Future) -> bool:
+        # submit() has run (the task waits on its future) and the queue is empty again.
+        return not task.done() and task._fut_waiter is not None and _queued(batcher) == 0  # type: ignore[attr-defined]
 
     first, failed, third = asyncio.run(scenario())
     batcher.close()
     assert first == 2 and third == 6
     assert isinstance(failed, ValueError)
+    assert model.calls == [[1], [-1], [3]]

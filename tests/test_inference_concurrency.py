@@ -1,8 +1,12 @@
-"""Inference runs off the event loop: a slow robot does not hold up a second one."""
+"""Inference runs off the event loop: a slow robot does not hold up a second one.
+
+The slow robot's policy call blocks until the test releases it, so the order is set by
+events; the timeouts only stop a hang."""
 
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from pathlib import Path
 
@@ -17,17 +21,23 @@ from server.metrics import Metrics
 from server.policies import RetrieveAndPlay
 from server.policies.base import Neighbour, PolicyResult, Query
 
-SLOW_S = 1.0
+HANG_S = 30.0
 
 
 class SlowWhenAsked(RetrieveAndPlay):
-    """Retrieve-and-play that sleeps when the state's first joint is positive."""
+    """Retrieve-and-play that, when the state's first joint is positive, signals
+    ``started`` and blocks until ``release``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.started, self.release = threading.Event(), threading.Event()
 
     def infer_batch(
         self, queries: list[Query], neighbours: list[list[Neighbour]]
     ) -> list[PolicyResult]:
         if queries[0].state[0] > 0:
-            time.sleep(SLOW_S)
+            self.started.set()
+            assert self.release.wait(HANG_S), "the test never released the slow robot"
         return super().infer_batch(queries, neighbours)
 
 
@@ -47,27 +57,21 @@ def test_second_robot_is_not_held_behind_the_first(tmp_path: Path) -> None:
     store.load()
     store.put_task("t", "p")
     store.add_demo("t", as_demo(make_demo(steps=5, size=32)))
-    engine = InferenceEngine(SlowWhenAsked(), store.encoder, store, Metrics(), 4, workers=2)
+    policy = SlowWhenAsked()
+    engine = InferenceEngine(policy, store.encoder, store, Metrics(), 4, workers=2)
 
-    async def scenario() -> tuple[float, float, float]:
-        t0 = time.perf_counter()
+    async def scenario() -> bool:
+        slow = asyncio.create_task(engine.infer(parse_observation(observation(True)), "t", "t"))
+        deadline = time.monotonic() + HANG_S
+        while not policy.started.is_set():  # the loop runs while the slow call blocks
+            assert time.monotonic() < deadline, "the slow robot's call never started"
+            await asyncio.sleep(0.001)
+        fast = engine.infer(parse_observation(observation(False)), "t", "t")
+        await asyncio.wait_for(fast, HANG_S)  # behind the slow one, it would time out
+        slow_still_running = not slow.done()
+        policy.release.set()
+        await asyncio.wait_for(slow, HANG_S)
+        return slow_still_running
 
-        async def timed(coro) -> float:
-            await coro
-            return time.perf_counter() - t0
-
-        slow = asyncio.create_task(
-            timed(engine.infer(parse_observation(observation(True)), "t", "test"))
-        )
-        await asyncio.sleep(0.05)
-        fast = asyncio.create_task(
-            timed(engine.infer(parse_observation(observation(False)), "t", "test"))
-        )
-        tick = asyncio.create_task(timed(asyncio.sleep(0.1)))  # the event loop keeps running
-        return await slow, await fast, await tick
-
-    slow_done, fast_done, tick_done = asyncio.run(scenario())
+    assert asyncio.run(scenario()), "the fast robot was answered only after the slow one"
     engine.close()
-    assert slow_done >= SLOW_S
-    assert fast_done < SLOW_S / 2, f"fast robot waited {fast_done:.2f}s behind the slow one"
-    assert tick_done < SLOW_S / 2
