@@ -6,7 +6,11 @@ action-token position t
 
     p_t = w * one_hot(a'_t) + (1 - w) * softmax(logits_t)
 
-with a' the nearest neighbour's action tokens aligned by index. The loss is
+with a'_t the nearest neighbour's token aligned by *coefficient offset*: the first of the
+neighbour's tokens covering the DCT coefficients from the one the query's position t
+starts at (model/decoding.py, ``FastTokenizer.next_token_table``), since BPE cuts two
+similar chunks at different places. Without the length grammar every token counts as
+one coefficient, which is the paper's index-aligned layer. The loss is
 -log(clip(p, 1e-9, 1)) on the query's tokens; decoding is greedy over p.
 """
 

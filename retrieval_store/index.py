@@ -63,6 +63,7 @@ class StepIndex:
             else np.zeros((0, max(self.dim, 1)), np.float32)
         )
         self.candidates = candidates
+        self.sketch_dim = sketch_dim
         self.sketched = not exact and self.dim > 2 * sketch_dim and len(self._rows) > candidates
         projection = _projection(self.dim, sketch_dim) if self.sketched else None
         # Stored transposed: (sketch, dim) @ query is a fast GEMV; query @ (dim, sketch) is not.
@@ -73,6 +74,18 @@ class StepIndex:
 
     def __len__(self) -> int:
         return len(self._rows)
+
+    def describe(self) -> dict[str, int | str]:
+        """What was built: a FAISS IndexFlatL2 over the sketch whose candidates are
+        re-ranked exactly ("sketch+rerank"), or over the rows themselves ("exhaustive")."""
+        described: dict[str, int | str] = {
+            "type": "sketch+rerank" if self.sketched else "exhaustive",
+            "dim": self.dim,
+            "rows": len(self),
+        }
+        if self.sketched:
+            described.update(sketch_dim=self.sketch_dim, candidates=self.candidates)
+        return described
 
     def search(
         self,

@@ -26,10 +26,6 @@ class RetrieveAndPlay:
             if not found:
                 raise ValueError("retrieve-and-play needs at least one demo step in the task")
             nearest = found[0]
-            results.append(
-                PolicyResult(
-                    actions=nearest.actions[: self.horizon].copy(),
-                    info={"interpolation_weight": 1.0},
-                )
-            )
+            # No interpolation weight: nothing is interpolated, the neighbour is replayed.
+            results.append(PolicyResult(actions=nearest.actions[: self.horizon].copy(), info={}))
         return results

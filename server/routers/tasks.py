@@ -43,7 +43,7 @@ def task_json(buffer: TaskBuffer) -> dict[str, Any]:
         "created_at": buffer.info.created_at,
         "num_demos": len(buffer.demos),
         "num_steps": buffer.num_steps,
-        "index": {"type": "IndexFlatL2", "dim": buffer.index.dim, "rows": len(buffer.index)},
+        "index": buffer.index.describe(),
     }
 
 
