@@ -266,30 +266,31 @@ def stage_train_ricl() -> None:
         raise SystemExit(f"{base} is not a finished training run; run the train-base stage")
     if not trained(CKPTS / "ricl"):
         run(prime_command(CKPTS / "ricl", "--init-from", str(base), *RICL_TRAINING), "prime-ricl")
-    serve_everywhere(selected_head())
+    serve_everywhere(selected_head(), selected_hide_joints())
 
 
 GATE_REASON = "closed-loop gate: the best success rate on the priming tasks (gate/selection.json)"
 
 
-def set_serving(ckpt: Path, head: str) -> None:
-    """`model.train serve`: the head the server decodes with by default."""
+def set_serving(ckpt: Path, head: str, hide_joints: bool) -> None:
+    """`model.train serve`: the head (and joints) the server serves with by default."""
     run([PYTHON, "-m", "model.train", "serve", str(ckpt), "--head", head,
-         "--reason", GATE_REASON], f"serve-{ckpt.name}")  # fmt: skip
+         "--hide-joints", "yes" if hide_joints else "no", "--reason", GATE_REASON],
+        f"serve-{ckpt.name}")  # fmt: skip
 
 
-def serving_head(ckpt: Path) -> str | None:
-    config = checkpoint_config(ckpt)
-    return None if config is None else config.get("serve_head")
+def serving(ckpt: Path) -> tuple[str | None, bool]:
+    config = checkpoint_config(ckpt) or {}
+    return config.get("serve_head"), bool(config.get("serve_hide_joints", False))
 
 
-def serve_everywhere(head: str) -> None:
-    """Every trained checkpoint of this run serves ``head`` by default."""
+def serve_everywhere(head: str, hide_joints: bool) -> None:
+    """Every trained checkpoint of this run serves as the gate chose."""
     checkpoints = [CKPTS / "base", CKPTS / "ricl"]
     checkpoints += [CKPTS / f"{kind}-ft" / t for kind in ("base", "ricl") for t in held_out()]
     for ckpt in checkpoints:
-        if trained(ckpt) and serving_head(ckpt) != head:
-            set_serving(ckpt, head)
+        if trained(ckpt) and serving(ckpt) != (head, hide_joints):
+            set_serving(ckpt, head, hide_joints)
 
 
 def finetune_command(kind: str, task: str) -> list[str]:
@@ -313,7 +314,7 @@ def stage_finetune(only: list[str] | None) -> None:
         ]
         if jobs:
             run_side_by_side(jobs)
-    serve_everywhere(selected_head())
+    serve_everywhere(selected_head(), selected_hide_joints())
 
 
 # --- evaluations -------------------------------------------------------------------------
@@ -344,29 +345,60 @@ def ricl_settings(checkpoint: Path = CKPTS / "ricl", head: str | None = None) ->
     }
 
 
-def base_settings(checkpoint: Path = CKPTS / "base", head: str | None = None) -> dict[str, str]:
+def base_settings(
+    checkpoint: Path = CKPTS / "base", head: str | None = None, hide_joints: bool = False
+) -> dict[str, str]:
     return {
         "checkpoint": str(checkpoint),
         "policy": "base",
         **({"action_head": head} if head else {}),
+        **({"hide_joints": "true"} if hide_joints else {}),
     }
 
 
-# The gate compares each head under RICL's schedule, and the chunk head under the
-# state-based one (client.chunking); the best (head, schedule) serves every later run.
-GATE_CANDIDATES = (("tokens", "chunk"), ("chunk", "chunk"), ("chunk", "state"))
+@dataclass(frozen=True)
+class Candidate:
+    """A way to serve the base VLA the gate measures."""
+
+    head: str  # "tokens" or "chunk"
+    schedule: str  # ChunkExecutor's: "chunk" (RICL's) or "state"
+    hide_joints: bool = False  # act with the joint positions hidden (state-dropout training)
+
+    @property
+    def key(self) -> str:
+        return f"{self.head}/{self.schedule}" + ("/hidden-joints" if self.hide_joints else "")
+
+    @property
+    def method(self) -> str:
+        hidden = "-hidden-joints" if self.hide_joints else ""
+        schedule = f"-{self.schedule}-schedule" if self.schedule != "chunk" else ""
+        return f"base-{self.head}{hidden}{schedule}"
 
 
-def gate_method(head: str, schedule: str) -> str:
-    return f"base-{head}" if schedule == "chunk" else f"base-{head}-{schedule}-schedule"
+# Each head under RICL's schedule, the chunk head under the state-based one (client.chunking)
+# and with its joints hidden (the base is trained with state dropout); the best serves every
+# later run. --gate-candidates picks a subset (KEY as Candidate.key).
+GATE_CANDIDATES = (
+    Candidate("tokens", "chunk"),
+    Candidate("chunk", "chunk"),
+    Candidate("chunk", "state"),
+    Candidate("chunk", "chunk", hide_joints=True),
+)
 
 
-def gate_evaluations() -> list[Evaluation]:
+def gate_candidates(keys: list[str] | None = None) -> tuple[Candidate, ...]:
+    chosen = tuple(c for c in GATE_CANDIDATES if keys is None or c.key in keys)
+    if not chosen:
+        raise SystemExit(f"no gate candidate {keys}; known: {[c.key for c in GATE_CANDIDATES]}")
+    return chosen
+
+
+def gate_evaluations(keys: list[str] | None = None) -> list[Evaluation]:
     return [
-        Evaluation(f"gate-{gate_method(head, schedule)}", gate_method(head, schedule), GATE,
-                   tuple(priming()), "priming-tasks-only", base_settings(head=head),
-                   episodes=GATE_EPISODES, schedule=schedule)
-        for head, schedule in GATE_CANDIDATES
+        Evaluation(f"gate-{c.method}", c.method, GATE, tuple(priming()), "priming-tasks-only",
+                   base_settings(head=c.head, hide_joints=c.hide_joints),
+                   episodes=GATE_EPISODES, schedule=c.schedule)
+        for c in gate_candidates(keys)
     ]  # fmt: skip
 
 
@@ -433,6 +465,10 @@ def selected_schedule() -> str:
     return selection()["schedule"]
 
 
+def selected_hide_joints() -> bool:
+    return bool(selection().get("hide_joints", False))
+
+
 def other_heads() -> tuple[str, ...]:
     """The heads the gate did not choose (all of them before it has run)."""
     if not (GATE / "selection.json").is_file():
@@ -440,25 +476,24 @@ def other_heads() -> tuple[str, ...]:
     return tuple(h for h in HEADS if h != selected_head())
 
 
-def stage_gate(episodes: int) -> None:
-    """The base VLA on every priming task with each head; the better head is served."""
+def stage_gate(episodes: int, keys: list[str] | None = None) -> None:
+    """The base VLA on every priming task in each candidate way; the best is served."""
     from experiments.figures import rates
 
-    stage_evaluate(episodes, [e.name for e in gate_evaluations()])
+    candidates = gate_candidates(keys)
+    stage_evaluate(episodes, [e.name for e in gate_evaluations(keys)])
     results = evaluate_cli.read_results(GATE)
-    scores = {
-        f"{head}/{schedule}": rates(results[gate_method(head, schedule)])[:2]
-        for head, schedule in GATE_CANDIDATES
-    }
-    head, schedule = choose(scores).split("/")
+    scores = {c.key: rates(results[c.method])[:2] for c in candidates}
+    best = next(c for c in candidates if c.key == choose(scores))
     record = {
         "success_and_waypoint_rate": scores,
-        "serve_head": head,
-        "schedule": schedule,
-        "method": gate_method(head, schedule),
+        "serve_head": best.head,
+        "schedule": best.schedule,
+        "hide_joints": best.hide_joints,
+        "method": best.method,
     }
     (GATE / "selection.json").write_text(json.dumps(record, indent=2) + "\n")
-    serve_everywhere(head)
+    serve_everywhere(best.head, best.hide_joints)
 
 
 def upload(url: str, task: str, directory: Path, prompt: str | None = None) -> None:
@@ -610,7 +645,7 @@ RUNNERS: dict[str, Callable[[argparse.Namespace], None]] = {
     "demos": lambda _: stage_demos(),
     "features": lambda _: stage_features(),
     "train-base": lambda _: stage_train_base(),
-    "gate": lambda args: stage_gate(args.episodes),
+    "gate": lambda args: stage_gate(args.episodes, args.gate_candidates),
     "train-ricl": lambda _: stage_train_ricl(),
     "finetune": lambda args: stage_finetune(args.only),
     "upload": lambda args: stage_upload(args.only),
@@ -630,8 +665,11 @@ def main(argv: list[str] | None = None) -> int:
         help="only these evaluations (and their finetuning), shell patterns: base, "
         "retrieve-and-play, ricl, ricl-tokens, ricl-chunk, ricl-5demos, ricl-10demos, "
         "no-loss-ricl, ricl-finetuned-TASK, base-finetuned-TASK ('ricl-finetuned-*'), "
-        "gate-base-HEAD",
+        "gate-base-HEAD[-hidden-joints][-state-schedule]",
     )
+    keys = [c.key for c in GATE_CANDIDATES]
+    p.add_argument("--gate-candidates", nargs="+", metavar="KEY",
+                   help=f"the gate measures only these: {keys}")  # fmt: skip
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     for stage in args.stages:

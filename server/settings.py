@@ -35,6 +35,11 @@ class Settings(BaseSettings):
         description="the RICL-VLA's action head: tokens (FAST, RICL's layer) or chunk "
         "(regressed, REGENT's interpolation); default: the checkpoint's serve_head",
     )
+    hide_joints: bool | None = Field(
+        None,
+        description="act with the query's joint positions hidden (for networks trained with "
+        "state dropout); default: the checkpoint's serve_hide_joints",
+    )
     api_keys: str = Field("", description="comma-separated API keys; empty = no auth")
     encoder: str = Field(
         "efficientnet-lite0", description="image encoder when the policy has no checkpoint"

@@ -116,6 +116,13 @@ def test_the_served_head_is_chosen_on_priming_tasks_by_success_then_waypoints() 
     gate = reproduce.gate_evaluations()
     assert {e.method for e in gate} >= {f"base-{h}" for h in reproduce.HEADS}
     assert {e.schedule for e in gate} == {"chunk", "state"}  # both deploy schedules compared
+    hidden = [e for e in gate if e.settings.get("hide_joints") == "true"]
+    assert [e.method for e in hidden] == ["base-chunk-hidden-joints"]
+    assert len({e.method for e in gate}) == len(gate) == len(reproduce.GATE_CANDIDATES)
+    (only,) = reproduce.gate_evaluations(["chunk/chunk/hidden-joints"])
+    assert only == hidden[0]
+    with pytest.raises(SystemExit, match="no gate candidate"):
+        reproduce.gate_candidates(["chunk/sideways"])
     for e in gate:
         assert sorted(e.tasks) == sorted(reproduce.priming())  # every priming task
         assert not set(e.tasks) & set(reproduce.held_out())  # and no held-out one

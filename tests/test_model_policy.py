@@ -109,6 +109,9 @@ def test_load_policy_kinds(checkpoints: dict[str, Path]) -> None:
         load_policy("ricl", checkpoints["ricl"], action_head="chunk").metadata()["action_head"]
         == "chunk"
     )
+    assert meta["hide_joints"] is False
+    assert load_policy("base", checkpoints["base"], hide_joints=True).metadata()["hide_joints"]
+    assert meta["serving_choices"]["serve_lambda"].startswith("not chosen")
 
 
 @pytest.mark.parametrize("head", ["tokens", "chunk"])

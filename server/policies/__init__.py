@@ -36,5 +36,7 @@ def make_policy(settings: Settings) -> tuple[Policy, str]:
         )
     from server.policies.ricl import load_policy  # torch model code: only when asked for
 
-    policy = load_policy(kind, checkpoint, settings.interpolation_lambda, settings.action_head)
+    policy = load_policy(
+        kind, checkpoint, settings.interpolation_lambda, settings.action_head, settings.hide_joints
+    )
     return policy, policy.encoder_spec

@@ -48,6 +48,7 @@ class RiclPolicy:
                 "action_vocab": cfg.action_vocab,
             },
             "action_head": self.predictor.head,
+            "hide_joints": self.predictor.hide_joints,
             "interpolation": self.predictor.interpolates,
             "interpolation_lambda": self.predictor.interpolation_lambda,
             "action_decoding": (
@@ -56,6 +57,9 @@ class RiclPolicy:
                 else "regressed chunk; w * neighbour chunk + (1 - w) * network chunk"
             ),
             "d_max": meta.d_max,
+            "serving_choices": {
+                key: meta.choice(key) for key in ("serve_head", "serve_lambda", "serve_hide_joints")
+            },
         }
 
     def infer_batch(
@@ -92,14 +96,17 @@ def load_policy(
     checkpoint: str | Path,
     interpolation_lambda: float | None = None,
     action_head: str | None = None,
+    hide_joints: bool | None = None,
 ) -> RiclPolicy:
     """``kind`` "ricl" or "base"; the checkpoint must have been trained as that kind.
-    ``interpolation_lambda`` overrides the checkpoint's serving lambda, ``action_head``
-    its serving head."""
+    ``interpolation_lambda``, ``action_head`` and ``hide_joints`` override the
+    checkpoint's serving defaults."""
     classes = {"ricl": RiclPolicy, "base": BasePolicy}
     if kind not in classes:
         raise ValueError(f"unknown policy {kind!r}; this module serves 'ricl' and 'base'")
-    predictor = Predictor(load_checkpoint(checkpoint), interpolation_lambda, action_head)
+    predictor = Predictor(
+        load_checkpoint(checkpoint), interpolation_lambda, action_head, hide_joints
+    )
     trained_with = predictor.config.num_neighbours
     if kind == "ricl" and trained_with == 0:
         raise ValueError(
