@@ -47,6 +47,7 @@ from model.interpolation import interpolated_nll, interpolation_weight_torch, pl
 from model.model import RiclConfig, RiclTransformer
 from model.normalize import NormStats, QuantileStats
 from model.text import WordVocabulary, prompt_encoder_id, prompt_inputs
+from model.vision import random_shift
 from retrieval_store.encoder import ImageEncoder
 
 DEFAULT_CACHE_DIR = Path(".cache/ricl-demos")
@@ -372,19 +373,23 @@ def transfer_weights(source: RiclTransformer, target: RiclTransformer) -> list[s
     return copied
 
 
-def training_set(demos: list[DemoRecord], ckpt: Checkpoint, cfg: TrainConfig) -> TrainingSet:
-    k = ckpt.config.num_neighbours
+def training_set(
+    demos: list[DemoRecord], ckpt: Checkpoint, cfg: TrainConfig, retrieval: bool = True
+) -> TrainingSet:
+    """``retrieval`` False: queries alone, whatever the checkpoint retrieves."""
+    config = ckpt.config if retrieval else dataclasses.replace(ckpt.config, num_neighbours=0)
+    k = config.num_neighbours
     neighbours = training_neighbours(demos, k, cfg.pool_size, cfg.seed) if k else None
     prompts = sorted({d.prompt for d in demos})
     inputs = prompt_inputs(prompts, ckpt.config.prompt_encoder, ckpt.words)
     return TrainingSet(
         demos,
         neighbours,
-        ckpt.config,
+        config,
         ckpt.norm,
         ckpt.tokenizer,
         dict(zip(prompts, inputs, strict=True)),
-        copies=ckpt.config.interpolation and cfg.heads != "chunk",
+        copies=bool(k) and config.interpolation and cfg.heads != "chunk",
     )
 
 
@@ -522,6 +527,61 @@ def calibrate(
         }
     )
     save_checkpoint(checkpoint, ckpt)
+    return ckpt
+
+
+def pretrain_front_end(
+    demos_dirs: list[Path],
+    init_from: str | Path,
+    out: str | Path,
+    steps: int,
+    cfg: TrainConfig,
+    cache_dir: str | Path = DEFAULT_CACHE_DIR,
+    progress: bool = True,
+) -> Checkpoint:
+    """INIT_FROM with its visual front end (and slot heads) trained alone for ``steps`` to
+    locate every scene item (the demos' privileged labels); the rest of the network is
+    copied unchanged. Inside the policy's loss the front end located items to 5.6 cm RMS
+    after 3,800 steps; trained alone the same CNN locates a block to 0.4-0.7 cm (docs/
+    RESULTS.md), and a CNN-only step costs a fraction of a whole-network step."""
+    ckpt = load_checkpoint(init_from)
+    demos = load_demos(demos_dirs, None, ckpt.config.image_size, cache_dir)
+    data = training_set(demos, ckpt, cfg, retrieval=False)
+    labelled = np.flatnonzero(data.has_aux)
+    if not len(labelled):
+        raise ValueError("no privileged labels (demo_*.aux.npy): run python -m sim_client.labels")
+    model, task_dims = ckpt.model.train(), ckpt.config.aux_dim
+    params = [*model.front_end.parameters(), *model.slot_heads.parameters()]
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng = np.random.default_rng(cfg.seed)
+    history: list[float] = []
+    bar = tqdm(range(steps), desc="front end", unit="step", disable=not progress)
+    for step in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(step, steps, cfg)
+        rows = rng.choice(labelled, cfg.batch_size)
+        images = torch.from_numpy(data.images(rows))
+        if cfg.shift:
+            images = random_shift(images, torch.Generator().manual_seed(cfg.seed + step))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            features = model.front_end(images)
+        slots = torch.stack(
+            [head(features[:, c].float()) for c, head in enumerate(model.slot_heads)], dim=1
+        ).view(len(rows), len(model.slot_heads), -1, 3)
+        targets = torch.from_numpy(data.aux[rows][:, task_dims:]).view(len(rows), 1, -1, 3)
+        loss = masked_mse(slots, targets.expand_as(slots))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        optimizer.step()
+        history.append(float(100 * loss.detach().sqrt() / AUX_SCALE))
+        bar.set_postfix(slots_cm=f"{np.mean(history[-50:]):.2f}")
+    model.eval()
+    ckpt.meta.training.setdefault("stages", []).append(
+        {"stage": "front-end", "init_from": Path(init_from).name, "steps": steps,
+         "demos": len(demos), "slots_cm_last_50": float(np.mean(history[-50:]))}
+    )  # fmt: skip
+    save_checkpoint(out, ckpt)
     return ckpt
 
 
@@ -663,6 +723,15 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--shard", type=parse_shard, default=(0, 1), help="I/N: every N-th demo from I")
     c.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
     c.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    e = sub.add_parser("front-end", help="train only the visual front end to locate items")
+    e.add_argument("--demos", required=True, type=Path, nargs="+", help="DIR/<task_id>/demo_*")
+    e.add_argument("--from", dest="init_from", required=True, type=Path, help="a checkpoint")
+    e.add_argument("--out", required=True, type=Path)
+    e.add_argument("--steps", type=int, default=3000)
+    e.add_argument("--lr", type=float, default=1e-3)
+    e.add_argument("--batch-size", type=int, default=64)
+    e.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
+    e.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     v = sub.add_parser("serve", help="set a checkpoint's serving defaults (weights untouched)")
     v.add_argument("checkpoint", type=Path)
     v.add_argument("--head", choices=("tokens", "chunk"), help="the action head served")
@@ -692,6 +761,13 @@ def main(argv: list[str] | None = None) -> None:
         hide = None if args.hide_joints is None else args.hide_joints == "yes"
         ckpt = set_serving(args.checkpoint, args.reason, args.head, args.lam, hide)
         print(json.dumps(ckpt.meta.serve_choices, indent=2))
+        return
+    if args.command == "front-end":
+        cfg = TrainConfig(lr=args.lr, batch_size=args.batch_size, warmup_steps=100)
+        ckpt = pretrain_front_end(
+            args.demos, args.init_from, args.out, args.steps, cfg, args.cache_dir
+        )
+        print(json.dumps(ckpt.meta.training["stages"][-1], indent=2))
         return
     if args.command == "calibrate":
         spec = read_config(args.checkpoint)["encoder_spec"]

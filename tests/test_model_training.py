@@ -25,6 +25,7 @@ from model.train import (
     finetune,
     main,
     nll_by_lambda,
+    pretrain_front_end,
     prime,
     set_serving,
     training_set,
@@ -412,3 +413,26 @@ def test_the_aux_loss_reads_privileged_labels_where_demos_have_them(tmp_path: Pa
     assert parts["aux_cm"] == pytest.approx(float(expected), rel=1e-3)
     assert parts["slots_cm"] == 0.0  # a label file of 5 columns: no scene-item slots
     assert "aux_cm" not in chunk_only
+
+
+def test_the_front_end_learns_alone_to_locate_items(tmp_path: Path) -> None:
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
+    base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
+    with pytest.raises(ValueError, match="no privileged labels"):
+        pretrain_front_end([demos_dir], tmp_path / "base", tmp_path / "fe", 2, train_config())
+    width = base.config.aux_dim + 3 * base.config.aux_slots
+    for demo in sorted((demos_dir / "task-0").glob("demo_*.npz")):
+        labels = np.full((len(np.load(demo)["actions"]), width), 0.25, np.float32)
+        labels[:, -3:] = np.nan  # an item not in the scene: no loss
+        np.save(aux_labels_path(demo), labels)
+    cfg = train_config(lr=3e-2, warmup_steps=1, batch_size=8)
+    trained = pretrain_front_end(
+        [demos_dir], tmp_path / "base", tmp_path / "fe", 60, cfg, tmp_path / "cache", False
+    )
+    (stage,) = [s for s in trained.meta.training["stages"] if s["stage"] == "front-end"]
+    before, after = weights(tmp_path / "base"), weights(tmp_path / "fe")
+    assert stage["slots_cm_last_50"] < 5.0  # from tens of cm: it learned the positions
+    assert not torch.equal(before["front_end.encoders.0.keypoint_maps.weight"],
+                           after["front_end.encoders.0.keypoint_maps.weight"])  # fmt: skip
+    others = [k for k in before if not k.startswith(("front_end.", "slot_heads."))]
+    assert others and all(torch.equal(before[k], after[k]) for k in others)
