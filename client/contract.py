@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -187,6 +187,113 @@ def check_task_key(value: Any) -> str | None:
     if problem is not None:
         raise ObservationError(f"{schema.TASK}: {problem}")
     return task
+
+
+# The key sets the server accepts: canonical, openpi DROID and RICL's query_* keys.
+CANONICAL_STYLE, DROID_STYLE, RICL_STYLE = "canonical", "droid", "ricl"
+OBSERVATION_IMAGE_KEYS = {
+    CANONICAL_STYLE: schema.IMAGE_KEYS,
+    DROID_STYLE: (
+        "observation/exterior_image_1_left",
+        "observation/exterior_image_2_left",
+        "observation/wrist_image_left",
+    ),
+    RICL_STYLE: ("query_top_image", "query_right_image", "query_wrist_image"),
+}
+OBSERVATION_PROMPT_KEYS = {
+    CANONICAL_STYLE: schema.PROMPT,
+    DROID_STYLE: schema.PROMPT,
+    RICL_STYLE: "query_prompt",
+}
+# The key whose presence says which set an observation uses, in the order they are tried.
+OBSERVATION_MARKERS = {
+    RICL_STYLE: "query_state",
+    DROID_STYLE: "observation/joint_position",
+    CANONICAL_STYLE: schema.STATE,
+}
+
+
+class ObservationParts(TypedDict):
+    """A checked observation on the canonical names (the server's Observation fields)."""
+
+    top_image: np.ndarray
+    side_image: np.ndarray
+    wrist_image: np.ndarray
+    state: np.ndarray
+    prompt: str | None
+    task: str | None
+    style: str
+    warnings: tuple[str, ...]
+
+
+def check_observation(obs: Any, max_image_side: int = schema.MAX_IMAGE_SIDE) -> ObservationParts:
+    """Every check the server makes of one observation, in its order, with its messages.
+
+    The robot-side client runs it before sending, so a bad observation fails without a
+    round trip. Raises ObservationError.
+    """
+    if not isinstance(obs, dict):
+        raise ObservationError(f"an observation must be a msgpack map, got {type(obs).__name__}")
+    style = detect_style(obs)
+    warnings: list[str] = []
+    images = [
+        _observation_image(obs, style, camera, key, max_image_side, warnings)
+        for camera, key in zip(schema.CAMERAS, OBSERVATION_IMAGE_KEYS[style], strict=True)
+    ]
+    top, side, wrist = images
+    prompt_key = OBSERVATION_PROMPT_KEYS[style]
+    return ObservationParts(
+        top_image=top,
+        side_image=top if side is None else side,
+        wrist_image=wrist,
+        state=_observation_state(obs, style),
+        prompt=check_prompt(prompt_key, obs.get(prompt_key)),
+        task=check_task_key(obs.get(schema.TASK)),
+        style=style,
+        warnings=tuple(warnings),
+    )
+
+
+def detect_style(obs: dict[str, Any]) -> str:
+    """Which key set an observation uses (by its state key)."""
+    for style, marker in OBSERVATION_MARKERS.items():
+        if marker in obs:
+            return style
+    raise ObservationError(
+        "cannot tell which keys this observation uses: send 'observation/state' (8,) with "
+        "'observation/top_image', 'observation/side_image', 'observation/wrist_image'; or the "
+        "openpi DROID keys ('observation/joint_position', 'observation/gripper_position', "
+        "'observation/exterior_image_1_left', ...); or RICL's 'query_*' keys. "
+        f"Got keys: {sorted(map(str, obs))[:12]}"
+    )
+
+
+def _observation_image(
+    obs: dict[str, Any],
+    style: str,
+    camera: str,
+    key: str,
+    max_side: int,
+    warnings: list[str],
+) -> np.ndarray | None:
+    if key in obs:
+        return check_image(key, obs[key], max_side)
+    if style == DROID_STYLE and camera == "side":
+        # openpi's DROID client sends only one exterior camera: say so in the reply.
+        warnings.append(f"no '{key}': side camera filled with the top camera's image")
+        return None
+    raise ObservationError(f"missing key '{key}' ({camera} camera, HxWx3 uint8)")
+
+
+def _observation_state(obs: dict[str, Any], style: str) -> np.ndarray:
+    if style != DROID_STYLE:
+        key = OBSERVATION_MARKERS[style]
+        return check_vector(key, obs[key], schema.STATE_DIM)
+    joints = check_vector("observation/joint_position", obs["observation/joint_position"], 7)
+    if "observation/gripper_position" not in obs:
+        raise ObservationError("missing key 'observation/gripper_position' (shape (1,))")
+    gripper = check_vector("observation/gripper_position", obs["observation/gripper_position"], 1)
+    return np.concatenate([joints, gripper])
 
 
 def _optional_str(key: str, value: Any) -> str | None:

@@ -6,6 +6,10 @@
 Frames: on connect the server sends msgpack(metadata); then each binary
 msgpack(observation) gets one binary msgpack(result) back. A text frame is the
 server naming what is wrong with the observation: raised as ``ServerError``.
+Against ricl-serve (its metadata says so) every observation first gets the server's own
+check (client.contract, with the limits from the metadata frame): a bad one raises
+``ObservationRefused``, a ``ServerError`` whose ``detail`` is the message the server
+would send, and nothing is sent.
 A dropped connection is reopened (bounded retries with exponential backoff) and
 the observation sent again once. Decoded arrays are read-only: copy to modify.
 """
@@ -15,12 +19,14 @@ from __future__ import annotations
 import logging
 import time
 import urllib.parse
+from collections.abc import Callable
 from typing import Any
 
 import websockets.exceptions
 import websockets.sync.client
 
-from client import wire
+from client import schema, wire
+from client.contract import ObservationError, check_observation
 from client.errors import ServerError, ServerUnreachable
 
 logger = logging.getLogger(__name__)
@@ -28,6 +34,40 @@ logger = logging.getLogger(__name__)
 _NO_RETRY_STATUSES = {400, 401, 403, 404}
 _CLOSE_MESSAGE_TOO_BIG = 1009
 _MAX_BACKOFF_S = 5.0
+_RICL_SERVE = "ricl-serve"
+
+
+class ObservationRefused(ServerError, ObservationError):
+    """An observation the server would refuse, refused on the robot and never sent.
+
+    ``detail`` is the text frame the server would have answered; caught as a
+    ``ServerError`` (a text frame) or as the contract's ``ObservationError``.
+    """
+
+    def __init__(self, detail: str, url: str) -> None:
+        super().__init__(detail, context=f"observation for {url} (checked here, not sent)")
+
+
+def check_message(message: bytes, metadata: dict[str, Any]) -> str | None:
+    """What a ricl-serve server would answer about ``message`` as a text frame (the
+    checks of its ``answer``, with the limits from its metadata frame), or None when it
+    accepts it or the server is not ricl-serve (other openpi servers take other keys)."""
+    if metadata.get("server") != _RICL_SERVE:
+        return None
+    limits = metadata.get("limits")
+    limits = limits if isinstance(limits, dict) else {}
+    try:
+        obs = wire.unpackb(message, max_bytes=_limit(limits, "max_message_bytes"))
+        check_observation(obs, _limit(limits, "max_image_side") or schema.MAX_IMAGE_SIDE)
+    except (wire.WireError, ObservationError) as exc:
+        return str(exc)
+    return None
+
+
+def _limit(limits: dict[str, Any], name: str) -> int | None:
+    """A limit the server reports, or None (not reported, or not a positive int)."""
+    value = limits.get(name)
+    return value if isinstance(value, int) and not isinstance(value, bool) and value > 0 else None
 
 
 def websocket_url(url: str, port: int | None = None, task: str | None = None) -> str:
@@ -60,6 +100,7 @@ class WebsocketPolicy:
         retry_backoff_s: wait before the first retry; doubles each retry (at most 5 s).
         port: appended to ``url`` (as openpi's ``WebsocketClientPolicy(host, port)``).
         task: the task to run (adds ``?task=<id>`` to the URL).
+        sleep: waits out the retry backoff (``time.sleep``; tests pass a recorder).
     """
 
     def __init__(
@@ -72,6 +113,7 @@ class WebsocketPolicy:
         retry_backoff_s: float = 0.5,
         port: int | None = None,
         task: str | None = None,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         if connect_retries < 0:
             raise ValueError(f"connect_retries must be >= 0, got {connect_retries}")
@@ -81,6 +123,7 @@ class WebsocketPolicy:
         self.timeout_s = float(timeout_s)
         self.connect_retries = connect_retries
         self.retry_backoff_s = retry_backoff_s
+        self._sleep = sleep
         self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         self._conn: websockets.sync.client.ClientConnection | None = None
         self.metadata: dict[str, Any] = {}
@@ -91,8 +134,14 @@ class WebsocketPolicy:
     # -- the policy interface -------------------------------------------------------------
 
     def infer(self, obs: dict) -> dict:
-        """Send one observation, return the server's result (``actions``, ``server_timing``...)."""
+        """Send one observation, return the server's result (``actions``, ``server_timing``...).
+
+        Raises ``ObservationRefused`` (nothing sent) for one ricl-serve would refuse.
+        """
         message = wire.packb(obs)  # encoding errors are the caller's, before any I/O
+        refusal = check_message(message, self.metadata)
+        if refusal is not None:
+            raise ObservationRefused(refusal, self.url)
         start = time.perf_counter()
         try:
             reply = self._exchange(message)
@@ -156,7 +205,7 @@ class WebsocketPolicy:
         last_error: Exception | None = None
         for attempt in range(self.connect_retries + 1):
             if attempt:
-                time.sleep(min(self.retry_backoff_s * 2 ** (attempt - 1), _MAX_BACKOFF_S))
+                self._sleep(min(self.retry_backoff_s * 2 ** (attempt - 1), _MAX_BACKOFF_S))
             try:
                 self._conn, self.metadata = self._open()
                 return

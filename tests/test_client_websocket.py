@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import socket
 import threading
-import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -23,7 +22,8 @@ class FakeServer:
     """openpi frames: metadata, then obs -> {"actions", "echo_state"}; scripted misbehaviour.
 
     Observation keys steer it: ``bad`` -> a text frame; ``drop`` -> close the connection
-    without answering (only on the first connection); ``slow`` -> sleep that long first.
+    without answering (only on the first connection); ``hold`` -> answer only once the
+    test sets ``release`` (at most 30 s: a failing test must not hang).
     """
 
     def __init__(self, api_key: str | None = None, max_size: int | None = None) -> None:
@@ -31,6 +31,7 @@ class FakeServer:
         self.connections = 0
         self.headers: list = []  # websockets Headers (case-insensitive)
         self.paths: list[str] = []
+        self.release = threading.Event()
         self._server = websockets.sync.server.serve(
             self._handle,
             "127.0.0.1",
@@ -65,8 +66,8 @@ class FakeServer:
                 continue
             if "drop" in obs and number == 1:
                 return  # closes the connection without a reply
-            if "slow" in obs:
-                time.sleep(float(obs["slow"]))
+            if "hold" in obs:
+                self.release.wait(timeout=30)
             state = np.asarray(obs["observation/state"], dtype=np.float32)
             actions = np.tile(state, (15, 1))
             connection.send(wire.packb({"actions": actions, "connection": number}))
@@ -88,7 +89,7 @@ def make_policy() -> Iterator[Callable[..., WebsocketPolicy]]:
     opened: list[WebsocketPolicy] = []
 
     def make(url: str, **kwargs) -> WebsocketPolicy:  # type: ignore[no-untyped-def]
-        kwargs.setdefault("retry_backoff_s", 0.01)
+        kwargs.setdefault("sleep", lambda _seconds: None)  # no backoff waits in tests
         policy = WebsocketPolicy(url, **kwargs)
         opened.append(policy)
         return policy
@@ -166,10 +167,13 @@ def test_dropped_connection_is_reopened_and_observation_resent(
 def test_receive_timeout_raises_then_next_infer_reconnects(
     fake_server: FakeServer, make_policy
 ) -> None:
-    policy = make_policy(fake_server.url, timeout_s=0.2)
+    policy = make_policy(fake_server.url)
+    policy.timeout_s = 0.2  # the server holds this reply until the test releases it
     with pytest.raises(TimeoutError, match="no reply"):
-        policy.infer(_obs(slow=0.6))
-    # The late reply to the slow request must not be taken as the answer to this one.
+        policy.infer(_obs(hold=True))
+    policy.timeout_s = 30  # the reconnect and the next reply: generous, only against a hang
+    fake_server.release.set()  # the late reply goes to the closed first connection
+    # The late reply to the held request must not be taken as the answer to this one.
     result = policy.infer(_obs(0.7))
     np.testing.assert_allclose(result["actions"][0], 0.7)
     assert result["connection"] == 2
@@ -182,12 +186,23 @@ def _free_port() -> int:
 
 
 def test_unreachable_server_raises_after_bounded_retries() -> None:
-    port = _free_port()
-    started = time.perf_counter()
+    url = f"ws://127.0.0.1:{_free_port()}"
+    sleeps: list[float] = []
     with pytest.raises(ServerUnreachable, match="after 3 attempts"):
-        WebsocketPolicy(f"ws://127.0.0.1:{port}", connect_retries=2, retry_backoff_s=0.05)
-    # Backoff 0.05 + 0.1 s: bounded, not forever.
-    assert 0.1 < time.perf_counter() - started < 5
+        WebsocketPolicy(url, connect_retries=2, retry_backoff_s=0.05, sleep=sleeps.append)
+    assert sleeps == [0.05, 0.1]  # bounded, doubling: not forever
+
+
+def test_backoff_doubles_up_to_five_seconds() -> None:
+    sleeps: list[float] = []
+    with pytest.raises(ServerUnreachable, match="after 6 attempts"):
+        WebsocketPolicy(
+            f"ws://127.0.0.1:{_free_port()}",
+            connect_retries=5,
+            retry_backoff_s=1,
+            sleep=sleeps.append,
+        )
+    assert sleeps == [1, 2, 4, 5, 5]
 
 
 def test_server_going_away_for_good_raises_connection_error(make_policy) -> None:
@@ -215,7 +230,7 @@ def test_close_is_idempotent_and_context_manager_closes(fake_server: FakeServer)
 def test_oversized_observation_is_a_clear_error_not_a_retry_loop() -> None:
     server = FakeServer(max_size=1000)
     try:
-        with WebsocketPolicy(server.url, retry_backoff_s=0.01) as policy:
+        with WebsocketPolicy(server.url, sleep=lambda _seconds: None) as policy:
             with pytest.raises(ServerError, match="too large"):
                 policy.infer(_obs(image=np.zeros((64, 64, 3), np.uint8)))
             assert server.connections == 1
