@@ -4,6 +4,10 @@
     rest.put_task("stack-cubes", prompt="stack the red cube on the blue cube")
     rest.upload_demos("stack-cubes", demo_paths("demos/stack-cubes"))
 
+Demos are checked here before they go up, against the limits the server reports in
+``GET /v1/info`` (read once per client), so an operator's raised or lowered
+RICL_MAX_DEMO_STEPS / RICL_MAX_IMAGE_SIDE holds on the client too.
+
 Every non-2xx answer raises ``ServerError`` carrying the server's ``detail`` and the
 HTTP status; a server that cannot be reached raises ``ServerUnreachable``.
 """
@@ -21,7 +25,8 @@ import httpx
 from tqdm import tqdm
 
 from client import wire
-from client.demos import DemoFormatError, check_task_id, load_demo, validate_demo
+from client.contract import DEFAULT_LIMITS, DemoLimits
+from client.demos import DemoFormatError, _load_npz, check_task_id, validate_demo
 from client.errors import ServerError, ServerUnreachable
 from client.schema import is_demo_id
 
@@ -47,10 +52,13 @@ class RestClient:
         transport: httpx.BaseTransport | None = None,
         upload_retries: int = UPLOAD_RETRIES,
         sleep: Callable[[float], None] = time.sleep,
+        demo_limits: DemoLimits | None = None,
     ) -> None:
+        """``demo_limits``: check demos against these instead of asking the server."""
         self.base_url = base_url.rstrip("/")
         self.upload_retries = upload_retries
         self._sleep = sleep
+        self._demo_limits = demo_limits
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else {}
         self._http = httpx.Client(
             base_url=self.base_url, headers=headers, timeout=timeout_s, transport=transport
@@ -74,6 +82,20 @@ class RestClient:
 
     def info(self) -> dict[str, Any]:
         return self._request("GET", "/v1/info").json()
+
+    def demo_limits(self) -> DemoLimits:
+        """The server's demo limits (``limits`` of ``GET /v1/info``), read once and cached;
+        the defaults for each the server does not report (no /v1/info: 404, or no such key).
+        """
+        if self._demo_limits is None:
+            try:
+                reported = self.info().get("limits")
+            except ServerError as exc:
+                if exc.status != 404:
+                    raise
+                reported = None
+            self._demo_limits = limits_from_info(reported)
+        return self._demo_limits
 
     # -- tasks ----------------------------------------------------------------------------
 
@@ -107,18 +129,19 @@ class RestClient:
     def upload_demo(self, task_id: str, demo: DemoSource) -> dict[str, Any]:
         """Add one demo: a dict of arrays (sent as msgpack) or a path to a ``.npz`` (sent as is).
 
-        The demo is validated here first (the server's own check), so mistakes fail before
-        any upload. The upload carries a fresh Idempotency-Key, reused when the answer is
-        lost (connection dropped, timeout) or the server is busy (503): the retry gets the
-        demo the first try stored, never a second copy. Returns the server's answer
-        (``demo_id``, ``steps``, ...).
+        The demo is validated here first (the server's own check, against the server's
+        limits: see ``demo_limits``), so mistakes fail before any upload. The upload carries
+        a fresh Idempotency-Key, reused when the answer is lost (connection dropped,
+        timeout) or the server is busy (503): the retry gets the demo the first try stored,
+        never a second copy. Returns the server's answer (``demo_id``, ``steps``, ...).
         """
+        limits = self.demo_limits()
         if isinstance(demo, str | os.PathLike):
             path = Path(demo)
-            load_demo(path)  # raises DemoFormatError naming what is wrong
+            validate_demo(_load_npz(path), str(path), limits)  # DemoFormatError: what is wrong
             content, content_type = path.read_bytes(), NPZ
         else:
-            content, content_type = wire.packb(validate_demo(demo)), MSGPACK
+            content, content_type = wire.packb(validate_demo(demo, limits=limits)), MSGPACK
         headers = {"Content-Type": content_type, IDEMPOTENCY_KEY: uuid.uuid4().hex}
         path = f"{_task_path(task_id)}/demos"
         for attempt in range(self.upload_retries + 1):
@@ -197,6 +220,21 @@ class RestClient:
                 retry_after=response.headers.get("Retry-After"),
             )
         return response
+
+
+def limits_from_info(reported: object) -> DemoLimits:
+    """DemoLimits from /v1/info's ``limits`` map; a limit it lacks keeps its default."""
+    reported = reported if isinstance(reported, Mapping) else {}
+    return DemoLimits(
+        max_steps=_positive_int(reported.get("max_demo_steps"), DEFAULT_LIMITS.max_steps),
+        max_image_side=_positive_int(reported.get("max_image_side"), DEFAULT_LIMITS.max_image_side),
+    )
+
+
+def _positive_int(value: object, default: int) -> int:
+    if isinstance(value, int) and not isinstance(value, bool) and value > 0:
+        return value
+    return default
 
 
 def _task_path(task_id: str) -> str:

@@ -172,12 +172,13 @@ def test_upload_dict_as_msgpack_and_npz_as_raw_bytes(
     assert [d["demo_id"] for d in rest.list_demos("t")] == ["demo-000002"]
 
 
-def test_bad_demo_refused_before_any_request(rest: RestClient, api: FakeApi) -> None:
+def test_bad_demo_refused_before_any_upload(rest: RestClient, api: FakeApi) -> None:
     demo = tiny_demo()
     demo[schema.STATE] = demo[schema.STATE][:, :7]
     with pytest.raises(DemoFormatError, match=r"observation/state must have shape \(T, 8\)"):
         rest.upload_demo("t", demo)
-    assert api.requests == []
+    # Only the server's limits were asked for (GET /v1/info), nothing went up.
+    assert [(r.method, r.url.path) for r in api.requests] == [("GET", "/v1/info")]
 
 
 def test_upload_demos_reports_which_demo_failed(rest: RestClient, api: FakeApi) -> None:
