@@ -612,17 +612,21 @@ def set_serving(
 # --- command line ------------------------------------------------------------------
 
 
-def _add_train_args(p: argparse.ArgumentParser, epochs: float, lr: float, warmup: int) -> None:
-    defaults = TrainConfig()
+# The command line's defaults: TrainConfig's, with each subcommand's schedule.
+PRIME_DEFAULTS = TrainConfig(epochs=10.0, lr=3e-4, warmup_steps=300)
+FINETUNE_DEFAULTS = TrainConfig(epochs=20.0, lr=1e-4, warmup_steps=50)
+
+
+def _add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig) -> None:
     p.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
-    p.add_argument("--epochs", type=float, default=epochs)
+    p.add_argument("--epochs", type=float, default=defaults.epochs)
     p.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    p.add_argument("--lr", type=float, default=lr)
-    p.add_argument("--warmup", type=int, default=warmup)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lr", type=float, default=defaults.lr)
+    p.add_argument("--warmup", type=int, default=defaults.warmup_steps)
+    p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every)
-    p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--heads", choices=HEADS, default="both", help="which heads to train")
+    p.add_argument("--max-steps", type=int, default=defaults.max_steps)
+    p.add_argument("--heads", choices=HEADS, default=defaults.heads, help="which heads to train")
     p.add_argument("--chunk-loss-weight", type=float, default=defaults.chunk_loss_weight)
     p.add_argument(
         "--aux-loss-weight",
@@ -633,15 +637,15 @@ def _add_train_args(p: argparse.ArgumentParser, epochs: float, lr: float, warmup
     p.add_argument(
         "--wrong-prompt",
         type=float,
-        default=0.0,
+        default=defaults.wrong_prompt,
         help="chance per context that every group gets another task's prompt",
     )
-    p.add_argument("--unrelated-neighbours", type=float, default=0.0,
+    p.add_argument("--unrelated-neighbours", type=float, default=defaults.unrelated_neighbours,
                    help="chance per context that the neighbours come from other tasks")  # fmt: skip
     p.add_argument("--state-dropout", type=float, default=defaults.state_dropout,
                    help="chance per context of hiding the query joint positions")  # fmt: skip
     p.add_argument("--no-shift", action="store_true", help="no random-shift augmentation")
-    p.add_argument("--refresh-every", type=int, default=0,
+    p.add_argument("--refresh-every", type=int, default=defaults.refresh_every,
                    help="steps between neighbour-feature refreshes (0: each epoch)")  # fmt: skip
     p.add_argument("--pool-size", type=int, default=defaults.pool_size,
                    help="demos per training retrieval pool (0: the whole task)")  # fmt: skip
@@ -710,11 +714,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--n-heads", type=int, default=RiclConfig.n_heads)
     p.add_argument("--fast-scale", type=float, default=10.0)
     p.add_argument("--fast-vocab", type=int, default=1024)
-    _add_train_args(p, epochs=10.0, lr=3e-4, warmup=300)
+    _add_train_args(p, PRIME_DEFAULTS)
     f = sub.add_parser("finetune", help="finetune a checkpoint on one task's demos")
     f.add_argument("--task-demos", required=True, type=Path, help="DIR with task.json + demos")
     f.add_argument("--from", dest="from_checkpoint", required=True, type=Path)
-    _add_train_args(f, epochs=20.0, lr=1e-4, warmup=50)
+    _add_train_args(f, FINETUNE_DEFAULTS)
     c = sub.add_parser("features", help="fill the demo caches (no training)")
     c.add_argument("--demos", required=True, type=Path, nargs="+", help="DIR/<task_id>/...")
     c.add_argument("--encoder", default="efficientnet-lite0@160",

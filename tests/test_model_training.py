@@ -19,7 +19,11 @@ from model.dataset import Augment
 from model.inference import Predictor
 from model.model import RiclConfig
 from model.train import (
+    FINETUNE_DEFAULTS,
+    PRIME_DEFAULTS,
     TrainConfig,
+    _parser,
+    _train_config,
     calibrate,
     compute_loss,
     finetune,
@@ -436,3 +440,15 @@ def test_the_front_end_learns_alone_to_locate_items(tmp_path: Path) -> None:
                            after["front_end.encoders.0.keypoint_maps.weight"])  # fmt: skip
     others = [k for k in before if not k.startswith(("front_end.", "slot_heads."))]
     assert others and all(torch.equal(before[k], after[k]) for k in others)
+
+
+def test_the_command_line_defaults_are_the_config_dataclass() -> None:
+    parser = _parser()
+    runs = {
+        "prime": (["prime", "--demos", "d", "--out", "o"], PRIME_DEFAULTS),
+        "finetune": (["finetune", "--task-demos", "d", "--from", "c", "--out", "o"],
+                     FINETUNE_DEFAULTS),
+    }  # fmt: skip
+    for argv, defaults in runs.values():
+        assert _train_config(parser.parse_args(argv)) == defaults
+    assert PRIME_DEFAULTS.epochs != FINETUNE_DEFAULTS.epochs  # and epochs is read
