@@ -4,7 +4,11 @@
     python -m model.train finetune --task-demos DIR/<task> --from CKPT --out CKPT_FT
     python -m model.train features --demos DIR          # fill the caches only
     python -m model.train calibrate CKPT --demos DIR    # the serving lambda, by NLL
-    python -m model.train serve CKPT --head chunk       # serving defaults, weights untouched
+    python -m model.train serve CKPT --head chunk --reason WHY   # serving defaults
+    python -m model.train front-end --demos DIR --from CKPT --out CKPT_FE
+
+This module is the library (prime, finetune, calibrate, pretrain_front_end, ...);
+model/train_cli.py is the command line, its defaults TrainConfig's.
 
 Every step of every demo is a query; its neighbours are the nearest steps of the
 other demos of its task (model.data). ``--base`` trains the base VLA: the same
@@ -18,9 +22,7 @@ and step in OUT.train/state.pt) and reproduces an uninterrupted run.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
 import shutil
 import time
@@ -37,7 +39,6 @@ from model.checkpoint import (
     Checkpoint,
     CheckpointMeta,
     load_checkpoint,
-    read_config,
     save_checkpoint,
 )
 from model.data import DemoRecord, load_demos, step_chunks, training_neighbours
@@ -609,232 +610,7 @@ def set_serving(
     return ckpt
 
 
-# --- command line ------------------------------------------------------------------
+if __name__ == "__main__":  # the command line is model/train_cli.py
+    from model.train_cli import main
 
-
-# The command line's defaults: TrainConfig's, with each subcommand's schedule.
-PRIME_DEFAULTS = TrainConfig(epochs=10.0, lr=3e-4, warmup_steps=300)
-FINETUNE_DEFAULTS = TrainConfig(epochs=20.0, lr=1e-4, warmup_steps=50)
-
-
-def _add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig) -> None:
-    p.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
-    p.add_argument("--epochs", type=float, default=defaults.epochs)
-    p.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    p.add_argument("--lr", type=float, default=defaults.lr)
-    p.add_argument("--warmup", type=int, default=defaults.warmup_steps)
-    p.add_argument("--seed", type=int, default=defaults.seed)
-    p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every)
-    p.add_argument("--max-steps", type=int, default=defaults.max_steps)
-    p.add_argument("--heads", choices=HEADS, default=defaults.heads, help="which heads to train")
-    p.add_argument("--chunk-loss-weight", type=float, default=defaults.chunk_loss_weight)
-    p.add_argument(
-        "--aux-loss-weight",
-        type=float,
-        default=defaults.aux_loss_weight,
-        help="weight of the privileged aux targets (demos with .aux.npy files)",
-    )
-    p.add_argument(
-        "--wrong-prompt",
-        type=float,
-        default=defaults.wrong_prompt,
-        help="chance per context that every group gets another task's prompt",
-    )
-    p.add_argument("--unrelated-neighbours", type=float, default=defaults.unrelated_neighbours,
-                   help="chance per context that the neighbours come from other tasks")  # fmt: skip
-    p.add_argument("--state-dropout", type=float, default=defaults.state_dropout,
-                   help="chance per context of hiding the query joint positions")  # fmt: skip
-    p.add_argument("--no-shift", action="store_true", help="no random-shift augmentation")
-    p.add_argument("--refresh-every", type=int, default=defaults.refresh_every,
-                   help="steps between neighbour-feature refreshes (0: each epoch)")  # fmt: skip
-    p.add_argument("--pool-size", type=int, default=defaults.pool_size,
-                   help="demos per training retrieval pool (0: the whole task)")  # fmt: skip
-    p.add_argument("--fp32", action="store_true", help="no bfloat16 autocast")
-    p.add_argument(
-        "--cache-dir",
-        type=Path,
-        default=DEFAULT_CACHE_DIR,
-        help="cache of small images and retrieval embeddings (keyed by demo file hash)",
-    )
-    p.add_argument("--resume", action="store_true", help="continue from OUT's last checkpoint")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-
-
-def _train_config(args: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        warmup_steps=args.warmup,
-        seed=args.seed,
-        checkpoint_every=args.checkpoint_every,
-        max_steps=args.max_steps,
-        heads=args.heads,
-        chunk_loss_weight=args.chunk_loss_weight,
-        aux_loss_weight=args.aux_loss_weight,
-        wrong_prompt=args.wrong_prompt,
-        unrelated_neighbours=args.unrelated_neighbours,
-        state_dropout=args.state_dropout,
-        shift=not args.no_shift,
-        refresh_every=args.refresh_every,
-        pool_size=args.pool_size or None,
-        bf16=not args.fp32,
-    )
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    index, sep, count = text.partition("/")
-    try:
-        shard = int(index), int(count)
-    except ValueError:
-        shard = (-1, 0)
-    if not sep or not 0 <= shard[0] < shard[1]:
-        raise argparse.ArgumentTypeError(f"--shard takes I/N with 0 <= I < N, got {text!r}")
-    return shard
-
-
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m model.train",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("prime", help="train a RICL-VLA (or --base VLA) on priming demos")
-    p.add_argument("--demos", required=True, type=Path, nargs="+", help="DIR/<task_id>/demo_*.npz")
-    p.add_argument("--base", action="store_true", help="the base VLA: no retrieved groups")
-    p.add_argument("--init-from", type=Path, help="start from this checkpoint's weights")
-    p.add_argument("--no-interpolation", action="store_true", help="ablate the layer")
-    p.add_argument("--encoder", default="efficientnet-lite0@160", help="retrieval encoder spec")
-    p.add_argument("--prompt-encoder", choices=["minilm", "learned"], default="minilm")
-    p.add_argument("--num-neighbours", type=int, default=4)
-    p.add_argument("--image-size", type=int, default=RiclConfig.image_size)
-    p.add_argument("--d-model", type=int, default=RiclConfig.d_model)
-    p.add_argument("--n-layers", type=int, default=RiclConfig.n_layers)
-    p.add_argument("--n-heads", type=int, default=RiclConfig.n_heads)
-    p.add_argument("--fast-scale", type=float, default=10.0)
-    p.add_argument("--fast-vocab", type=int, default=1024)
-    _add_train_args(p, PRIME_DEFAULTS)
-    f = sub.add_parser("finetune", help="finetune a checkpoint on one task's demos")
-    f.add_argument("--task-demos", required=True, type=Path, help="DIR with task.json + demos")
-    f.add_argument("--from", dest="from_checkpoint", required=True, type=Path)
-    _add_train_args(f, FINETUNE_DEFAULTS)
-    c = sub.add_parser("features", help="fill the demo caches (no training)")
-    c.add_argument("--demos", required=True, type=Path, nargs="+", help="DIR/<task_id>/...")
-    c.add_argument("--encoder", default="efficientnet-lite0@160",
-                   help="retrieval encoder spec; 'none': the small images only")  # fmt: skip
-    c.add_argument("--image-size", type=int, default=RiclConfig.image_size)
-    c.add_argument("--shard", type=parse_shard, default=(0, 1), help="I/N: every N-th demo from I")
-    c.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
-    c.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    e = sub.add_parser("front-end", help="train only the visual front end to locate items")
-    e.add_argument("--demos", required=True, type=Path, nargs="+", help="DIR/<task_id>/demo_*")
-    e.add_argument("--from", dest="init_from", required=True, type=Path, help="a checkpoint")
-    e.add_argument("--out", required=True, type=Path)
-    e.add_argument("--steps", type=int, default=3000)
-    e.add_argument("--lr", type=float, default=1e-3)
-    e.add_argument("--batch-size", type=int, default=64)
-    e.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
-    e.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    v = sub.add_parser("serve", help="set a checkpoint's serving defaults (weights untouched)")
-    v.add_argument("checkpoint", type=Path)
-    v.add_argument("--head", choices=("tokens", "chunk"), help="the action head served")
-    v.add_argument("--lambda", dest="lam", type=float, help="the interpolation lambda served")
-    v.add_argument("--hide-joints", choices=("yes", "no"),
-                   help="serve with the query joints hidden (state dropout)")  # fmt: skip
-    v.add_argument("--reason", required=True,
-                   help="how the values were chosen (recorded in the checkpoint)")  # fmt: skip
-    k = sub.add_parser("calibrate", help="set the interpolation layer's serving lambda")
-    k.add_argument("checkpoint", type=Path)
-    k.add_argument("--demos", required=True, type=Path, help="DIR/<task_id>/demo_*.npz")
-    k.add_argument("--queries", type=int, default=320, help="steps sampled as queries")
-    k.add_argument("--lambdas", type=float, nargs="+", default=list(LAMBDA_GRID))
-    k.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
-    k.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> None:
-    args = _parser().parse_args(argv)
-    if getattr(args, "threads", None):  # serve has no --threads
-        torch.set_num_threads(args.threads)
-
-    from model.encoders import make_encoder
-
-    if args.command == "serve":
-        hide = None if args.hide_joints is None else args.hide_joints == "yes"
-        ckpt = set_serving(args.checkpoint, args.reason, args.head, args.lam, hide)
-        print(json.dumps(ckpt.meta.serve_choices, indent=2))
-        return
-    if args.command == "front-end":
-        cfg = TrainConfig(lr=args.lr, batch_size=args.batch_size, warmup_steps=100)
-        ckpt = pretrain_front_end(
-            args.demos, args.init_from, args.out, args.steps, cfg, args.cache_dir
-        )
-        print(json.dumps(ckpt.meta.training["stages"][-1], indent=2))
-        return
-    if args.command == "calibrate":
-        spec = read_config(args.checkpoint)["encoder_spec"]
-        ckpt = calibrate(
-            args.checkpoint,
-            args.demos,
-            make_encoder(spec),
-            queries=args.queries,
-            lambdas=tuple(args.lambdas),
-            cache_dir=args.cache_dir,
-        )
-        print(json.dumps(ckpt.meta.training["calibrations"][-1], indent=2))
-        return
-    if args.command == "features":
-        encoder = None if args.encoder == "none" else make_encoder(args.encoder)
-        demos = load_demos(args.demos, encoder, args.image_size, args.cache_dir, args.shard)
-        print(json.dumps({"demos": len(demos), "steps": sum(d.length for d in demos)}))
-        return
-    if args.command == "prime":
-        config = RiclConfig(
-            num_neighbours=0 if args.base else args.num_neighbours,
-            interpolation=not (args.base or args.no_interpolation),
-            prompt_encoder=args.prompt_encoder,
-            image_size=args.image_size,
-            d_model=args.d_model,
-            n_layers=args.n_layers,
-            n_heads=args.n_heads,
-        )
-        ckpt = prime(
-            args.demos,
-            args.out,
-            make_encoder(args.encoder),
-            args.encoder,
-            config,
-            _train_config(args),
-            init_from=args.init_from,
-            fast_scale=args.fast_scale,
-            fast_vocab=args.fast_vocab,
-            cache_dir=args.cache_dir,
-            resume=args.resume,
-        )
-    else:
-        spec = read_config(args.from_checkpoint)["encoder_spec"]
-        ckpt = finetune(
-            args.task_demos,
-            args.from_checkpoint,
-            args.out,
-            make_encoder(spec),
-            _train_config(args),
-            cache_dir=args.cache_dir,
-            resume=args.resume,
-        )
-    print(
-        json.dumps(
-            {
-                "checkpoint": str(args.out),
-                "parameters": ckpt.model.num_parameters(),
-                **{k: ckpt.meta.training.get(k) for k in ("step", "last_50", "steps_per_s")},
-            },
-            indent=2,
-        )
-    )
-
-
-if __name__ == "__main__":
     main()

@@ -19,21 +19,17 @@ from model.dataset import Augment
 from model.inference import Predictor
 from model.model import RiclConfig
 from model.train import (
-    FINETUNE_DEFAULTS,
-    PRIME_DEFAULTS,
     TrainConfig,
-    _parser,
-    _train_config,
     calibrate,
     compute_loss,
     finetune,
-    main,
     nll_by_lambda,
     pretrain_front_end,
     prime,
     set_serving,
     training_set,
 )
+from model.train_cli import FINETUNE_DEFAULTS, PRIME_DEFAULTS, _parser, _train_config, main
 from retrieval_store.demo import action_chunk
 
 SIDE = 16  # the front end's input in these tests
