@@ -312,11 +312,14 @@ class RiclTransformer(nn.Module):
         x, features = self._embed(ctx)
         hidden = self._run(x, self.attention_mask(query_len, x.device))[:, -query_len:]
         bos = hidden[:, 0]
-        slots = torch.stack(
-            [head(features[:, c].float()) for c, head in enumerate(self.slot_heads)], dim=1
-        ).view(len(bos), len(self.slot_heads), -1, 3)
         logits, chunk = self.logits_of(hidden).float(), self.chunk_of(bos)
-        return logits, chunk, self.aux_head(bos).float(), slots.float()
+        return logits, chunk, self.aux_head(bos).float(), self.locate_items(features)
+
+    def locate_items(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, cameras, feature_dim) front-end features -> (B, cameras, aux_slots, 3): each
+        camera's slot head's scene-item positions (training only)."""
+        slots = [head(features[:, c].float()) for c, head in enumerate(self.slot_heads)]
+        return torch.stack(slots, dim=1).view(len(features), len(self.slot_heads), -1, 3).float()
 
     @torch.no_grad()
     def predict_chunk(self, ctx: Context) -> torch.Tensor:

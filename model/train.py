@@ -113,14 +113,24 @@ def compute_loss(
         loss = loss + cfg.chunk_loss_weight * chunk_loss
         parts["chunk_l1"] = float(chunk_loss.detach())
     if cfg.aux_loss_weight > 0 and batch.aux is not None and bool(batch.has_aux.any()):
-        task_dims = mc.aux_dim
-        task_loss = masked_mse(aux, batch.aux[:, :task_dims])
-        targets = batch.aux[:, task_dims:].view(len(aux), 1, -1, 3).expand_as(slots)
-        slot_loss = masked_mse(slots, targets)
-        loss = loss + cfg.aux_loss_weight * (task_loss + slot_loss)
-        parts["aux_cm"] = float(100 * task_loss.detach().sqrt() / AUX_SCALE)
-        parts["slots_cm"] = float(100 * slot_loss.detach().sqrt() / AUX_SCALE)
+        task_loss = masked_mse(aux, batch.aux[:, : mc.aux_dim])
+        slots_loss = slot_loss(slots, batch.aux, mc.aux_dim)
+        loss = loss + cfg.aux_loss_weight * (task_loss + slots_loss)
+        parts["aux_cm"] = rms_cm(task_loss)
+        parts["slots_cm"] = rms_cm(slots_loss)
     return loss, parts
+
+
+def slot_loss(slots: torch.Tensor, aux: torch.Tensor, task_dims: int) -> torch.Tensor:
+    """masked_mse of every camera's (B, cameras, slots, 3) item positions against the aux
+    labels' slot columns (those after the task's ``task_dims``)."""
+    targets = aux[:, task_dims:].view(len(aux), 1, -1, 3).expand_as(slots)
+    return masked_mse(slots, targets)
+
+
+def rms_cm(mse: torch.Tensor) -> float:
+    """A masked_mse (decimetres squared) as an RMS error in centimetres."""
+    return float(100 * mse.detach().sqrt() / AUX_SCALE)
 
 
 def masked_mse(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -566,16 +576,12 @@ def pretrain_front_end(
             images = random_shift(images, torch.Generator().manual_seed(cfg.seed + step))
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             features = model.front_end(images)
-        slots = torch.stack(
-            [head(features[:, c].float()) for c, head in enumerate(model.slot_heads)], dim=1
-        ).view(len(rows), len(model.slot_heads), -1, 3)
-        targets = torch.from_numpy(data.aux[rows][:, task_dims:]).view(len(rows), 1, -1, 3)
-        loss = masked_mse(slots, targets.expand_as(slots))
+        loss = slot_loss(model.locate_items(features), torch.from_numpy(data.aux[rows]), task_dims)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         optimizer.step()
-        history.append(float(100 * loss.detach().sqrt() / AUX_SCALE))
+        history.append(rms_cm(loss))
         bar.set_postfix(slots_cm=f"{np.mean(history[-50:]):.2f}")
     model.eval()
     ckpt.meta.training.setdefault("stages", []).append(
