@@ -89,6 +89,21 @@ def robot(
                 time.sleep(max(0.0, tick - time.perf_counter()))
 
 
+def load_stats(logs: list[RobotLog], seconds: float) -> dict:
+    """Queries, throughput, latency percentiles, batch sizes and errors of the robots' logs."""
+    latencies = np.concatenate([log.latency_ms for log in logs])
+    batches = np.concatenate([log.batch_size for log in logs])
+    return {
+        "queries": len(latencies),
+        "throughput_qps": len(latencies) / seconds,
+        "p50_ms": float(np.percentile(latencies, 50)) if len(latencies) else None,
+        "p99_ms": float(np.percentile(latencies, 99)) if len(latencies) else None,
+        "mean_batch": float(batches.mean()) if len(batches) else None,
+        "errors": sum(len(log.errors) for log in logs),
+        "first_errors": [e for log in logs for e in log.errors][:5],
+    }
+
+
 def run_load(url: str, pid: int, robots: int, hz: float | None, seconds: float) -> dict:
     logs = [RobotLog() for _ in range(robots)]
     start = time.perf_counter()
@@ -100,19 +115,11 @@ def run_load(url: str, pid: int, robots: int, hz: float | None, seconds: float) 
     for thread in threads:
         thread.start()
     memory = sample_memory(pid, threads, start)
-    latencies = np.concatenate([log.latency_ms for log in logs])
-    batches = np.concatenate([log.batch_size for log in logs])
     return {
         "robots": robots,
         "hz": hz,
         "seconds": seconds,
-        "queries": len(latencies),
-        "throughput_qps": len(latencies) / seconds,
-        "p50_ms": float(np.percentile(latencies, 50)) if len(latencies) else None,
-        "p99_ms": float(np.percentile(latencies, 99)) if len(latencies) else None,
-        "mean_batch": float(batches.mean()) if len(batches) else None,
-        "errors": sum(len(log.errors) for log in logs),
-        "first_errors": [e for log in logs for e in log.errors][:5],
+        **load_stats(logs, seconds),
         "memory_mb": memory,
         "timeline": [
             (t, ms) for log in logs for t, ms in zip(log.sent_at, log.latency_ms, strict=True)

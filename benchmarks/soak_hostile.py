@@ -19,6 +19,7 @@ import msgpack
 import numpy as np
 from soak import (
     RobotLog,
+    load_stats,
     parse_server_args,
     robot,
     sample_memory,
@@ -100,19 +101,12 @@ def run(url: str, pid: int, robots: int, hz: float, seconds: float) -> dict:
     for thread in threads:
         thread.start()
     memory = sample_memory(pid, threads, start)
-    latencies = np.concatenate([log.latency_ms for log in logs])
     return {
         "robots": robots - 1,
         "hostile_robots": 1,
         "hz": hz,
         "seconds": seconds,
-        "queries": len(latencies),
-        "throughput_qps": len(latencies) / seconds,
-        "p50_ms": float(np.percentile(latencies, 50)) if len(latencies) else None,
-        "p99_ms": float(np.percentile(latencies, 99)) if len(latencies) else None,
-        "mean_batch": float(np.mean(np.concatenate([log.batch_size for log in logs]))),
-        "errors": sum(len(log.errors) for log in logs),
-        "first_errors": [e for log in logs for e in log.errors][:5],
+        **load_stats(logs, seconds),
         "hostile_frames": sum(replies.values()),
         "hostile_replies": dict(sorted(replies.items())),
         "memory_mb": memory,
