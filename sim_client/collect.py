@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from client.demos import aux_labels_path, demo_paths, save_demo, write_task_file
 from sim_client import tasks as task_lib
+from sim_client.env import HOME_NOISE
 from sim_client.episode import make_env, run_expert_episode
 
 MAX_ATTEMPTS_FACTOR = 2  # try at most this many episodes per wanted demo
@@ -47,14 +48,20 @@ _ENVS: dict[str, object] = {}  # one env per task in each worker process
 
 
 def _collect_episode(
-    task_name: str, seed: int, episode: int, out_dir: str, noise: float = 0.0
+    task_name: str,
+    seed: int,
+    episode: int,
+    out_dir: str,
+    noise: float = 0.0,
+    home_noise: float = HOME_NOISE,
 ) -> EpisodeOutcome:
     """Worker: run one expert episode and stage its demo file if it succeeded."""
     start = time.perf_counter()
     task = task_lib.get_task(task_name)
-    env = _ENVS.get(task_name)
+    key = f"{task_name}@{home_noise}"
+    env = _ENVS.get(key)
     if env is None:
-        env = _ENVS[task_name] = make_env(task, render=True)
+        env = _ENVS[key] = make_env(task, render=True, home_noise=home_noise)
     result = run_expert_episode(env, task, seed, episode, record=True, action_noise=noise)  # type: ignore[arg-type]
     path = None
     if result.success:
@@ -91,11 +98,13 @@ def collect_task(
     seed: int = 0,
     pool: ProcessPoolExecutor | None = None,
     noise: float = 0.0,
+    home_noise: float = HOME_NOISE,
 ) -> list[Path]:
     """Collect `demos` successful expert demos of `task` into OUT/<task>/.
 
     ``noise`` > 0: the arm executes the expert's joint velocities plus correlated noise
-    of that std (rad/s, DART-style) while the demo records the expert's own actions."""
+    of that std (rad/s, DART-style) while the demo records the expert's own actions.
+    ``home_noise``: the spread (rad per joint) of the arm's start pose around home."""
     task_dir = out / task.name
     task_dir.mkdir(parents=True, exist_ok=True)
     _remove_old_demos(task_dir)
@@ -110,7 +119,7 @@ def collect_task(
                 raise RuntimeError(f"{task.name}: the expert failed too often ({outcomes})")
             batch = range(next_episode, next_episode + missing)
             next_episode += missing
-            args = [(task.name, seed, i, str(task_dir), noise) for i in batch]
+            args = [(task.name, seed, i, str(task_dir), noise, home_noise) for i in batch]
             if pool is None:
                 results = (_collect_episode(*a) for a in args)
             else:
@@ -130,16 +139,19 @@ def collect_task(
     for extra in task_dir.glob(f"{STAGING_PREFIX}*.npz"):
         extra.unlink()
         aux_labels_path(extra).unlink(missing_ok=True)
-    _write_manifest(task_dir, task, seed, outcomes, kept, noise)
+    _write_manifest(task_dir, task, seed, outcomes, kept, noise, home_noise)
     return paths
 
 
-def _write_manifest(task_dir: Path, task, seed: int, outcomes, kept, noise: float) -> None:
+def _write_manifest(
+    task_dir: Path, task, seed: int, outcomes, kept, noise: float, home_noise: float
+) -> None:
     """collect.json: how the demos were made (seed, episode indices, expert failures)."""
     manifest = {
         "task": task.name,
         "seed": seed,
         "action_noise": noise,
+        "home_noise": home_noise,
         "demos": [
             {"file": f"demo_{k:04d}.npz", "episode": o.episode, "steps": o.steps}
             for k, o in enumerate(kept)
@@ -186,6 +198,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="std (rad/s) of correlated noise added to the executed joint velocities; "
         "the demos keep the expert's actions (DART-style recovery data)",
     )
+    p.add_argument(
+        "--home-noise",
+        type=float,
+        default=HOME_NOISE,
+        help="spread (rad, uniform per joint) of the arm's start pose around home; wide "
+        "spreads stop the start joints from telling a policy where the reach goes",
+    )
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--upload", metavar="URL", help="server base URL, e.g. http://127.0.0.1:8000")
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
@@ -202,7 +221,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for task in resolve_tasks(args.task):
             paths = collect_task(
-                task, args.demos, args.out, seed=args.seed, pool=pool, noise=args.noise
+                task,
+                args.demos,
+                args.out,
+                seed=args.seed,
+                pool=pool,
+                noise=args.noise,
+                home_noise=args.home_noise,
             )
             total += len(paths)
             if args.upload:

@@ -28,7 +28,7 @@ CAMERA_KEYS = {"top": schema.TOP_IMAGE, "side": schema.SIDE_IMAGE, "wrist": sche
 ACTION_LOW = -1.0
 ACTION_HIGH = 1.0
 SETTLE_STEPS = 120  # physics steps after placing objects, before the first observation
-HOME_NOISE = 0.03  # rad, uniform noise on the home posture at reset
+HOME_NOISE = 0.03  # rad, uniform noise on the home posture at reset (the default spread)
 
 
 class ActionError(ValueError):
@@ -76,8 +76,17 @@ def _yaw_quat(yaw: float) -> np.ndarray:
 class FrankaEnv:
     """A Panda on a table with the objects and receptacles of one scene."""
 
-    def __init__(self, scene: scene_lib.SceneSpec, prompt: str = "", render: bool = True):
+    def __init__(
+        self,
+        scene: scene_lib.SceneSpec,
+        prompt: str = "",
+        render: bool = True,
+        home_noise: float = HOME_NOISE,
+    ):
+        if home_noise < 0:
+            raise ValueError(f"home_noise must be >= 0 rad, got {home_noise}")
         self.scene = scene
+        self.home_noise = home_noise
         self.prompt = prompt
         self.model = scene_lib.build_model(scene)
         self.data = mujoco.MjData(self.model)
@@ -148,9 +157,10 @@ class FrankaEnv:
 
     # --- reset and step ------------------------------------------------------------------
     def reset(self, layout: Layout, rng: np.random.Generator) -> dict:
-        """Place the robot at home (with a little noise) and the objects as in `layout`."""
+        """Place the robot at home (uniform noise of `home_noise` rad per joint) and the
+        objects as in `layout`."""
         mujoco.mj_resetData(self.model, self.data)
-        qpos = scene_lib.HOME_QPOS + rng.uniform(-HOME_NOISE, HOME_NOISE, 7)
+        qpos = scene_lib.HOME_QPOS + rng.uniform(-self.home_noise, self.home_noise, 7)
         self.data.qpos[self._arm_qpos] = qpos
         self.data.act[:7] = qpos  # the integrated position targets, or the arm jumps
         self.data.qpos[self._finger_qpos] = scene_lib.FINGER_TRAVEL

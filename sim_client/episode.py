@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from client import schema
-from sim_client.env import FrankaEnv
+from sim_client.env import HOME_NOISE, FrankaEnv
 from sim_client.expert import ScriptedExpert
 from sim_client.goals import Progress
 from sim_client.tasks import Task, aux_labels
@@ -28,8 +28,8 @@ def episode_rng(task: str, seed: int, episode: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, key, episode]))
 
 
-def make_env(task: Task, render: bool = True) -> FrankaEnv:
-    return FrankaEnv(task.scene, prompt=task.prompt, render=render)
+def make_env(task: Task, render: bool = True, home_noise: float = HOME_NOISE) -> FrankaEnv:
+    return FrankaEnv(task.scene, prompt=task.prompt, render=render, home_noise=home_noise)
 
 
 def reset_episode(env: FrankaEnv, task: Task, seed: int, episode: int) -> tuple[dict, Progress]:

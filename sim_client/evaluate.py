@@ -33,7 +33,14 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from sim_client import tasks as task_lib
-from sim_client.run import add_schedule_argument, connect, run_episodes, summarise
+from sim_client.env import HOME_NOISE
+from sim_client.run import (
+    add_home_noise_argument,
+    add_schedule_argument,
+    connect,
+    run_episodes,
+    summarise,
+)
 
 Results = dict[str, dict[str, dict]]  # method -> task -> {"episodes", "successes", "waypoints"}
 
@@ -55,6 +62,7 @@ def evaluate(
     max_steps: int | None = None,
     api_key: str | None = None,
     schedule: str = "chunk",
+    home_noise: float = HOME_NOISE,
 ) -> Results:
     """Run every method on every task; returns the results.json cells."""
     results: Results = {}
@@ -72,6 +80,7 @@ def evaluate(
                     video=video,
                     max_steps=max_steps,
                     schedule=schedule,
+                    home_noise=home_noise,
                 )
             finally:
                 policy.close()
@@ -226,6 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", choices=["none", "gif", "mp4"], default="none")
     p.add_argument("--max-steps", type=int, default=None)
     add_schedule_argument(p)
+    add_home_noise_argument(p)
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
     p.add_argument("--replot", action="store_true", help="only redraw from OUT/results.json")
     p.add_argument("--merge", action="store_true", help="add to OUT/results.json, keep its cells")
@@ -251,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         args.max_steps,
         args.api_key,
         args.schedule,
+        args.home_noise,
     )
     command = "python -m sim_client.evaluate " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
@@ -263,6 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         "methods": dict(args.method),
         "max_steps": args.max_steps,
         "schedule": args.schedule,
+        "home_noise": args.home_noise,
     }
     with locked(args.out / ".lock"):  # several --merge runs may share OUT
         if args.merge:

@@ -25,17 +25,21 @@ from client import schema
 from client.demos import aux_labels_path
 from sim_client import tasks as task_lib
 from sim_client.collect import make_pool, save_aux
+from sim_client.env import HOME_NOISE
 from sim_client.episode import make_env, run_expert_episode
 
 _ENVS: dict[str, object] = {}
 
 
-def label_demo(task_name: str, demo: str, seed: int, episode: int, noise: float) -> str | None:
+def label_demo(
+    task_name: str, demo: str, seed: int, episode: int, noise: float, home_noise: float
+) -> str | None:
     """Replay one demo's episode; write its aux labels. Returns a problem, or None."""
     task = task_lib.get_task(task_name)
-    env = _ENVS.get(task_name)
+    key = f"{task_name}@{home_noise}"
+    env = _ENVS.get(key)
     if env is None:
-        env = _ENVS[task_name] = make_env(task, render=False)
+        env = _ENVS[key] = make_env(task, render=False, home_noise=home_noise)
     result = run_expert_episode(env, task, seed, episode, action_noise=noise)  # type: ignore[arg-type]
     with np.load(demo, allow_pickle=False) as npz:
         recorded = npz[schema.STATE]
@@ -46,7 +50,7 @@ def label_demo(task_name: str, demo: str, seed: int, episode: int, noise: float)
     return None
 
 
-def jobs(folders: list[Path]) -> list[tuple[str, str, int, int, float]]:
+def jobs(folders: list[Path]) -> list[tuple[str, str, int, int, float, float]]:
     found = []
     for folder in folders:
         for manifest in sorted(folder.glob("*/collect.json")):
@@ -55,8 +59,9 @@ def jobs(folders: list[Path]) -> list[tuple[str, str, int, int, float]]:
                 path = manifest.parent / demo["file"]
                 if not aux_labels_path(path).is_file():
                     noise = float(record.get("action_noise", 0.0))
+                    home = float(record.get("home_noise", HOME_NOISE))
                     found.append(
-                        (record["task"], str(path), record["seed"], demo["episode"], noise)
+                        (record["task"], str(path), record["seed"], demo["episode"], noise, home)
                     )
     return found
 

@@ -30,7 +30,7 @@ from client.chunking import SCHEDULES, ChunkExecutor, Policy
 from client.errors import ServerError, ServerUnreachable
 from client.schema import CONTROL_HZ
 from sim_client import tasks as task_lib
-from sim_client.env import FrankaEnv
+from sim_client.env import HOME_NOISE, FrankaEnv
 from sim_client.episode import make_env, reset_episode
 from sim_client.video import tile, with_status, write_video
 
@@ -193,9 +193,10 @@ def run_episodes(
     max_steps: int | None = None,
     progress_bar: bool = True,
     schedule: str = "chunk",
+    home_noise: float = HOME_NOISE,
 ) -> list[dict]:
     """Run `episodes` closed-loop episodes of `task` with `policy`; write records to `out`."""
-    env = make_env(task, render=True)
+    env = make_env(task, render=True, home_noise=home_noise)
     executor = ChunkExecutor(policy, schedule=schedule)
     records = []
     try:
@@ -233,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="override the task's limit")
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
     add_schedule_argument(p)
+    add_home_noise_argument(p)
     return p
 
 
@@ -243,6 +245,16 @@ def add_schedule_argument(p: argparse.ArgumentParser) -> None:
         default="chunk",
         help="when 8 instead of 3 actions of a chunk run: 'chunk' (RICL's client: after a "
         "chunk ends closed) or 'state' (while the observed gripper holds something)",
+    )
+
+
+def add_home_noise_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--home-noise",
+        type=float,
+        default=HOME_NOISE,
+        help="spread (rad per joint) of the arm's start pose around home; use the one the "
+        "task's demos were collected with (their collect.json)",
     )
 
 
@@ -262,6 +274,7 @@ def main(argv: list[str] | None = None) -> int:
             args.video,
             args.max_steps,
             schedule=args.schedule,
+            home_noise=args.home_noise,
         )
     finally:
         policy.close()

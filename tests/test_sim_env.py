@@ -12,8 +12,9 @@ import pytest
 
 from client import schema
 from sim_client import tasks as task_lib
-from sim_client.env import IMAGE_SIZE, ActionError, check_action
+from sim_client.env import HOME_NOISE, IMAGE_SIZE, ActionError, check_action
 from sim_client.episode import make_env, reset_episode
+from sim_client.scene import HOME_QPOS
 
 TASK = task_lib.get_task("put-red-block-in-bowl")
 
@@ -142,3 +143,25 @@ def test_tasks_json_cli() -> None:
     assert [t["name"] for t in listed] == [t.name for t in task_lib.SUITE]
     assert set(listed[0]) == {"name", "split", "prompt", "family"}
     assert {t["split"] for t in listed} == {"priming", "held-out"}
+
+
+def test_home_noise_sets_the_spread_of_start_poses() -> None:
+    """A wide spread (for demos whose start joints must not say where the reach goes)
+    moves the arm's start pose by up to that much per joint; the default stays narrow."""
+
+    def start_offsets(home_noise: float) -> np.ndarray:
+        env = make_env(TASK, render=False, home_noise=home_noise)
+        try:
+            starts = []
+            for i in range(6):
+                reset_episode(env, TASK, seed=0, episode=i)
+                starts.append(env.arm_qpos - HOME_QPOS)
+            return np.abs(np.stack(starts))
+        finally:
+            env.close()
+
+    narrow, wide = start_offsets(HOME_NOISE), start_offsets(0.3)
+    assert narrow.max() <= HOME_NOISE + 0.01
+    assert 0.2 < wide.max() <= 0.31
+    with pytest.raises(ValueError, match="home_noise"):
+        make_env(TASK, render=False, home_noise=-0.1)

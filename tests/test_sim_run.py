@@ -23,6 +23,7 @@ from client.rest import RestClient
 from server.settings import Settings
 from sim_client import collect, evaluate, labels, run
 from sim_client import tasks as task_lib
+from sim_client.scene import HOME_QPOS
 
 TASK = task_lib.get_task("put-red-block-in-bowl")
 MAX_STEPS = 45  # 3 s of control: enough to exercise the loop, short enough for CI
@@ -74,6 +75,22 @@ def test_collect_writes_the_upload_format(demo_root: Path) -> None:
     load_demo(task_dir.demo_paths[1])  # the client's own validation accepts it
     manifest = json.loads((demo_root / TASK.name / "collect.json").read_text())
     assert [d["episode"] for d in manifest["demos"]] == [0, 1]
+
+
+def test_wide_start_demos_record_their_spread_and_replay(tmp_path: Path) -> None:
+    """collect.json keeps --home-noise, so `sim_client.labels` replays the same states."""
+    out = tmp_path / "wide"
+    collect.main(["--task", TASK.name, "--demos", "1", "--out", str(out), "--workers", "1",
+                  "--home-noise", "0.3"])  # fmt: skip
+    task_dir = out / TASK.name
+    assert json.loads((task_dir / "collect.json").read_text())["home_noise"] == 0.3
+    demo = task_dir / "demo_0000.npz"
+    with np.load(demo, allow_pickle=False) as raw:
+        assert np.abs(raw[schema.STATE][0, :7] - HOME_QPOS).max() > 0.05
+    aux = np.load(aux_labels_path(demo), allow_pickle=False)
+    aux_labels_path(demo).unlink()
+    assert labels.main([str(out), "--workers", "1"]) == 0
+    np.testing.assert_allclose(np.load(aux_labels_path(demo), allow_pickle=False), aux, atol=1e-6)
 
 
 def test_collect_is_reproducible(demo_root: Path, tmp_path: Path) -> None:
