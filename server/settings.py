@@ -44,6 +44,11 @@ class Settings(BaseSettings):
     encoder: str = Field(
         "efficientnet-lite0", description="image encoder when the policy has no checkpoint"
     )
+    encoder_runtime: Literal["auto", "torch", "onnxruntime"] = Field(
+        "auto",
+        description="what runs the retrieval encoder: onnxruntime (the same features as torch, "
+        "faster), torch, or auto (onnxruntime where it is installed and the encoder allows)",
+    )
     num_neighbours: int = Field(4, ge=1, le=16, description="k of the k-NN query (RICL uses 4)")
     horizon: int = Field(schema.HORIZON, ge=1, le=64)
     inference_workers: int = Field(2, ge=1, le=32, description="batches running at once")

@@ -49,6 +49,7 @@ class ServerState:
             "horizon": self.policy.horizon,
             "num_neighbours": self.policy.num_neighbours,
             "encoder": self.encoder.encoder_id,
+            "encoder_runtime": getattr(self.encoder, "runtime", "torch"),
             "limits": self.settings.limits(),
             "auth": bool(self.api_keys),
         }
@@ -67,7 +68,7 @@ def build_state(settings: Settings) -> ServerState:
     # measured 2-100x faster under load than torch's default of one thread per core each.
     torch.set_num_threads(settings.torch_threads)
     policy, encoder_spec = make_policy(settings)
-    encoder = make_encoder(encoder_spec)
+    encoder = make_encoder(encoder_spec, runtime=settings.encoder_runtime)
     store = RetrievalStore(
         settings.data_dir,
         encoder,
