@@ -57,6 +57,14 @@ HEADS = ("both", "tokens", "chunk")
 AUX_SCALE = 10.0  # aux targets are metres; the loss reads them in decimetres
 
 
+def native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 matmuls natively (AVX512-BF16 or AMX).
+
+    Without them torch falls back to a generic bf16 GEMM: measured on an AMD EPYC (AVX2
+    only) a training step took ~49 s under autocast against ~3 s in float32."""
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
 @dataclass
 class TrainConfig:
     epochs: float = 10.0
@@ -79,7 +87,7 @@ class TrainConfig:
     shift: bool = True
     refresh_every: int = 0  # steps between neighbour-feature refreshes; 0: once per epoch
     pool_size: int | None = 25  # training retrieval pools (demos per task and pool)
-    bf16: bool = True  # autocast to bfloat16 (AMX on this CPU)
+    bf16: bool = dataclasses.field(default_factory=native_bf16)  # autocast where it is native
 
 
 def compute_loss(

@@ -19,6 +19,7 @@ from model.train import (
     TrainConfig,
     calibrate,
     finetune,
+    native_bf16,
     pretrain_front_end,
     prime,
     set_serving,
@@ -61,7 +62,11 @@ def _add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig) -> None:
                    help="steps between neighbour-feature refreshes (0: each epoch)")  # fmt: skip
     p.add_argument("--pool-size", type=int, default=defaults.pool_size,
                    help="demos per training retrieval pool (0: the whole task)")  # fmt: skip
-    p.add_argument("--fp32", action="store_true", help="no bfloat16 autocast")
+    p.add_argument(
+        "--fp32",
+        action="store_true",
+        help="no bfloat16 autocast (the default on CPUs without AVX512-BF16 or AMX)",
+    )
     p.add_argument(
         "--cache-dir",
         type=Path,
@@ -90,7 +95,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         shift=not args.no_shift,
         refresh_every=args.refresh_every,
         pool_size=args.pool_size or None,
-        bf16=not args.fp32,
+        bf16=False if args.fp32 else native_bf16(),
     )
 
 

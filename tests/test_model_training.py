@@ -448,3 +448,19 @@ def test_the_command_line_defaults_are_the_config_dataclass() -> None:
     for argv, defaults in runs.values():
         assert _train_config(parser.parse_args(argv)) == defaults
     assert PRIME_DEFAULTS.epochs != FINETUNE_DEFAULTS.epochs  # and epochs is read
+
+
+def test_bf16_autocast_is_the_default_only_where_the_cpu_has_it(monkeypatch) -> None:
+    """Without AVX512-BF16 or AMX, torch's bf16 GEMM fallback made a step ~16x slower."""
+    import torch
+
+    from model.train import TrainConfig
+
+    for avx512_bf16, amx, expected in (
+        (False, False, False),
+        (True, False, True),
+        (False, True, True),
+    ):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda v=avx512_bf16: v)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda v=amx: v)
+        assert TrainConfig().bf16 is expected
