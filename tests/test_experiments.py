@@ -142,3 +142,32 @@ def test_the_ablation_and_no_loss_runs() -> None:
     assert no_loss.settings["policy"] == "ricl"
     # sim_client.evaluate reads --method NAME=URL: a name must not contain "="
     assert all("=" not in e.method for e in reproduce.evaluations())
+
+
+def test_mastery_collects_wide_start_demos_and_trains_the_base_on_them(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from experiments import mastery
+
+    commands: list[list[str]] = []
+    monkeypatch.setattr(mastery, "run", lambda args, log: commands.append(args))
+    monkeypatch.setattr(mastery, "DEMOS", tmp_path / "demos")
+    monkeypatch.setattr(mastery, "CKPTS", tmp_path / "checkpoints")
+    task = reproduce.priming()[0]
+    done = tmp_path / "demos" / "x-clean" / task
+    done.mkdir(parents=True)
+    (done / "collect.json").write_text(json.dumps({"demos": [{}] * 6}))
+    assert mastery.main(["--name", "x", "--tasks", task, "--demos", "6", "--home-noise", "0.25",
+                         "--stages", "demos", "train"]) == 0  # fmt: skip
+    collect, train = commands  # the clean set is collected already, only the noisy one runs
+    assert collect[collect.index("--out") + 1] == str(tmp_path / "demos" / "x-noisy")
+    assert collect[collect.index("--home-noise") + 1] == "0.25"
+    assert collect[collect.index("--noise") + 1] == str(mastery.NOISE)
+    assert "--base" in train and "--resume" not in train
+    assert train[train.index("--out") + 1] == str(tmp_path / "checkpoints" / "base-x")
+    (tmp_path / "checkpoints" / "base-x.train").mkdir(parents=True)
+    commands.clear()
+    mastery.main(["--name", "x", "--tasks", task, "--stages", "train"])
+    assert "--resume" in commands[0]
+    with pytest.raises(SystemExit, match="not a priming task"):
+        mastery.main(["--name", "x", "--tasks", reproduce.held_out()[0]])

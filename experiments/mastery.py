@@ -1,0 +1,130 @@
+"""Can the base network master a few priming tasks? A small, restartable check of the gate.
+
+    RICL_WORK_DIR=DIR python -m experiments.mastery --name g --tasks put-red-block-in-bowl \
+        [--demos 60] [--home-noise 0.3] [--epochs 8] [--threads 2] [--episodes 10] \
+        [--stages demos train evaluate]
+
+The base gate (issue 11) asks for >= 70 % on all 23 priming tasks; on 2 CPU cores one
+attempt at it takes most of a day. This runs the same recipe on a few tasks, in well
+under two hours, to tell whether the network can learn a task at all before the whole
+suite is spent on it:
+
+  demos     sim_client.collect: per task DEMOS clean expert demos (seed 0) and DEMOS with
+            DART-style joint noise 0.08 (seed 2), the arm starting HOME_NOISE rad (per
+            joint, uniform) from home: wide starts keep the joints from telling the network
+            where the reach goes (v3c's shortcut)
+  train     model.train prime --base on them (float32 where the CPU has no native bf16)
+  evaluate  the base served (chunk head), closed loop, seed 1 (initial conditions no demo
+            used), the same start-pose spread; sim_client.evaluate's results.json/.md
+
+Layout, under experiments.reproduce's work folder (RICL_WORK_DIR, default data/):
+demos/NAME-clean, demos/NAME-noisy, checkpoints/base-NAME (+ .train/ while training:
+`--stages train` again resumes), eval/mastery-NAME, logs/. Each stage skips what is
+already done.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+from client.rest import RestClient
+from experiments.reproduce import (
+    CACHE,
+    CKPTS,
+    DEMOS,
+    EVAL,
+    PYTHON,
+    SERVERS,
+    resume_flag,
+    run,
+    server,
+    trained,
+)
+from sim_client import tasks as task_lib
+
+ENCODER = "efficientnet-lite0@160"
+NOISE = 0.08
+STAGES = ("demos", "train", "evaluate")
+
+
+def sets(name: str) -> list[tuple[Path, int, float]]:
+    """(folder, seed, action noise) of the clean and the noisy demos."""
+    return [(DEMOS / f"{name}-clean", 0, 0.0), (DEMOS / f"{name}-noisy", 2, NOISE)]
+
+
+def checkpoint(name: str) -> Path:
+    return CKPTS / f"base-{name}"
+
+
+def collected(folder: Path, task: str, demos: int) -> bool:
+    manifest = folder / task / "collect.json"
+    return manifest.is_file() and len(json.loads(manifest.read_text())["demos"]) >= demos
+
+
+def stage_demos(a: argparse.Namespace) -> None:
+    for folder, seed, noise in sets(a.name):
+        for task in a.tasks:
+            if collected(folder, task, a.demos):
+                continue
+            run([PYTHON, "-m", "sim_client.collect", "--task", task, "--demos", str(a.demos),
+                 "--seed", str(seed), "--noise", str(noise), "--home-noise", str(a.home_noise),
+                 "--workers", str(a.threads), "--out", str(folder)],
+                f"collect-{a.name}")  # fmt: skip
+
+
+def stage_train(a: argparse.Namespace) -> None:
+    out = checkpoint(a.name)
+    if trained(out):
+        return
+    folders = [str(folder) for folder, _, _ in sets(a.name)]
+    run([PYTHON, "-m", "model.train", "prime", "--base", "--demos", *folders,
+         "--encoder", ENCODER, "--cache-dir", str(CACHE), "--out", str(out),
+         "--epochs", str(a.epochs), "--lr", "5e-4", "--warmup", "300",
+         "--checkpoint-every", "250", "--threads", str(a.threads), *resume_flag(out)],
+        f"train-{a.name}")  # fmt: skip
+
+
+def stage_evaluate(a: argparse.Namespace) -> None:
+    out = EVAL / f"mastery-{a.name}"
+    ckpt = checkpoint(a.name)
+    if not (ckpt / "config.json").is_file():
+        raise SystemExit(f"{ckpt} has no checkpoint yet; run the train stage")
+    settings = {"checkpoint": str(ckpt), "policy": "base", "action_head": "chunk",
+                "data_dir": str(SERVERS / f"mastery-{a.name}")}  # fmt: skip
+    with server(f"mastery-{a.name}", **settings) as url:
+        with RestClient(url) as rest:
+            for task in a.tasks:  # the base needs no demos, only the task
+                rest.put_task(task, task_lib.get_task(task).prompt)
+        run([PYTHON, "-m", "sim_client.evaluate", "--method", f"base={url}",
+             "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", "1",
+             "--home-noise", str(a.home_noise), "--out", str(out)],
+            f"evaluate-mastery-{a.name}")  # fmt: skip
+    print((out / "results.md").read_text())
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--name", required=True, help="this attempt's name")
+    p.add_argument("--tasks", nargs="+", required=True, help="priming tasks")
+    p.add_argument("--demos", type=int, default=60, help="per task and set (clean, noisy)")
+    p.add_argument("--home-noise", type=float, default=0.3)
+    p.add_argument("--epochs", type=float, default=8.0)
+    p.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
+    a = p.parse_args(argv)
+    for task in a.tasks:
+        if task_lib.get_task(task).split != task_lib.PRIMING:
+            raise SystemExit(f"{task} is not a priming task; the gate is about priming tasks")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate}
+    for stage in a.stages:
+        runners[stage](a)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
