@@ -21,7 +21,7 @@ layer of the paper.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -36,6 +36,8 @@ class ActionGrammar:
     total: int  # coefficients in a whole chunk
     fewest: torch.Tensor  # (total + 1,) fewest tokens that spell r coefficients (lengths only)
     eos_id: int
+    # (total + 1, max tokens + 1, vocab_size): allowed() for every state, precomputed
+    masks: torch.Tensor | None = None
 
     @classmethod
     def for_tokenizer(cls, tokenizer: FastTokenizer, config: RiclConfig) -> ActionGrammar:
@@ -49,15 +51,36 @@ class ActionGrammar:
         lengths = torch.full((config.vocab_size,), never, dtype=torch.long)
         lengths[: len(action_lengths)] = torch.from_numpy(action_lengths)
         lengths[config.eos_id] = 0
-        return cls(lengths, total, fewest_tokens(action_lengths, total), config.eos_id)
+        grammar = cls(lengths, total, fewest_tokens(action_lengths, total), config.eos_id)
+        return grammar.precomputed(config.max_action_tokens)
 
-    def allowed(self, consumed: torch.Tensor, tokens_left: int) -> torch.Tensor:
+    def precomputed(self, max_tokens: int) -> ActionGrammar:
+        """The same grammar with every mask up to ``max_tokens`` tokens left in one table
+        (~11 MB at the default size), so a decode step looks its mask up."""
+        consumed = torch.arange(self.total + 1)
+        masks = [self._compute(consumed, left) for left in range(max_tokens + 1)]
+        return replace(self, masks=torch.stack(masks, dim=1))
+
+    def allowed(self, consumed: torch.Tensor, tokens_left: int | torch.Tensor) -> torch.Tensor:
         """(B,) coefficients decoded so far -> (B, vocab) may-come-next mask.
 
-        ``tokens_left`` counts this position and every later one, the final EOS included."""
+        ``tokens_left`` (an int, or one per row) counts this position and every later one,
+        the final EOS included."""
+        left = torch.as_tensor(tokens_left)
+        if (
+            self.masks is not None
+            and int(left.min()) >= 0
+            and int(left.max()) < self.masks.shape[1]
+        ):
+            # consumed > total allows only EOS, as consumed == total does
+            return self.masks[consumed.clamp(0, self.total), left]
+        return self._compute(consumed, left)
+
+    def _compute(self, consumed: torch.Tensor, tokens_left: int | torch.Tensor) -> torch.Tensor:
         remaining = (self.total - consumed)[:, None]
         after = remaining - self.lengths[None]
-        spellable = self.fewest[after.clamp(0, self.total)] <= tokens_left - 2  # then EOS
+        left = torch.as_tensor(tokens_left).reshape(-1, 1)
+        spellable = self.fewest[after.clamp(0, self.total)] <= left - 2  # then EOS
         ok = (self.lengths[None] > 0) & (after >= 0) & spellable
         ok[:, self.eos_id] = remaining[:, 0] == 0
         stuck = ~ok.any(-1)  # cannot finish in the tokens left: end here, the decoder pads

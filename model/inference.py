@@ -14,6 +14,7 @@ its own Query / Neighbour objects without this package importing the server.
 from __future__ import annotations
 
 import logging
+import threading
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ log = logging.getLogger(__name__)
 
 HEADS = ("tokens", "chunk")
 PROMPT_CACHE_SIZE = 256  # prompts kept embedded (least recently used dropped)
+COPY_TABLE_CACHE_SIZE = 4096  # neighbour chunks kept as copy tables (~1.5 ms each to build)
 ENCODE_BATCH = 64
 
 
@@ -74,11 +76,18 @@ class Predictor:
         interpolation_lambda: float | None = None,
         head: str | None = None,
         hide_joints: bool | None = None,
+        draft: int = 0,
     ) -> None:
         """``hide_joints``: the query's joint positions are hidden as in state-dropout
-        training (model.batch.hide_joints); None: the checkpoint's serve_hide_joints."""
+        training (model.batch.hide_joints); None: the checkpoint's serve_hide_joints.
+        ``draft``: tokens head, speculative decoding with up to this many of the nearest
+        neighbour's aligned tokens verified per pass (0: one token per pass); the tokens
+        are the same either way (RiclTransformer.generate)."""
         if interpolation_lambda is not None and interpolation_lambda <= 0:
             raise ValueError(f"interpolation_lambda must be positive, got {interpolation_lambda}")
+        if draft < 0:
+            raise ValueError(f"draft must be >= 0, got {draft}")
+        self.draft = draft
         self.head = head or ckpt.meta.serve_head
         if self.head not in HEADS:
             raise ValueError(f"unknown action head {self.head!r}; use one of {HEADS}")
@@ -88,6 +97,8 @@ class Predictor:
         self.config = ckpt.config
         self.model = ckpt.model.eval()
         self._prompt_cache: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._copy_tables: OrderedDict[bytes, list[int]] = OrderedDict()
+        self._copy_tables_lock = threading.Lock()
         self.grammar = ActionGrammar.for_tokenizer(ckpt.tokenizer, ckpt.config)
         weights = checkpoint_id(ckpt.path) if ckpt.path else "unsaved"
         self.encoder_id = f"front-end:{weights}@{self.config.image_size}"
@@ -243,19 +254,17 @@ class Predictor:
         weights: np.ndarray,
         nearest: list[float | None],
     ) -> list[Prediction]:
-        cfg, tokenizer = self.config, self.ckpt.tokenizer
+        cfg = self.config
         tables = None
         if self.interpolates:
-            rows = [
-                copy_table(tokenizer, tokenizer.encode(c), cfg.eos_id).tolist()
-                for c in context.neighbour_chunks[:, 0].numpy()
-            ]
+            rows = [self._copy_table(c) for c in context.neighbour_chunks[:, 0].numpy()]
             tables = pad_tokens(rows, max(len(r) for r in rows), cfg.eos_id)
         decoded = self.model.generate(
             context,
             tables,
             torch.from_numpy(weights) if tables is not None else None,
             self.grammar,
+            self.draft,
         )
         return [
             self._finish(
@@ -268,6 +277,23 @@ class Predictor:
                 decoded.tokens, weights, nearest, decoded.differs_from_copy, strict=True
             )
         ]
+
+    def _copy_table(self, chunk: np.ndarray) -> list[int]:
+        """The nearest neighbour's copy table (model.decoding), cached by its normalised
+        chunk: consecutive queries of a robot mostly retrieve the same few demo steps."""
+        key = np.ascontiguousarray(chunk, dtype=np.float32).tobytes()
+        with self._copy_tables_lock:  # inference workers share the predictor
+            table = self._copy_tables.get(key)
+            if table is not None:
+                self._copy_tables.move_to_end(key)
+                return table
+        tokenizer = self.ckpt.tokenizer
+        table = copy_table(tokenizer, tokenizer.encode(chunk), self.config.eos_id).tolist()
+        with self._copy_tables_lock:
+            self._copy_tables[key] = table
+            if len(self._copy_tables) > COPY_TABLE_CACHE_SIZE:
+                self._copy_tables.popitem(last=False)
+        return table
 
     def _finish(
         self, row: list[int], weight: float, distance: float | None, differs: float | None

@@ -99,6 +99,9 @@ class Decoded:
     # (B,) share of the decoded tokens where the network's own choice (argmax of its
     # masked logits) differs from the neighbour's copy; 0 without a copy table
     differs_from_copy: torch.Tensor
+    passes: int = 0  # forward passes after the prefill
+    drafted: int = 0  # speculative decoding: draft positions verified (per batch)
+    accepted: int = 0  # ... and how many of them greedy decoding kept
 
 
 @dataclass
@@ -127,6 +130,12 @@ class LayerCache:
         self.v[:, :, self.length : end] = v
         self.length = end
         return self.k[:, :, :end], self.v[:, :, :end]
+
+    def truncate(self, length: int) -> None:
+        """Forget every position from ``length`` on (rejected draft tokens)."""
+        if not 0 <= length <= self.length:
+            raise ValueError(f"cannot truncate a cache of {self.length} positions to {length}")
+        self.length = length
 
 
 class SelfAttention(nn.Module):
@@ -334,6 +343,7 @@ class RiclTransformer(nn.Module):
         copy_table: torch.Tensor | None = None,
         weight: torch.Tensor | None = None,
         grammar: ActionGrammar | None = None,
+        draft: int = 0,
     ) -> Decoded:
         """Greedy token decoding with a key/value cache; ``ctx.query_actions`` must be just BOS.
 
@@ -341,43 +351,180 @@ class RiclTransformer(nn.Module):
         chunk are decoded (model.decoding); weight (B,): interpolation weights; both None
         decodes the network alone. A unit is a coefficient under ``grammar``, which also
         masks tokens that would not end in a whole chunk; without it a unit is a token.
+
+        ``draft`` > 0 (with a copy table): speculative decoding with the copy table as the
+        draft. Each pass feeds the token just chosen and the next ``draft`` tokens the copy
+        table spells from there, then keeps the longest prefix greedy decoding would have
+        chosen; the tokens are those of ``draft`` = 0 (tests/test_model_speculative.py).
         """
         cfg = self.config
-        x = self.embed(ctx)
-        batch = x.shape[0]
-        head_dim = cfg.d_model // cfg.n_heads
-        cache = [
-            LayerCache(batch, cfg.n_heads, x.shape[1] + cfg.max_action_tokens, head_dim)
-            for _ in self.blocks
-        ]
-        last = self._run(x, self.attention_mask(1, x.device), cache)[:, -1:]
-        out = torch.full((batch, cfg.max_action_tokens), cfg.eos_id, dtype=torch.long)
-        finished = torch.zeros(batch, dtype=torch.bool)
-        consumed = torch.zeros(batch, dtype=torch.long)
-        rows = torch.arange(batch)
-        query_group = self.group_emb.weight[cfg.num_neighbours]
-        differs = torch.zeros(batch)
-        decoded = torch.zeros(batch)
-        for t in range(cfg.max_action_tokens):
-            logits = self.logits_of(last[:, 0]).float()
-            if grammar is not None:
-                allowed = grammar.allowed(consumed, cfg.max_action_tokens - t)
-                logits = logits.masked_fill(~allowed, float("-inf"))
-            token = logits.argmax(-1)
-            if copy_table is not None and weight is not None:
-                copy = copy_table[rows, consumed.clamp(max=copy_table.shape[1] - 1)]
-                differs += ((token != copy) & ~finished).float()
-                token = interpolated_probs(logits[:, None], copy[:, None], weight)[:, 0].argmax(-1)
-            decoded += (~finished).float()
-            token = torch.where(finished, torch.full_like(token, cfg.eos_id), token)
-            out[:, t] = token
-            finished |= token == cfg.eos_id
-            consumed = grammar.advance(consumed, token) if grammar is not None else consumed + 1
-            if bool(finished.all()) or t + 1 == cfg.max_action_tokens:
+        cache, last = self._prefill(ctx)
+        progress = _Progress.start(last.shape[0], cfg.max_action_tokens, cfg.eos_id)
+        speculate = draft > 0 and copy_table is not None and weight is not None
+        t = drafted = accepted = passes = 0
+        while True:
+            token, differs = self._choose(
+                self.logits_of(last), progress.consumed[:, None], progress.finished[:, None],
+                cfg.max_action_tokens - t, copy_table, weight, grammar,
+            )  # fmt: skip
+            progress.commit(t, token[:, 0], differs[:, 0], grammar)
+            if bool(progress.finished.all()) or t + 1 == cfg.max_action_tokens:
                 break
-            step = self.token_emb(token) + self.slot_emb.weight[BOS_SLOT + 1 + t] + query_group
-            last = self._run(step[:, None], None, cache)
-        return Decoded(out, differs / decoded.clamp(min=1))
+            length = min(draft, cfg.max_action_tokens - 2 - t) if speculate else 0
+            tokens, before = _draft(copy_table, progress, length, grammar, cfg.eos_id)
+            hidden = self._feed(torch.cat([token, tokens], dim=1), t, cache)
+            passes += 1
+            kept = 0
+            if length:
+                kept = self._verify(hidden, tokens, before, t, copy_table, weight, grammar)
+                for i in range(kept):
+                    progress.commit(t + 1 + i, tokens[:, i], before.differs[:, i], grammar)
+                for layer in cache:
+                    layer.truncate(layer.length - (length - kept))
+                drafted, accepted = drafted + length, accepted + kept
+            last = hidden[:, kept : kept + 1]
+            t += 1 + kept
+        return Decoded(progress.out, progress.share_differing(), passes, drafted, accepted)
+
+    def _prefill(self, ctx: Context) -> tuple[list[LayerCache], torch.Tensor]:
+        """Run the context into fresh caches; the hidden state (B, 1, d) at BOS."""
+        cfg = self.config
+        x = self.embed(ctx)
+        head_dim = cfg.d_model // cfg.n_heads
+        capacity = x.shape[1] + cfg.max_action_tokens
+        cache = [LayerCache(x.shape[0], cfg.n_heads, capacity, head_dim) for _ in self.blocks]
+        return cache, self._run(x, self.attention_mask(1, x.device), cache)[:, -1:]
+
+    def _feed(self, tokens: torch.Tensor, t: int, cache: list[LayerCache]) -> torch.Tensor:
+        """(B, L) action tokens at positions t .. t + L - 1 -> their hidden states (B, L, d)."""
+        length = tokens.shape[1]
+        slots = self.slot_emb.weight[BOS_SLOT + 1 + t : BOS_SLOT + 1 + t + length]
+        x = self.token_emb(tokens) + slots + self.group_emb.weight[self.config.num_neighbours]
+        allowed = None  # one token sees the whole cache
+        if length > 1:  # the whole cache, and the new tokens causally
+            seen = cache[0].length
+            allowed = torch.ones(length, seen + length, dtype=torch.bool, device=x.device)
+            allowed[:, seen:] = torch.ones(length, length, dtype=torch.bool).tril()
+        return self._run(x, allowed, cache)
+
+    def _choose(
+        self,
+        logits: torch.Tensor,
+        consumed: torch.Tensor,
+        finished: torch.Tensor,
+        tokens_left: int | torch.Tensor,
+        copy_table: torch.Tensor | None,
+        weight: torch.Tensor | None,
+        grammar: ActionGrammar | None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Greedy decoding's choice at (B, L) positions, each with its own decoding state
+        (units consumed, finished, tokens left), and whether the network's own argmax
+        differs from the copy there (False where finished or without a copy table)."""
+        logits = logits.float()
+        if grammar is not None:
+            allowed = grammar.allowed(consumed.flatten(), _flat(tokens_left))
+            logits = logits.masked_fill(~allowed.view(logits.shape), float("-inf"))
+        token = logits.argmax(-1)
+        differs = torch.zeros_like(finished)
+        if copy_table is not None and weight is not None:
+            copy = copy_table.gather(1, consumed.clamp(max=copy_table.shape[1] - 1))
+            differs = (token != copy) & ~finished
+            token = interpolated_probs(logits, copy, weight).argmax(-1)
+        return torch.where(finished, self.config.eos_id, token), differs
+
+    def _verify(
+        self,
+        hidden: torch.Tensor,
+        tokens: torch.Tensor,
+        before: _Draft,
+        t: int,
+        copy_table: torch.Tensor | None,
+        weight: torch.Tensor | None,
+        grammar: ActionGrammar | None,
+    ) -> int:
+        """How many of the (B, L) draft tokens every row's greedy choice agrees with, in
+        order; fills ``before.differs`` with the network-vs-copy flags at those positions."""
+        length = tokens.shape[1]
+        positions = t + 1 + torch.arange(length)
+        tokens_left = (self.config.max_action_tokens - positions).expand(len(tokens), -1)
+        chosen, before.differs = self._choose(
+            self.logits_of(hidden[:, :length]), before.consumed, before.finished,
+            tokens_left, copy_table, weight, grammar,
+        )  # fmt: skip
+        agree = (chosen == tokens).long().cumprod(dim=1)
+        return int(agree.sum(dim=1).min())
+
+
+@dataclass
+class _Progress:
+    """Greedy decoding's state per row: tokens so far, units consumed, finished, and the
+    counts behind differs_from_copy."""
+
+    out: torch.Tensor
+    consumed: torch.Tensor
+    finished: torch.Tensor
+    differs: torch.Tensor
+    decoded: torch.Tensor
+    eos_id: int
+
+    @classmethod
+    def start(cls, batch: int, max_tokens: int, eos_id: int) -> _Progress:
+        return cls(
+            torch.full((batch, max_tokens), eos_id, dtype=torch.long),
+            torch.zeros(batch, dtype=torch.long),
+            torch.zeros(batch, dtype=torch.bool),
+            torch.zeros(batch),
+            torch.zeros(batch),
+            eos_id,
+        )
+
+    def commit(
+        self, t: int, token: torch.Tensor, differs: torch.Tensor, grammar: ActionGrammar | None
+    ) -> None:
+        """Take ``token`` (B,) at position t."""
+        self.differs += differs.float()
+        self.decoded += (~self.finished).float()
+        self.out[:, t] = token
+        self.finished = self.finished | (token == self.eos_id)
+        self.consumed = grammar.advance(self.consumed, token) if grammar else self.consumed + 1
+
+    def share_differing(self) -> torch.Tensor:
+        return self.differs / self.decoded.clamp(min=1)
+
+
+@dataclass
+class _Draft:
+    """The decoding state before each draft token, had every earlier one been taken."""
+
+    consumed: torch.Tensor  # (B, L)
+    finished: torch.Tensor  # (B, L)
+    differs: torch.Tensor  # (B, L) network-vs-copy flags, set by verification
+
+
+def _draft(
+    copy_table: torch.Tensor | None,
+    progress: _Progress,
+    length: int,
+    grammar: ActionGrammar | None,
+    eos_id: int,
+) -> tuple[torch.Tensor, _Draft]:
+    """The next ``length`` tokens the copy table spells from each row's state (EOS once
+    the row is finished), and the state before each."""
+    consumed, finished = progress.consumed, progress.finished
+    rows = torch.arange(len(consumed))
+    tokens = torch.empty(len(consumed), length, dtype=torch.long)
+    before = _Draft(tokens.clone(), torch.empty(tokens.shape, dtype=torch.bool), tokens == 0)
+    for i in range(length):
+        before.consumed[:, i], before.finished[:, i] = consumed, finished
+        copy = copy_table[rows, consumed.clamp(max=copy_table.shape[1] - 1)]
+        tokens[:, i] = torch.where(finished, eos_id, copy)
+        finished = finished | (tokens[:, i] == eos_id)
+        consumed = grammar.advance(consumed, tokens[:, i]) if grammar else consumed + 1
+    return tokens, before
+
+
+def _flat(tokens_left: int | torch.Tensor) -> int | torch.Tensor:
+    return tokens_left.flatten() if isinstance(tokens_left, torch.Tensor) else tokens_left
 
 
 def _init_weights(module: nn.Module) -> None:

@@ -40,6 +40,13 @@ class Settings(BaseSettings):
         description="act with the query's joint positions hidden (for networks trained with "
         "state dropout); default: the checkpoint's serve_hide_joints",
     )
+    speculative_draft: int = Field(
+        0,
+        ge=0,
+        le=128,
+        description="tokens head: speculative decoding, up to this many of the nearest "
+        "neighbour's aligned tokens verified per forward pass (same tokens as greedy); 0 = off",
+    )
     api_keys: str = Field("", description="comma-separated API keys; empty = no auth")
     encoder: str = Field(
         "efficientnet-lite0", description="image encoder when the policy has no checkpoint"

@@ -18,15 +18,13 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 HORIZON, DIM = 6, 3
 
 
-@pytest.fixture(scope="module")
-def tokenizer() -> FastTokenizer:
+def small_tokenizer() -> FastTokenizer:
     return FastTokenizer.fit(smooth_chunks(300, HORIZON, DIM), scale=10.0, vocab_size=160)
 
 
-@pytest.fixture(scope="module")
-def config(tokenizer: FastTokenizer) -> RiclConfig:
+def small_config(tokenizer: FastTokenizer, neighbours: int = 1) -> RiclConfig:
     return RiclConfig(
-        num_neighbours=1,
+        num_neighbours=neighbours,
         image_size=16,
         conv_width=16,
         keypoints=4,
@@ -39,6 +37,16 @@ def config(tokenizer: FastTokenizer) -> RiclConfig:
         n_layers=2,
         n_heads=4,
     )
+
+
+@pytest.fixture(scope="module")
+def tokenizer() -> FastTokenizer:
+    return small_tokenizer()
+
+
+@pytest.fixture(scope="module")
+def config(tokenizer: FastTokenizer) -> RiclConfig:
+    return small_config(tokenizer)
 
 
 def untrained(config: RiclConfig, seed: int) -> tuple[RiclTransformer, np.random.Generator]:

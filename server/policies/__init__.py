@@ -37,6 +37,11 @@ def make_policy(settings: Settings) -> tuple[Policy, str]:
     from server.policies.ricl import load_policy  # torch model code: only when asked for
 
     policy = load_policy(
-        kind, checkpoint, settings.interpolation_lambda, settings.action_head, settings.hide_joints
+        kind,
+        checkpoint,
+        settings.interpolation_lambda,
+        settings.action_head,
+        settings.hide_joints,
+        settings.speculative_draft,
     )
     return policy, policy.encoder_spec

@@ -56,6 +56,7 @@ class RiclPolicy:
                 if self.predictor.head == "tokens"
                 else "regressed chunk; w * neighbour chunk + (1 - w) * network chunk"
             ),
+            "speculative_draft": self.predictor.draft,
             "d_max": meta.d_max,
             "serving_choices": {
                 key: meta.choice(key) for key in ("serve_head", "serve_lambda", "serve_hide_joints")
@@ -97,16 +98,18 @@ def load_policy(
     interpolation_lambda: float | None = None,
     action_head: str | None = None,
     hide_joints: bool | None = None,
+    speculative_draft: int = 0,
 ) -> RiclPolicy:
     """``kind`` "ricl" or "base"; the checkpoint must have been trained as that kind.
     ``interpolation_lambda``, ``action_head`` and ``hide_joints`` override the
-    checkpoint's serving defaults."""
+    checkpoint's serving defaults; ``speculative_draft`` is Predictor's ``draft``."""
     classes = {"ricl": RiclPolicy, "base": BasePolicy}
     if kind not in classes:
         raise ValueError(f"unknown policy {kind!r}; this module serves 'ricl' and 'base'")
     predictor = Predictor(
-        load_checkpoint(checkpoint), interpolation_lambda, action_head, hide_joints
-    )
+        load_checkpoint(checkpoint), interpolation_lambda, action_head, hide_joints,
+        speculative_draft,
+    )  # fmt: skip
     trained_with = predictor.config.num_neighbours
     if kind == "ricl" and trained_with == 0:
         raise ValueError(
