@@ -18,7 +18,10 @@ import json
 import os
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -29,9 +32,12 @@ from model.data import IMAGE_KEYS, STATE_KEY, read_task
 MSGPACK = {"content-type": "application/msgpack"}
 
 
-def run(
-    kind: str, checkpoint: Path, task_dir: Path, queries: int, warmup: int, buffer_demos: int
-) -> dict:
+@contextmanager
+def served_task(
+    kind: str, checkpoint: Path, task_dir: Path, buffer_demos: int, **settings: Any
+) -> Iterator[tuple[Any, str, list[dict]]]:
+    """The real app in-process with the task's demos 1.. uploaded; yields the client, the
+    task id and demo 0's steps as observations (three images, state, prompt)."""
     from fastapi.testclient import TestClient
 
     from server.app import create_app
@@ -43,14 +49,15 @@ def run(
         with np.load(path, allow_pickle=False) as npz:
             demos.append({k: npz[k] for k in npz.files})
     with tempfile.TemporaryDirectory() as data_dir:
-        settings = Settings(
+        config = Settings(
             data_dir=Path(data_dir),
             policy=kind,
             checkpoint=checkpoint,
             inference_workers=1,
             batch_window_ms=0.0,
+            **settings,
         )
-        with TestClient(create_app(settings)) as client:
+        with TestClient(create_app(config)) as client:
             client.put(f"/v1/tasks/{task_id}", json={"prompt": prompt})
             for demo in demos[1:]:  # demo 0 is the query stream, the rest the buffer
                 response = client.post(
@@ -58,35 +65,49 @@ def run(
                 )
                 response.raise_for_status()
             stream = demos[0]
-            timings, tokens, weights = [], [], []
-            for i in range(warmup + queries):
-                step = i % len(stream[STATE_KEY])
+            observations = []
+            for step in range(len(stream[STATE_KEY])):
                 obs = {key: stream[key][step] for key in IMAGE_KEYS}
                 obs[STATE_KEY] = stream[STATE_KEY][step]
                 obs["prompt"] = prompt
-                response = client.post(
-                    f"/v1/tasks/{task_id}/infer", content=packb(obs), headers=MSGPACK
-                )
-                response.raise_for_status()
-                reply = unpackb(response.content)
-                if i >= warmup:
-                    timings.append(reply["server_timing"])
-                    tokens.append(reply.get("action_tokens", 0))
-                    weights.append(reply.get("interpolation_weight", 0.0))
-            info = client.get("/v1/info").json()
+                observations.append(obs)
+            yield client, task_id, observations
+
+
+def infer(client: Any, task_id: str, obs: dict) -> dict:
+    response = client.post(f"/v1/tasks/{task_id}/infer", content=packb(obs), headers=MSGPACK)
+    response.raise_for_status()
+    return unpackb(response.content)
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    return {
+        "p50": round(float(np.percentile(values, 50)), 2),
+        "p99": round(float(np.percentile(values, 99)), 2),
+    }
+
+
+def run(
+    kind: str, checkpoint: Path, task_dir: Path, queries: int, warmup: int, buffer_demos: int
+) -> dict:
+    with served_task(kind, checkpoint, task_dir, buffer_demos) as (client, task_id, stream):
+        timings, tokens, weights = [], [], []
+        for i in range(warmup + queries):
+            reply = infer(client, task_id, stream[i % len(stream)])
+            if i >= warmup:
+                timings.append(reply["server_timing"])
+                tokens.append(reply.get("action_tokens", 0))
+                weights.append(reply.get("interpolation_weight", 0.0))
+        info = client.get("/v1/info").json()
 
     def pct(key: str) -> dict[str, float]:
-        values = np.array([t[key] for t in timings])
-        return {
-            "p50": round(float(np.percentile(values, 50)), 2),
-            "p99": round(float(np.percentile(values, 99)), 2),
-        }
+        return percentiles([t[key] for t in timings])
 
     return {
         "policy": kind,
         "checkpoint": info.get("checkpoint"),
         "parameters": info.get("model", {}).get("parameters"),
-        "buffer_demos": len(demos) - 1,
+        "buffer_demos": min(buffer_demos, len(read_task(task_dir)[2]) - 1),
         "queries": queries,
         "infer_ms": pct("infer_ms"),
         "encode_ms": pct("encode_ms"),

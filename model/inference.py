@@ -37,6 +37,10 @@ log = logging.getLogger(__name__)
 HEADS = ("tokens", "chunk")
 PROMPT_CACHE_SIZE = 256  # prompts kept embedded (least recently used dropped)
 COPY_TABLE_CACHE_SIZE = 4096  # neighbour chunks kept as copy tables (~1.5 ms each to build)
+# Speculate only where the draft is mostly kept. At w >= 0.5 the interpolated argmax is the
+# copy whatever the network says; with the shipped default, drafts were kept 96 % of the
+# time at w ~ 0.28 and 1-2 % at w ~ 0.014 (benchmarks/bench_speculative.py, 6 queries each)
+DRAFT_MIN_WEIGHT = 0.25
 ENCODE_BATCH = 64
 
 
@@ -77,17 +81,20 @@ class Predictor:
         head: str | None = None,
         hide_joints: bool | None = None,
         draft: int = 0,
+        draft_min_weight: float | None = None,
     ) -> None:
         """``hide_joints``: the query's joint positions are hidden as in state-dropout
         training (model.batch.hide_joints); None: the checkpoint's serve_hide_joints.
         ``draft``: tokens head, speculative decoding with up to this many of the nearest
-        neighbour's aligned tokens verified per pass (0: one token per pass); the tokens
-        are the same either way (RiclTransformer.generate)."""
+        neighbour's aligned tokens verified per pass (0: one token per pass), for batches
+        whose every interpolation weight is at least ``draft_min_weight`` (None:
+        DRAFT_MIN_WEIGHT); the tokens are the same either way (RiclTransformer.generate)."""
         if interpolation_lambda is not None and interpolation_lambda <= 0:
             raise ValueError(f"interpolation_lambda must be positive, got {interpolation_lambda}")
         if draft < 0:
             raise ValueError(f"draft must be >= 0, got {draft}")
         self.draft = draft
+        self.draft_min_weight = DRAFT_MIN_WEIGHT if draft_min_weight is None else draft_min_weight
         self.head = head or ckpt.meta.serve_head
         if self.head not in HEADS:
             raise ValueError(f"unknown action head {self.head!r}; use one of {HEADS}")
@@ -264,7 +271,7 @@ class Predictor:
             tables,
             torch.from_numpy(weights) if tables is not None else None,
             self.grammar,
-            self.draft,
+            self.draft if len(weights) and weights.min() >= self.draft_min_weight else 0,
         )
         return [
             self._finish(

@@ -41,11 +41,20 @@ class Settings(BaseSettings):
         "state dropout); default: the checkpoint's serve_hide_joints",
     )
     speculative_draft: int = Field(
-        0,
+        32,
         ge=0,
         le=128,
         description="tokens head: speculative decoding, up to this many of the nearest "
         "neighbour's aligned tokens verified per forward pass (same tokens as greedy); 0 = off",
+    )
+    speculative_min_weight: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="speculate only on batches whose every interpolation weight is at least "
+        "this (at >= 0.5 the copy always wins, so every draft token is kept; far below, "
+        "drafts are rejected and each verification pass costs more than it saves); "
+        "default: model.inference.DRAFT_MIN_WEIGHT",
     )
     api_keys: str = Field("", description="comma-separated API keys; empty = no auth")
     encoder: str = Field(

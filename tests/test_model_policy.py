@@ -223,3 +223,27 @@ def test_hidden_joints_make_the_prediction_independent_of_them(
     assert not np.array_equal(chunk(blind, query), chunk(blind, regrip))  # the gripper stays
     seeing = Predictor(ckpt, head="chunk")
     assert not np.array_equal(chunk(seeing, query), chunk(seeing, moved))
+
+
+def test_speculation_runs_only_where_the_copy_wins_and_changes_nothing(
+    checkpoints: dict[str, Path],
+) -> None:
+    query, neighbours = _query_and_neighbours(4)
+    ckpt = load_checkpoint(checkpoints["ricl"])
+    drafts = []
+    predictor = Predictor(ckpt, head="tokens", draft=8)
+    generate = predictor.model.generate
+    predictor.model.generate = lambda *a: drafts.append(a[4]) or generate(*a)  # type: ignore[method-assign]
+    near = [dataclasses.replace(neighbours[0], distance=0.0), *neighbours[1:]]  # w = 1
+    far = [dataclasses.replace(neighbours[0], distance=ckpt.meta.d_max), *neighbours[1:]]
+    fast = [predictor.predict([query], [found])[0] for found in (near, far)]
+    assert drafts == [8, 0]  # w = exp(-10) < 0.5: plain decoding
+    predictor.draft = 0
+    for found, sped in zip((near, far), fast, strict=True):
+        slow = predictor.predict([query], [found])[0]
+        assert sped.tokens == slow.tokens
+        assert sped.differs_from_neighbour == slow.differs_from_neighbour
+    settings = Settings(policy="ricl", checkpoint=checkpoints["ricl"], speculative_draft=4)
+    assert make_policy(settings)[0].metadata()["speculative_draft"] == 4
+    with pytest.raises(ValueError, match="draft"):
+        Predictor(ckpt, draft=-1)

@@ -43,5 +43,6 @@ def make_policy(settings: Settings) -> tuple[Policy, str]:
         settings.action_head,
         settings.hide_joints,
         settings.speculative_draft,
+        settings.speculative_min_weight,
     )
     return policy, policy.encoder_spec

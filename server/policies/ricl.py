@@ -57,6 +57,7 @@ class RiclPolicy:
                 else "regressed chunk; w * neighbour chunk + (1 - w) * network chunk"
             ),
             "speculative_draft": self.predictor.draft,
+            "speculative_min_weight": self.predictor.draft_min_weight,
             "d_max": meta.d_max,
             "serving_choices": {
                 key: meta.choice(key) for key in ("serve_head", "serve_lambda", "serve_hide_joints")
@@ -99,16 +100,18 @@ def load_policy(
     action_head: str | None = None,
     hide_joints: bool | None = None,
     speculative_draft: int = 0,
+    speculative_min_weight: float | None = None,
 ) -> RiclPolicy:
     """``kind`` "ricl" or "base"; the checkpoint must have been trained as that kind.
     ``interpolation_lambda``, ``action_head`` and ``hide_joints`` override the
-    checkpoint's serving defaults; ``speculative_draft`` is Predictor's ``draft``."""
+    checkpoint's serving defaults; ``speculative_draft`` and ``speculative_min_weight``
+    are Predictor's ``draft`` and ``draft_min_weight``."""
     classes = {"ricl": RiclPolicy, "base": BasePolicy}
     if kind not in classes:
         raise ValueError(f"unknown policy {kind!r}; this module serves 'ricl' and 'base'")
     predictor = Predictor(
         load_checkpoint(checkpoint), interpolation_lambda, action_head, hide_joints,
-        speculative_draft,
+        speculative_draft, speculative_min_weight,
     )  # fmt: skip
     trained_with = predictor.config.num_neighbours
     if kind == "ricl" and trained_with == 0:
