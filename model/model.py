@@ -371,15 +371,16 @@ class RiclTransformer(nn.Module):
             if bool(progress.finished.all()) or t + 1 == cfg.max_action_tokens:
                 break
             length = min(draft, cfg.max_action_tokens - 2 - t) if speculate else 0
-            tokens, before = _draft(copy_table, progress, length, grammar, cfg.eos_id)
+            tokens, consumed, finished = _draft(copy_table, progress, length, grammar, cfg.eos_id)
+            length = tokens.shape[1]
             hidden = self._feed(torch.cat([token, tokens], dim=1), t, cache)
             passes += 1
             kept = 0
             if length:
-                kept = self._verify(hidden, tokens, before, t, copy_table, weight, grammar)
-                for i in range(kept):
-                    progress.commit(t + 1 + i, tokens[:, i], before.differs[:, i], grammar)
-                for layer in cache:
+                kept = self._take_agreeing(
+                    hidden, tokens, consumed, finished, t, progress, copy_table, weight, grammar
+                )
+                for layer in cache:  # the rejected drafts' keys and values
                     layer.truncate(layer.length - (length - kept))
                 drafted, accepted = drafted + length, accepted + kept
             last = hidden[:, kept : kept + 1]
@@ -432,27 +433,31 @@ class RiclTransformer(nn.Module):
             token = interpolated_probs(logits, copy, weight).argmax(-1)
         return torch.where(finished, self.config.eos_id, token), differs
 
-    def _verify(
+    def _take_agreeing(
         self,
         hidden: torch.Tensor,
-        tokens: torch.Tensor,
-        before: _Draft,
+        draft: torch.Tensor,
+        consumed: torch.Tensor,
+        finished: torch.Tensor,
         t: int,
+        progress: _Progress,
         copy_table: torch.Tensor | None,
         weight: torch.Tensor | None,
         grammar: ActionGrammar | None,
     ) -> int:
-        """How many of the (B, L) draft tokens every row's greedy choice agrees with, in
-        order; fills ``before.differs`` with the network-vs-copy flags at those positions."""
-        length = tokens.shape[1]
-        positions = t + 1 + torch.arange(length)
-        tokens_left = (self.config.max_action_tokens - positions).expand(len(tokens), -1)
-        chosen, before.differs = self._choose(
-            self.logits_of(hidden[:, :length]), before.consumed, before.finished,
-            tokens_left, copy_table, weight, grammar,
+        """Greedy's choices at the (B, L) draft positions t + 1 .. t + L, from the hidden
+        states of the tokens before them; commits the longest prefix every row agrees with
+        and returns its length."""
+        length = draft.shape[1]
+        tokens_left = self.config.max_action_tokens - t - 1 - torch.arange(length)
+        chosen, differs = self._choose(
+            self.logits_of(hidden[:, :length]), consumed, finished,
+            tokens_left.expand_as(consumed), copy_table, weight, grammar,
         )  # fmt: skip
-        agree = (chosen == tokens).long().cumprod(dim=1)
-        return int(agree.sum(dim=1).min())
+        kept = int((chosen == draft).long().cumprod(dim=1).sum(dim=1).min())
+        for i in range(kept):
+            progress.commit(t + 1 + i, draft[:, i], differs[:, i], grammar)
+        return kept
 
 
 @dataclass
@@ -492,35 +497,31 @@ class _Progress:
         return self.differs / self.decoded.clamp(min=1)
 
 
-@dataclass
-class _Draft:
-    """The decoding state before each draft token, had every earlier one been taken."""
-
-    consumed: torch.Tensor  # (B, L)
-    finished: torch.Tensor  # (B, L)
-    differs: torch.Tensor  # (B, L) network-vs-copy flags, set by verification
-
-
 def _draft(
     copy_table: torch.Tensor | None,
     progress: _Progress,
     length: int,
     grammar: ActionGrammar | None,
     eos_id: int,
-) -> tuple[torch.Tensor, _Draft]:
-    """The next ``length`` tokens the copy table spells from each row's state (EOS once
-    the row is finished), and the state before each."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Up to ``length`` tokens (B, L) the copy table spells from each row's state (EOS
+    once the row is finished; no further once every row is), and the units consumed and
+    finished flags (B, L) before each, had the earlier ones been taken."""
     consumed, finished = progress.consumed, progress.finished
     rows = torch.arange(len(consumed))
-    tokens = torch.empty(len(consumed), length, dtype=torch.long)
-    before = _Draft(tokens.clone(), torch.empty(tokens.shape, dtype=torch.bool), tokens == 0)
-    for i in range(length):
-        before.consumed[:, i], before.finished[:, i] = consumed, finished
+    tokens, consumed_before, finished_before = [], [], []
+    while len(tokens) < length and not bool(finished.all()):
+        consumed_before.append(consumed)
+        finished_before.append(finished)
         copy = copy_table[rows, consumed.clamp(max=copy_table.shape[1] - 1)]
-        tokens[:, i] = torch.where(finished, eos_id, copy)
-        finished = finished | (tokens[:, i] == eos_id)
-        consumed = grammar.advance(consumed, tokens[:, i]) if grammar else consumed + 1
-    return tokens, before
+        tokens.append(torch.where(finished, eos_id, copy))
+        finished = finished | (tokens[-1] == eos_id)
+        consumed = grammar.advance(consumed, tokens[-1]) if grammar else consumed + 1
+    if not tokens:
+        empty = torch.zeros(len(rows), 0, dtype=torch.long)
+        return empty, empty, empty.bool()
+    stacked = (torch.stack(x, dim=1) for x in (tokens, consumed_before, finished_before))
+    return tuple(stacked)  # type: ignore[return-value]
 
 
 def _flat(tokens_left: int | torch.Tensor) -> int | torch.Tensor:
