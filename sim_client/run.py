@@ -1,12 +1,16 @@
 """The robot loop: run a server's policy on a sim task, record videos and episode JSON.
 
     python -m sim_client.run --server http://127.0.0.1:8000 --task put-pink-egg-in-bowl \
-        --episodes 10 --out runs/egg [--seed 1] [--realtime] [--video gif|mp4|none]
+        --episodes 10 --out runs/egg [--seed 1] [--realtime] [--asynchronous] \
+        [--video gif|mp4|none]
 
 Each control step the observation (three 224x224 images, state, prompt) goes to a
 `client.chunking.ChunkExecutor` over a `client.websocket_policy.WebsocketPolicy`
 (`?task=<task>`): RICL's schedule, 3 of 15 actions per chunk, 8 once a chunk ends
-with the gripper closed; actions clipped to [-1, 1], gripper binarised. The episode
+with the gripper closed; actions clipped to [-1, 1], gripper binarised. With
+`--asynchronous` it is a `client.chunking.AsyncChunkExecutor`: the next chunk is asked
+for in the background while the current one runs. Each episode records `waits`, the
+control steps that had no action ready and waited for the server. The episode
 ends at the task's step limit or a few steps after success. DIR gets
 `episode_0000.json` ({"success", "waypoints", "latency_ms" per query, ...}) and a
 video per episode, plus `summary.json`.
@@ -26,7 +30,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from client.chunking import SCHEDULES, ChunkExecutor, Policy
+from client.chunking import SCHEDULES, AsyncChunkExecutor, ChunkExecutor, Policy
 from client.errors import ServerError, ServerUnreachable
 from client.schema import CONTROL_HZ
 from sim_client import tasks as task_lib
@@ -51,6 +55,7 @@ class PolicyEpisode:
     first_step: dict[str, int] = field(default_factory=dict)
     steps: int = 0
     queries: list[dict] = field(default_factory=list)
+    waits: int = 0  # control steps with no action ready (the loop waited for a reply)
     clipped_actions: int = 0
     wall_s: float = 0.0
     error: str | None = None
@@ -72,6 +77,7 @@ class PolicyEpisode:
             "latency_ms": latency,
             "latency_ms_median": float(np.median(latency)) if latency else None,
             "queries": self.queries,
+            "waits": self.waits,
             "clipped_actions": self.clipped_actions,
             "wall_s": round(self.wall_s, 3),
             "error": self.error,
@@ -86,6 +92,7 @@ def _query_record(query) -> dict:
         "step": query.step,
         "latency_ms": round(float(query.latency_ms), 3),
         "executed": query.executed,
+        "started": query.started,
         "grasped": bool(query.grasped),
     }
     if isinstance(timing, dict):
@@ -148,6 +155,7 @@ def run_policy_episode(
     record.steps = env.steps
     record.clipped_actions = env.clipped_actions
     record.queries = [_query_record(q) for q in executor.queries]
+    record.waits = executor.waits
     return record
 
 
@@ -182,6 +190,11 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
+def waited(records: list[dict]) -> dict[str, int]:
+    """Control steps run, and those with no action ready, over episodes."""
+    return {"steps": sum(r["steps"] for r in records), "waits": sum(r["waits"] for r in records)}
+
+
 def run_episodes(
     policy: Policy,
     task: task_lib.Task,
@@ -194,10 +207,12 @@ def run_episodes(
     progress_bar: bool = True,
     schedule: str = "chunk",
     home_noise: float = HOME_NOISE,
+    asynchronous: bool = False,
 ) -> list[dict]:
     """Run `episodes` closed-loop episodes of `task` with `policy`; write records to `out`."""
     env = make_env(task, render=True, home_noise=home_noise)
-    executor = ChunkExecutor(policy, schedule=schedule)
+    kind = AsyncChunkExecutor if asynchronous else ChunkExecutor
+    executor = kind(policy, schedule=schedule)
     records = []
     try:
         bar = tqdm(
@@ -211,7 +226,10 @@ def run_episodes(
             bar.set_postfix(success=sum(r["success"] for r in records))
     finally:
         env.close()
-    summary = {"task": task.name, "seed": seed, **summarise(records)}
+        if isinstance(executor, AsyncChunkExecutor):
+            executor.close()
+    summary = {"task": task.name, "seed": seed, "asynchronous": asynchronous}
+    summary.update(summarise(records) | waited(records))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return records
 
@@ -230,6 +248,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed", type=int, default=1, help="not the demos' seed (collect uses 0)")
     p.add_argument("--realtime", action="store_true", help="pace the loop at 15 Hz")
+    p.add_argument(
+        "--asynchronous",
+        action="store_true",
+        help="ask for the next chunk while the current one runs (client.chunking."
+        "AsyncChunkExecutor); with --realtime the robot then waits only when a reply is late",
+    )
     p.add_argument("--video", choices=["mp4", "gif", "none"], default="mp4")
     p.add_argument("--max-steps", type=int, default=None, help="override the task's limit")
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
@@ -275,11 +299,15 @@ def main(argv: list[str] | None = None) -> int:
             args.max_steps,
             schedule=args.schedule,
             home_noise=args.home_noise,
+            asynchronous=args.asynchronous,
         )
     finally:
         policy.close()
-    s = summarise(records)
-    print(f"{task.name}: {s['successes']}/{s['episodes']} successes; waypoints {s['waypoints']}")
+    s = summarise(records) | waited(records)
+    print(
+        f"{task.name}: {s['successes']}/{s['episodes']} successes; waypoints {s['waypoints']}; "
+        f"{s['waits']} of {s['steps']} steps waited for the server"
+    )
     return 0
 
 

@@ -129,18 +129,23 @@ def test_collect_writes_aux_labels_that_a_replay_reproduces(demo_root: Path, tmp
     np.testing.assert_allclose(np.load(aux_labels_path(copy / "demo_0000.npz")), aux, atol=1e-6)
 
 
+def run_one_episode(server_url: str, out: Path, *options: str) -> dict:
+    """sim_client.run for one episode of MAX_STEPS from seed 0; its episode record."""
+    code = run.main(
+        [
+            "--server", server_url, "--task", TASK.name, "--episodes", "1", "--out", str(out),
+            "--max-steps", str(MAX_STEPS), "--seed", "0", *options,
+        ]
+    )  # fmt: skip
+    assert code == 0
+    return json.loads((out / "episode_0000.json").read_text())
+
+
 def test_run_loop_completes_and_records_an_episode(
     server_url: str, demo_root: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "run"
-    code = run.main(
-        [
-            "--server", server_url, "--task", TASK.name, "--episodes", "1", "--out", str(out),
-            "--max-steps", str(MAX_STEPS), "--video", "gif", "--seed", "0",
-        ]
-    )  # fmt: skip
-    assert code == 0
-    record = json.loads((out / "episode_0000.json").read_text())
+    record = run_one_episode(server_url, out, "--video", "gif")
     assert record["error"] is None
     assert record["steps"] == MAX_STEPS or record["success"]
     assert isinstance(record["success"], bool)
@@ -151,11 +156,27 @@ def test_run_loop_completes_and_records_an_episode(
     assert record["num_queries"] == len(record["latency_ms"]) >= MAX_STEPS // 8
     assert all(ms > 0 for ms in record["latency_ms"])
     assert record["queries"][0]["executed"] == 3  # RICL's schedule before the grasp
+    assert record["waits"] == record["num_queries"]  # synchronous: every query waits
     nearest = record["queries"][0]["nearest"]  # the retrieved step, for diagnostics
     assert nearest["demo_id"].startswith("demo-") and nearest["distance"] >= 0
     assert (out / record["video"]).stat().st_size > 10_000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["episodes"] == 1 and set(summary["waypoints"]) == set(TASK.waypoints)
+
+
+def test_the_asynchronous_loop_waits_less_than_it_queries(
+    server_url: str, demo_root: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    record = run_one_episode(server_url, out, "--video", "none", "--realtime", "--asynchronous")
+    assert record["error"] is None and record["steps"] > 0
+    # a loopback round trip is far below a chunk's second: only the first step waits
+    # (a little slack for a loaded machine)
+    assert 1 <= record["waits"] < record["num_queries"] // 2
+    starts = [q["started"] for q in record["queries"] if q["executed"]]
+    assert starts == sorted(starts) and starts[0] == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["asynchronous"] and summary["waits"] == record["waits"]
 
 
 def test_evaluate_writes_results_in_the_docs_shape(
