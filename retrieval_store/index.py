@@ -1,13 +1,20 @@
 """L2 k-NN over demo steps, remembering which (demo, step) each row is.
 
 A 20-demo task holds ~2000 steps of 5120-d embeddings: 40 MB, so an exhaustive
-scan is memory-bound (~2 ms here). Instead a FAISS flat index runs over a fixed
+scan is memory-bound (~2 ms here). Instead a FAISS index runs over a fixed
 128-d Gaussian random projection of the rows (a Johnson-Lindenstrauss sketch,
-4 MB), and its nearest `candidates` rows are re-ranked by their exact L2
+512 bytes a step), and its nearest `candidates` rows are re-ranked by their exact L2
 distance. Returned distances are exact; the neighbour set equals the exhaustive
 one unless a true neighbour falls outside the sketch's candidates (recall is
 measured in tests/test_index.py and benchmarks/bench_serving.py). Small indexes
 (or ``exact=True``) scan exhaustively.
+
+The index over the sketch is chosen by size: a flat (exact) scan up to
+``approximate_from`` rows, an inverted file (IVF, ~4 sqrt(N) lists, ``nprobe`` of them
+searched) from there, where a flat scan of the sketch would cost several ms
+(benchmarks/bench_retrieval_scale.py). The rows themselves are not copied: re-ranking
+reads the candidates from the per-demo arrays the caller passed (the store's float16
+features), so a stored step costs the index its sketch and its place in the FAISS index.
 """
 
 from __future__ import annotations
@@ -19,6 +26,9 @@ import numpy as np
 
 SKETCH_DIM = 128
 CANDIDATES = 32
+APPROXIMATE_FROM = 100_000  # rows from which the sketch is searched by an IVF index
+NPROBE = 32  # inverted lists an IVF search visits
+TRAIN_PER_LIST = 40  # sketch rows per IVF list used to train its centroids
 
 
 @dataclass(frozen=True)
@@ -39,7 +49,8 @@ class StepIndex:
     """k-NN over per-step embeddings of several demos; immutable once built.
 
     A buffer that changes builds a new index, so readers holding the old one are
-    never disturbed.
+    never disturbed. ``previous``: an index over some of the same demo arrays (or views
+    of the same rows), whose sketches are reused instead of projecting those rows again.
     """
 
     def __init__(
@@ -48,6 +59,9 @@ class StepIndex:
         exact: bool = False,
         sketch_dim: int = SKETCH_DIM,
         candidates: int = CANDIDATES,
+        approximate_from: int = APPROXIMATE_FROM,
+        nprobe: int = NPROBE,
+        previous: StepIndex | None = None,
     ) -> None:
         lengths = [len(e) for e in embeddings_per_demo]
         self.dim = embeddings_per_demo[0].shape[1] if embeddings_per_demo else 0
@@ -57,34 +71,65 @@ class StepIndex:
             if lengths
             else np.zeros(0, dtype=np.int64)
         )
-        self._rows = (
-            np.ascontiguousarray(np.concatenate(embeddings_per_demo), dtype=np.float32)
-            if lengths
-            else np.zeros((0, max(self.dim, 1)), np.float32)
-        )
+        self._demos = [np.asarray(e) for e in embeddings_per_demo]
         self.candidates = candidates
         self.sketch_dim = sketch_dim
-        self.sketched = not exact and self.dim > 2 * sketch_dim and len(self._rows) > candidates
-        projection = _projection(self.dim, sketch_dim) if self.sketched else None
-        # Stored transposed: (sketch, dim) @ query is a fast GEMV; query @ (dim, sketch) is not.
-        self._projection_t = np.ascontiguousarray(projection.T) if self.sketched else None
-        searched = self._rows @ projection if self.sketched else self._rows
-        self._index = faiss.IndexFlatL2(searched.shape[1])
+        self.sketched = not exact and self.dim > 2 * sketch_dim and len(self) > candidates
+        self._projection_t = None
+        self._sketch: list[np.ndarray] = []
+        if self.sketched:
+            # Stored transposed: (sketch, dim) @ query is a fast GEMV; query @ (dim, sketch) is not.
+            self._projection_t = np.ascontiguousarray(_projection(self.dim, sketch_dim).T)
+            searched = np.concatenate(self._sketch_demos(previous))
+            # one copy of the sketch kept beside FAISS's: per-demo views into it
+            self._sketch = np.split(searched, np.cumsum(lengths)[:-1])
+        else:
+            searched = (
+                np.concatenate(self._demos).astype(np.float32)
+                if lengths
+                else np.zeros((0, max(self.dim, 1)), np.float32)
+            )
+        self.approximate = self.sketched and len(self) >= approximate_from
+        self.nprobe = nprobe
+        self._index = (
+            _ivf(searched, nprobe) if self.approximate else faiss.IndexFlatL2(searched.shape[1])
+        )
         self._index.add(np.ascontiguousarray(searched))
 
+    def _sketch_demos(self, previous: StepIndex | None) -> list[np.ndarray]:
+        """Each demo's sketch: the previous index's where it had the same rows."""
+        known = {}
+        if previous is not None and previous.sketched and previous.sketch_dim == self.sketch_dim:
+            known = {_memory(a): s for a, s in zip(previous._demos, previous._sketch, strict=True)}
+        sketches = [known.get(_memory(a)) for a in self._demos]
+        return [
+            self._project(a) if s is None else s for a, s in zip(self._demos, sketches, strict=True)
+        ]
+
+    def _project(self, rows: np.ndarray, block: int = 8192) -> np.ndarray:
+        """(n, dim) rows of any float type -> (n, sketch_dim) float32, a block at a time."""
+        out = np.empty((len(rows), self.sketch_dim), np.float32)
+        for i in range(0, len(rows), block):
+            out[i : i + block] = np.asarray(rows[i : i + block], np.float32) @ self._projection_t.T
+        return out
+
     def __len__(self) -> int:
-        return len(self._rows)
+        return len(self.demo_of_row)
 
     def describe(self) -> dict[str, int | str]:
         """What was built: a FAISS IndexFlatL2 over the sketch whose candidates are
-        re-ranked exactly ("sketch+rerank"), or over the rows themselves ("exhaustive")."""
+        re-ranked exactly ("sketch+rerank"), the same with an IVF index over the sketch
+        ("sketch-ivf+rerank"), or a flat index over the rows themselves ("exhaustive")."""
+        kind = "sketch-ivf+rerank" if self.approximate else "sketch+rerank"
         described: dict[str, int | str] = {
-            "type": "sketch+rerank" if self.sketched else "exhaustive",
+            "type": kind if self.sketched else "exhaustive",
             "dim": self.dim,
             "rows": len(self),
         }
         if self.sketched:
             described.update(sketch_dim=self.sketch_dim, candidates=self.candidates)
+        if self.approximate:
+            described.update(lists=self._index.nlist, nprobe=self.nprobe)
         return described
 
     def search(
@@ -119,7 +164,9 @@ class StepIndex:
         row_ids = row_ids[row_ids >= 0]
         if excluded is not None:
             row_ids = row_ids[self.demo_of_row[row_ids] != excluded]
-        diff = self._rows[row_ids] - query
+        demos, steps = self.demo_of_row[row_ids], self.step_of_row[row_ids]
+        rows = [self._demos[d][s] for d, s in zip(demos, steps, strict=True)]
+        diff = np.asarray(rows, np.float32).reshape(len(row_ids), self.dim) - query
         distances = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         order = np.argsort(distances, kind="stable")[:k]
         return [
@@ -131,3 +178,23 @@ class StepIndex:
             )
             for o in order
         ]
+
+
+def _ivf(sketch: np.ndarray, nprobe: int) -> faiss.IndexIVFFlat:
+    """An inverted-file index over the sketch, its centroids trained on a seeded sample."""
+    lists = max(1, int(4 * np.sqrt(len(sketch))))
+    lists = min(lists, len(sketch) // TRAIN_PER_LIST or 1)
+    quantizer = faiss.IndexFlatL2(sketch.shape[1])
+    index = faiss.IndexIVFFlat(quantizer, sketch.shape[1], lists)
+    sample = np.random.default_rng(0).choice(
+        len(sketch), min(len(sketch), lists * TRAIN_PER_LIST), replace=False
+    )
+    index.train(np.ascontiguousarray(sketch[np.sort(sample)]))
+    index.nprobe = min(nprobe, lists)
+    return index  # faiss's wrapper keeps the quantizer alive with the index
+
+
+def _memory(rows: np.ndarray) -> tuple[int, tuple[int, ...], tuple[int, ...], str]:
+    """Where an array's data lives: the same for every view of the same rows. Unique while
+    the array is alive (the previous index holds its arrays while a new one is built)."""
+    return rows.__array_interface__["data"][0], rows.shape, rows.strides, rows.dtype.str

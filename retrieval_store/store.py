@@ -27,7 +27,7 @@ import numpy as np
 from client.contract import task_id_problem
 from client.schema import CAMERAS, DEMO_ID_RE, HORIZON, is_demo_id, is_task_id
 from retrieval_store.demo import Demo, action_chunk
-from retrieval_store.encoder import ImageEncoder, StepEncoder, retrieval_embedding
+from retrieval_store.encoder import ImageEncoder, StepEncoder
 from retrieval_store.images import resize_batch_with_pad
 from retrieval_store.index import StepIndex
 
@@ -175,9 +175,14 @@ class TaskBuffer:
         )
 
 
-def _build_buffer(info: TaskInfo, demos: tuple[StoredDemo, ...], horizon: int) -> TaskBuffer:
-    embeddings = [retrieval_embedding(np.asarray(d.features)) for d in demos]
-    return TaskBuffer(info, demos, StepIndex(embeddings), horizon)
+def _build_buffer(
+    info: TaskInfo, demos: tuple[StoredDemo, ...], horizon: int, previous: TaskBuffer | None = None
+) -> TaskBuffer:
+    """A new snapshot over ``demos``; the demos ``previous`` indexed are not projected again.
+    The index re-ranks from the demos' own float16 features (views, not copies)."""
+    embeddings = [d.features.reshape(d.steps, -1) for d in demos]
+    index = StepIndex(embeddings, previous=previous.index if previous else None)
+    return TaskBuffer(info, demos, index, horizon)
 
 
 def _fsync_dir(path: Path) -> None:
@@ -558,7 +563,8 @@ class RetrievalStore:
         os.rename(staging, final)
         try:
             _fsync_dir(final.parent)
-            self._buffers[task_id] = _build_buffer(info, (*buffer.demos, stored), self.horizon)
+            demos = (*buffer.demos, stored)
+            self._buffers[task_id] = _build_buffer(info, demos, self.horizon, buffer)
         except BaseException:  # the client hears of a failure: the demo must not stay stored
             _discard(final)
             raise
@@ -574,7 +580,7 @@ class RetrievalStore:
             trash = demos_dir / f"{TRASH_PREFIX}{demo_id}-{uuid.uuid4().hex}"
             os.rename(demos_dir / demo_id, trash)
             _fsync_dir(demos_dir)
-            self._buffers[task_id] = _build_buffer(buffer.info, remaining, self.horizon)
+            self._buffers[task_id] = _build_buffer(buffer.info, remaining, self.horizon, buffer)
         shutil.rmtree(trash, ignore_errors=True)
 
     # ---- helpers -------------------------------------------------------------------------
