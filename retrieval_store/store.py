@@ -424,12 +424,19 @@ class RetrievalStore:
             b.info.task_id for b in self.buffers() if _normalise_prompt(b.info.prompt) == wanted
         ]
 
+    def demo_file(self, task_id: str, demo_id: str) -> Path:
+        """The stored demo.npz (images at the encoder's size: `{camera}_image`, state,
+        actions) of a demo of the current buffer."""
+        if not any(d.demo_id == demo_id for d in self.get(task_id).demos):
+            raise DemoNotFound(
+                f"task {task_id!r} has no demo {demo_id!r}; GET /v1/tasks/{task_id}/demos "
+                "lists its demos"
+            )
+        return self.tasks_dir / task_id / "demos" / demo_id / "demo.npz"
+
     def demo_images(self, task_id: str, demo_id: str, camera: str) -> np.ndarray:
         """(T, S, S, 3) stored frames of one camera, read from disk."""
-        path = self.tasks_dir / task_id / "demos" / demo_id / "demo.npz"
-        if not path.exists():
-            raise DemoNotFound(f"task {task_id!r} has no demo {demo_id!r}")
-        with np.load(path, allow_pickle=False) as npz:
+        with np.load(self.demo_file(task_id, demo_id), allow_pickle=False) as npz:
             return npz[f"{camera}_image"]
 
     # ---- writing -------------------------------------------------------------------------

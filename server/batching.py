@@ -44,6 +44,10 @@ class Batcher(Generic[Job, Result]):
         self._loop_task: asyncio.Task[None] | None = None
         self.in_flight = 0
 
+    def queued(self) -> int:
+        """Jobs waiting for a worker (not those already in a running batch)."""
+        return self._queue.qsize() if self._queue is not None else 0
+
     def _start(self) -> None:
         self._queue = asyncio.Queue(maxsize=self.max_queue)
         self._slots = asyncio.Semaphore(self.workers)

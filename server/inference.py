@@ -16,6 +16,7 @@ from server.adapters import RICL_STYLE, Observation
 from server.batching import Batcher
 from server.metrics import Metrics
 from server.policies.base import Neighbour, Policy, Query
+from server.query_log import QueryLog
 
 R = TypeVar("R")
 
@@ -43,6 +44,7 @@ class InferenceEngine:
     max_batch: int = 8
     batch_window_s: float = 0.002
     max_queue: int = 64
+    query_log: QueryLog | None = None
 
     def __post_init__(self) -> None:
         self.batcher: Batcher[Job, dict[str, Any]] = Batcher(
@@ -89,7 +91,12 @@ class InferenceEngine:
     async def infer(
         self, obs: Observation, task_param: str | None, transport: str
     ) -> dict[str, Any]:
-        return await self.batcher.submit(self.prepare(obs, task_param, transport))
+        job = self.prepare(obs, task_param, transport)
+        reply = await self.batcher.submit(job)
+        if self.query_log is not None:
+            task = (job.buffer.info.task_id, job.buffer.info.incarnation)
+            self.query_log.record(task, transport, obs.top_image, reply)
+        return reply
 
     def run_batch(self, jobs: list[Job]) -> list[dict[str, Any] | BaseException]:
         """One encoder call for the batch's top images, one policy call for every query.

@@ -64,6 +64,12 @@ class Metrics:
         self.connections = Gauge(
             "ricl_websocket_connections", "Open websocket connections", registry=self.registry
         )
+        self.queued = Gauge(
+            "ricl_queue_depth", "Queries waiting for an inference worker", registry=self.registry
+        )
+        self.batches_running = Gauge(
+            "ricl_batches_running", "Batches in inference workers now", registry=self.registry
+        )
 
 
 class RequestMetrics:

@@ -69,6 +69,13 @@ class Settings(BaseSettings):
         description="demo uploads parsed and stored at once (each holds its body and decoded "
         "frames); more get 503 with Retry-After",
     )
+    query_log: int = Field(
+        50,
+        ge=0,
+        le=1000,
+        description="answered queries kept per task for the console (GET /v1/tasks/{id}/queries "
+        "and its feed); 0 turns the log off",
+    )
     header_timeout_s: float = Field(
         10.0,
         gt=0,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Annotated, Any
 
 import torch
@@ -14,9 +14,11 @@ from client import schema
 from model.encoders import make_encoder
 from retrieval_store.encoder import ImageEncoder
 from retrieval_store.store import RetrievalStore
+from server.images import EncodedCache
 from server.inference import InferenceEngine
 from server.metrics import Metrics
 from server.policies import Policy, make_policy
+from server.query_log import QueryLog
 from server.settings import Settings
 
 log = logging.getLogger("ricl.server")
@@ -34,6 +36,8 @@ class ServerState:
     api_keys: frozenset[str]
     # Demo uploads stored at once (RICL_MAX_CONCURRENT_UPLOADS); more get a 503.
     upload_slots: threading.Semaphore
+    query_log: QueryLog
+    image_cache: EncodedCache = field(default_factory=EncodedCache)  # demo frames, encoded
 
     def info(self) -> dict[str, Any]:
         """Model and server metadata: /v1/info and the websocket's first frame."""
@@ -50,6 +54,14 @@ class ServerState:
             "num_neighbours": self.policy.num_neighbours,
             "encoder": self.encoder.encoder_id,
             "limits": self.settings.limits(),
+            "batching": {
+                "max_batch": self.settings.max_batch,
+                "batch_window_ms": self.settings.batch_window_ms,
+                "inference_workers": self.settings.inference_workers,
+                "torch_threads": self.settings.torch_threads,
+                "max_queue": self.settings.max_queue,
+            },
+            "query_log": self.query_log.per_task,
             "auth": bool(self.api_keys),
         }
 
@@ -57,6 +69,8 @@ class ServerState:
         buffers = list(self.store.buffers())
         self.metrics.tasks.set(len(buffers))
         self.metrics.demos.set(sum(len(b.demos) for b in buffers))
+        self.metrics.queued.set(self.engine.batcher.queued())
+        self.metrics.batches_running.set(self.engine.batcher.in_flight)
 
     def close(self) -> None:
         self.engine.close()
@@ -77,6 +91,7 @@ def build_state(settings: Settings) -> ServerState:
     )
     store.load()
     metrics = Metrics()
+    query_log = QueryLog(settings.query_log)
     engine = InferenceEngine(
         policy,
         encoder,
@@ -87,6 +102,7 @@ def build_state(settings: Settings) -> ServerState:
         max_batch=settings.max_batch,
         batch_window_s=settings.batch_window_ms / 1e3,
         max_queue=settings.max_queue,
+        query_log=query_log,
     )
     state = ServerState(
         settings,
@@ -97,6 +113,7 @@ def build_state(settings: Settings) -> ServerState:
         metrics,
         settings.keys(),
         threading.BoundedSemaphore(settings.max_concurrent_uploads),
+        query_log,
     )
     state.refresh_gauges()
     log.info(

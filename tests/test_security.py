@@ -38,7 +38,7 @@ BAD_HEADERS: list[dict[str, str]] = [
 # docs (the spec describes the API, it holds no data). Anything else must refuse.
 OPEN_ROUTES = {"/healthz", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
 MSGPACK = {"content-type": "application/msgpack"}
-PATH_VALUES = {"task_id": "cube", "demo_id": "demo-000001"}
+PATH_VALUES = {"task_id": "cube", "demo_id": "demo-000001", "step": "0", "query_id": "1"}
 
 
 def walk_routes(routes: list[BaseRoute], prefix: str = "") -> Iterator[tuple[str, BaseRoute]]:

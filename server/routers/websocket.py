@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
@@ -52,38 +54,63 @@ async def _serve(websocket: WebSocket, state: ServerState, task: str | None) -> 
         prev_total_ms = 1e3 * (time.perf_counter() - started)
 
 
-def _over_connection_limit(websocket: WebSocket, state: ServerState) -> bool:
+def over_connection_limit(websocket: WebSocket, state: ServerState) -> bool:
     # uvicorn's limit_concurrency refuses HTTP requests, never websocket upgrades.
     return getattr(websocket.app.state, "open_websockets", 0) >= state.settings.max_connections
+
+
+async def _deny(
+    websocket: WebSocket, state: ServerState, status: int, kind: str, detail: str
+) -> None:
+    state.metrics.errors.labels(kind).inc()
+    await websocket.send_denial_response(JSONResponse({"detail": detail}, status))
+
+
+async def handshake_refused(
+    websocket: WebSocket, state: ServerState, key_ok: bool, task: str | None
+) -> bool:
+    """True once a refusal went out as plain HTTP: 401 bad key, 503 at the connection limit,
+    404 unknown task."""
+    if not key_ok:
+        await _deny(websocket, state, 401, "auth", AUTH_DETAIL)
+        return True
+    if over_connection_limit(websocket, state):
+        detail = (
+            f"the server holds {state.settings.max_connections} websocket connections "
+            "(RICL_MAX_CONNECTIONS); retry after a back-off"
+        )
+        await _deny(websocket, state, 503, "busy", detail)
+        return True
+    if task is not None:
+        try:
+            state.store.get(task)
+        except CLIENT_ERROR_TYPES as exc:
+            status, kind = classify(exc)
+            await _deny(websocket, state, status, kind, str(exc))
+            return True
+    return False
+
+
+@contextmanager
+def counted(websocket: WebSocket) -> Iterator[None]:
+    """Counted in the app's open websockets while inside; enter before any await, so that
+    no two handshakes race past the limit."""
+    app_state = websocket.app.state
+    app_state.open_websockets = getattr(app_state, "open_websockets", 0) + 1
+    try:
+        yield
+    finally:
+        app_state.open_websockets -= 1
 
 
 async def policy_socket(websocket: WebSocket, task: str | None = None) -> None:
     """Refusals happen at the handshake as plain HTTP (401 bad key, 404 unknown task,
     503 at the connection limit)."""
     state = get_ws_state(websocket)
-    if not key_is_valid(websocket.headers, state.api_keys):
-        state.metrics.errors.labels("auth").inc()
-        await websocket.send_denial_response(JSONResponse({"detail": AUTH_DETAIL}, 401))
+    key_ok = key_is_valid(websocket.headers, state.api_keys)
+    if await handshake_refused(websocket, state, key_ok, task):
         return
-    if _over_connection_limit(websocket, state):
-        state.metrics.errors.labels("busy").inc()
-        detail = (
-            f"the server holds {state.settings.max_connections} websocket connections "
-            "(RICL_MAX_CONNECTIONS); retry after a back-off"
-        )
-        await websocket.send_denial_response(JSONResponse({"detail": detail}, 503))
-        return
-    if task is not None:
-        try:
-            state.store.get(task)
-        except CLIENT_ERROR_TYPES as exc:
-            status, kind = classify(exc)
-            state.metrics.errors.labels(kind).inc()
-            await websocket.send_denial_response(JSONResponse({"detail": str(exc)}, status))
-            return
-    app_state = websocket.app.state  # counted before any await: no race past the limit
-    app_state.open_websockets = getattr(app_state, "open_websockets", 0) + 1
-    try:
+    with counted(websocket):
         await websocket.accept()
         state.metrics.connections.inc()
         try:
@@ -93,8 +120,6 @@ async def policy_socket(websocket: WebSocket, task: str | None = None) -> None:
             pass
         finally:
             state.metrics.connections.dec()
-    finally:
-        app_state.open_websockets -= 1
 
 
 router.add_api_websocket_route("/infer", policy_socket)
