@@ -19,7 +19,7 @@ from fastapi import FastAPI
 from server.errors import ERROR_RESPONSES, install_handlers
 from server.guards import RequestGuard
 from server.metrics import RequestMetrics
-from server.routers import demos, frames, health, infer, queries, tasks, websocket
+from server.routers import console, demos, frames, health, infer, queries, tasks, websocket
 from server.settings import Settings, misnamed_key_warning
 from server.state import VERSION, build_state
 
@@ -59,7 +59,7 @@ def create_app(settings: Settings | None = None, guarded_transport: bool = False
         description="Policy server for a retrieval-augmented in-context-learning VLA",
         responses=ERROR_RESPONSES,
     )
-    for module in (health, tasks, demos, frames, infer, queries, websocket):
+    for module in (health, tasks, demos, frames, infer, queries, websocket, console):
         app.include_router(module.router)
     install_handlers(app)
     app.add_middleware(RequestMetrics)

@@ -1,9 +1,10 @@
-"""What the web console reads: demo frames and strips, the query log and its feed."""
+"""What the web console reads: demo frames and strips, the query log and its feed, /ui."""
 
 from __future__ import annotations
 
 import base64
 import io
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from server.app import create_app
 from server.images import media_type
 from server.query_log import THUMBNAIL_SIDE, thumbnail
 from server.routers import frames as frames_router
+from server.routers.console import CONSOLE_FILES, UI_DIR
 from server.settings import Settings
 
 MSGPACK = {"content-type": "application/msgpack"}
@@ -270,6 +272,42 @@ def test_a_thumbnail_fits_the_bound_by_striding() -> None:
     assert thumbnail(image[:40, :40]).shape == (40, 40, 3)
 
 
+def test_the_weight_and_token_statistics_are_logged_as_numbers(
+    taught: TestClient, demo: dict[str, np.ndarray]
+) -> None:
+    """A policy's info may hold numpy scalars; the log's JSON holds plain numbers."""
+    policy = taught.app.state.ricl.policy
+    replay = policy.infer_batch
+
+    def with_info(queries: list, neighbours: list) -> list:
+        results = replay(queries, neighbours)
+        for result in results:
+            result.info = {
+                "interpolation_weight": np.float32(0.25),
+                "action_tokens": np.int64(34),
+                "decode_ok": np.bool_(True),
+                "policy_internal": "not for the log",
+            }
+        return results
+
+    policy.infer_batch = with_info
+    infer(taught, observation_from(demo, 4))
+    entry = taught.get(f"/v1/tasks/{TASK}/queries").json()["queries"][0]
+    assert entry["interpolation_weight"] == 0.25 and entry["action_tokens"] == 34
+    assert entry["decode_ok"] is True and "policy_internal" not in entry
+
+
+def test_the_server_view_finds_batching_and_the_queue_in_the_api(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    info = client.get("/v1/info").json()
+    assert info["batching"]["max_batch"] == 8 and info["query_log"] == 50
+    batcher = client.app.state.ricl.engine.batcher
+    monkeypatch.setattr(batcher, "queued", lambda: 3)
+    text = client.get("/metrics").text
+    assert "ricl_queue_depth 3.0" in text and "ricl_batches_running 0.0" in text
+
+
 # ---- the feed ----------------------------------------------------------------------------
 
 
@@ -325,3 +363,26 @@ def test_the_feed_takes_the_key_as_a_subprotocol(secured: TestClient) -> None:
         pass
     for protocols in (["ricl.console", key_protocol("wrong")], ["ricl.api-key.%%%"], []):
         assert denial(secured, url, subprotocols=protocols).status_code == 401
+
+
+# ---- /ui -----------------------------------------------------------------------------------
+
+
+def test_the_console_is_served_with_a_policy_that_keeps_it_on_this_server(
+    client: TestClient,
+) -> None:
+    page = client.get("/ui")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert "default-src 'self'" in page.headers["content-security-policy"]
+    assert client.get("/ui/").text == page.text
+    for asset in re.findall(r'(?:src|href)="(/ui/[^"]+)"', page.text):
+        assert client.get(asset).status_code == 200, asset
+    assert client.get("/ui/secret.txt").status_code == 404
+    assert client.get("/ui/../server/settings.py").status_code in (400, 404)
+
+
+def test_the_console_loads_nothing_from_elsewhere() -> None:
+    """Offline: no URL of another host in any console file (the CSP enforces it too)."""
+    for name in CONSOLE_FILES:
+        text = (UI_DIR / name).read_text()
+        assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}", text, re.I), name

@@ -34,9 +34,12 @@ BAD_HEADERS: list[dict[str, str]] = [
     {"authorization": f"Api-Key {KEY}x"},
     {"authorization": f"Api-Key {KEY[:-1]}"},
 ]
-# Open without a key: liveness for load balancers (server/routers/health.py) and FastAPI's
-# docs (the spec describes the API, it holds no data). Anything else must refuse.
+# Open without a key: liveness for load balancers (server/routers/health.py), FastAPI's
+# docs (the spec describes the API, it holds no data) and the console's static files (the
+# page asks for the key and fetches everything else with it). Anything else must refuse.
+CONSOLE_ROUTES = {"/ui", "/ui/", "/ui/console.js", "/ui/console.css"}
 OPEN_ROUTES = {"/healthz", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
+OPEN_ROUTES |= CONSOLE_ROUTES
 MSGPACK = {"content-type": "application/msgpack"}
 PATH_VALUES = {"task_id": "cube", "demo_id": "demo-000001", "step": "0", "query_id": "1"}
 
