@@ -2,10 +2,11 @@
 
 An entry is recorded on the event loop once a query is answered, whatever its transport:
 the reply's neighbours, weight, token statistics and timing, plus the query's top image
-subsampled by striding (a copy of at most THUMBNAIL_SIDE^2 pixels, no filtering: it costs
-microseconds where a proper resize would cost milliseconds). Images are encoded only when
-someone asks for one. Memory is bounded twice: entries per task, and MAX_LOGGED_TASKS
-tasks (the least recently queried task's log goes first).
+subsampled by striding (a copy of at most THUMBNAIL_SIDE^2 pixels, no filtering: a proper
+resize would cost milliseconds), channels first, since numpy copies a strided (H, W, 3)
+array three bytes at a time (4x slower). Images are encoded only when someone asks for one.
+Memory is bounded twice: entries per task, and MAX_LOGGED_TASKS tasks (the least recently
+queried task's log goes first).
 """
 
 from __future__ import annotations
@@ -39,20 +40,20 @@ REPLY_STATS = (
 
 
 def thumbnail(image: np.ndarray, side: int = THUMBNAIL_SIDE) -> np.ndarray:
-    """Every k-th pixel, k the smallest stride that fits the longest side into `side`."""
+    """(C, h, w): every k-th pixel of an (H, W, C) image, k the smallest stride that fits its
+    longest side into `side`."""
     stride = max(1, math.ceil(max(image.shape[:2]) / side))
-    return np.ascontiguousarray(image[::stride, ::stride])
+    return np.ascontiguousarray(image.transpose(2, 0, 1)[:, ::stride, ::stride])
 
 
-def plain(value: Any) -> Any:
-    """numpy scalars as Python numbers, through lists and dicts (for JSON)."""
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, dict):
-        return {key: plain(item) for key, item in value.items()}
-    if isinstance(value, list | tuple):
-        return [plain(item) for item in value]
-    return value
+def reply_stats(reply: Mapping[str, Any]) -> dict[str, Any]:
+    """The REPLY_STATS keys of a reply, numpy scalars as Python numbers (for JSON). The
+    engine's own neighbours and timing are Python numbers already."""
+    return {
+        key: value.item() if isinstance(value, np.generic) else value
+        for key in REPLY_STATS
+        if (value := reply.get(key)) is not None
+    }
 
 
 @dataclass
@@ -61,10 +62,15 @@ class LoggedQuery:
     task_id: str
     time: float
     transport: str
-    top_image: np.ndarray = field(repr=False)
+    planar_top: np.ndarray = field(repr=False)  # (C, h, w), as `thumbnail` made it
     neighbours: list[dict[str, Any]]
     server_timing: dict[str, float]
     stats: dict[str, Any]  # the REPLY_STATS keys the reply had
+
+    @property
+    def top_image(self) -> np.ndarray:
+        """(h, w, C), a view."""
+        return self.planar_top.transpose(1, 2, 0)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -111,9 +117,9 @@ class QueryLog:
             time.time(),
             transport,
             thumbnail(top),
-            neighbours=plain(list(reply.get("neighbours", []))),
-            server_timing=plain(dict(reply.get("server_timing", {}))),
-            stats=plain({key: reply[key] for key in REPLY_STATS if key in reply}),
+            neighbours=list(reply.get("neighbours", [])),
+            server_timing=dict(reply.get("server_timing", {})),  # the websocket adds to it later
+            stats=reply_stats(reply),
         )
         log = self._logs.pop(task, None) or deque(maxlen=self.per_task)
         log.append(entry)

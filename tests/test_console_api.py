@@ -266,10 +266,10 @@ def test_a_task_created_again_starts_with_an_empty_log(
 
 def test_a_thumbnail_fits_the_bound_by_striding() -> None:
     image = np.arange(300 * 1000 * 3, dtype=np.uint32).astype(np.uint8).reshape(300, 1000, 3)
-    small = thumbnail(image)
-    assert max(small.shape[:2]) <= THUMBNAIL_SIDE and small.shape == (38, 125, 3)
-    np.testing.assert_array_equal(small, image[::8, ::8])
-    assert thumbnail(image[:40, :40]).shape == (40, 40, 3)
+    small = thumbnail(image)  # channels first
+    assert max(small.shape[1:]) <= THUMBNAIL_SIDE and small.shape == (3, 38, 125)
+    np.testing.assert_array_equal(small.transpose(1, 2, 0), image[::8, ::8])
+    assert thumbnail(image[:40, :40]).shape == (3, 40, 40)
 
 
 def test_the_weight_and_token_statistics_are_logged_as_numbers(
