@@ -153,9 +153,15 @@ def test_teach_a_task_and_watch_its_queries(page: object, tmp_path: Path) -> Non
 
         page.click("#nav-tasks")
         row = page.wait_for_selector('tr[data-task="cube"]')
-        assert "1" in row.inner_text()
+        assert row.inner_text().split("\t")[:4] == ["cube", "pick up the cube", "1", "12"]
         screenshot(page, "console-tasks")
-        row.query_selector("button.danger").click()
+        row.query_selector("a").click()
+        page.click('.demo[data-demo="demo-000001"] button.danger')  # confirm() is accepted
+        page.wait_for_selector("#no-demos")
+        assert httpx.get(f"{url}/v1/tasks/cube/demos").json()["demos"] == []
+
+        page.click("#nav-tasks")
+        page.click('tr[data-task="cube"] button.danger')
         page.wait_for_selector("#no-tasks")
         assert httpx.get(f"{url}/v1/tasks").json()["tasks"] == []
 
