@@ -82,7 +82,7 @@ def main() -> None:
         demos = collect(args.task, Path(scratch) / "demos")
         settings = Settings(data_dir=Path(scratch) / "data")
         with running_server(settings, startup_timeout_s=300) as url:
-            rest = RestClient(url)
+            rest = RestClient(url, timeout_s=600)  # embedding is slow on a busy machine
             spec = json.loads((demos[0].parent / "task.json").read_text())
             rest.put_task(args.task, prompt=spec["prompt"])
             rest.upload_demos(args.task, demos[:4])

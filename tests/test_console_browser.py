@@ -35,6 +35,8 @@ pytestmark = pytest.mark.skipif(
 KEY = "console-k3y"
 TIMEOUT_MS = 20_000
 MSGPACK = {"content-type": "application/msgpack"}
+# The machine may be shared: a first inference or an upload can take seconds there.
+HTTP = httpx.Client(timeout=60.0)
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +98,7 @@ def loaded(page: object, selector: str) -> None:
 
 def robot_queries(url: str, demo: dict[str, np.ndarray], steps: list[int]) -> list[dict]:
     """The first over HTTP, the rest over the openpi websocket, as a robot would send them."""
-    first = httpx.post(
+    first = HTTP.post(
         f"{url}/v1/tasks/cube/infer",
         content=packb(observation_from(demo, steps[0])),
         headers=MSGPACK,
@@ -149,6 +151,10 @@ def test_teach_a_task_and_watch_its_queries(page: object, tmp_path: Path) -> Non
         page.click("#nav-server")
         page.wait_for_selector('#latency-table tr[data-transport="websocket"]')
         assert page.inner_text('[data-info="policy"]') == "retrieve-and-play"
+        # p50/p99 as Prometheus's histogram_quantile: linear inside the bucket of the rank.
+        buckets = "[{le: 0.1, count: 2}, {le: 0.25, count: 4}, {le: Infinity, count: 4}]"
+        p50, p99 = page.evaluate(f"[quantile({buckets}, 0.5), quantile({buckets}, 0.99)]")
+        assert p50 == pytest.approx(0.1) and p99 == pytest.approx(0.1 + 0.15 * 1.96 / 2)
         screenshot(page, "console-server")
 
         page.click("#nav-tasks")
@@ -158,20 +164,20 @@ def test_teach_a_task_and_watch_its_queries(page: object, tmp_path: Path) -> Non
         row.query_selector("a").click()
         page.click('.demo[data-demo="demo-000001"] button.danger')  # confirm() is accepted
         page.wait_for_selector("#no-demos")
-        assert httpx.get(f"{url}/v1/tasks/cube/demos").json()["demos"] == []
+        assert HTTP.get(f"{url}/v1/tasks/cube/demos").json()["demos"] == []
 
         page.click("#nav-tasks")
         page.click('tr[data-task="cube"] button.danger')
         page.wait_for_selector("#no-tasks")
-        assert httpx.get(f"{url}/v1/tasks").json()["tasks"] == []
+        assert HTTP.get(f"{url}/v1/tasks").json()["tasks"] == []
 
 
 def test_a_refused_upload_shows_the_servers_reason(page: object, tmp_path: Path) -> None:
     bad = tmp_path / "notes.npz"
     bad.write_bytes(b"these are not arrays")
     with serve(tmp_path) as url:
-        assert httpx.put(f"{url}/v1/tasks/cube", json={"prompt": "p"}).status_code == 200
-        refusal = httpx.post(
+        assert HTTP.put(f"{url}/v1/tasks/cube", json={"prompt": "p"}).status_code == 200
+        refusal = HTTP.post(
             f"{url}/v1/tasks/cube/demos",
             content=bad.read_bytes(),
             headers={"content-type": "application/x-npz"},
@@ -204,8 +210,8 @@ def test_the_key_is_asked_once_and_sent_in_a_header_only(page: object, tmp_path:
         page.wait_for_selector("#no-tasks")
 
         headers = {"authorization": f"Api-Key {KEY}"}
-        assert httpx.put(f"{url}/v1/tasks/cube", json={"prompt": "p"}, headers=headers)
-        upload = httpx.post(
+        assert HTTP.put(f"{url}/v1/tasks/cube", json={"prompt": "p"}, headers=headers)
+        upload = HTTP.post(
             f"{url}/v1/tasks/cube/demos",
             content=path.read_bytes(),
             headers={**headers, "content-type": "application/x-npz"},

@@ -42,6 +42,7 @@ const fmt = (value, digits = 1) =>
   value === null || value === undefined ? "—" : Number(value).toFixed(digits);
 const when = (seconds) => new Date(seconds * 1000).toLocaleTimeString();
 const taskPath = (id) => `/v1/tasks/${encodeURIComponent(id)}`;
+const ms = (seconds) => (seconds === null ? null : 1000 * seconds);
 
 function showError(error) {
   if (error && error.name === "Stale") return;
@@ -635,9 +636,9 @@ function metricsContent(samples) {
     const h = histogram(samples, "ricl_infer_seconds", { transport });
     return el("tr", { "data-transport": transport }, el("td", {}, transport),
       el("td", { class: "num" }, h.count),
-      el("td", { class: "num" }, fmt(1000 * quantile(h.buckets, 0.5))),
-      el("td", { class: "num" }, fmt(1000 * quantile(h.buckets, 0.99))),
-      el("td", { class: "num" }, fmt(h.count ? (1000 * h.sum) / h.count : null)));
+      el("td", { class: "num" }, fmt(ms(quantile(h.buckets, 0.5)))),
+      el("td", { class: "num" }, fmt(ms(quantile(h.buckets, 0.99)))),
+      el("td", { class: "num" }, fmt(h.count ? ms(h.sum / h.count) : null)));
   });
   const batches = histogram(samples, "ricl_batch_size");
   return [
