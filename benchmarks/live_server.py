@@ -16,6 +16,7 @@ from pathlib import Path
 
 import httpx
 import uvicorn
+from fastapi import FastAPI
 
 from server.app import create_app
 from server.serve import uvicorn_config
@@ -31,11 +32,13 @@ def free_port() -> int:
 
 
 @contextmanager
-def running_server(settings: Settings, startup_timeout_s: float = 60.0) -> Iterator[str]:
-    """Serve create_app(settings) on 127.0.0.1 as `python -m server` does (server/serve.py);
-    yields 'http://127.0.0.1:PORT'."""
+def running_server(
+    settings: Settings, startup_timeout_s: float = 60.0, app: FastAPI | None = None
+) -> Iterator[str]:
+    """Serve ``app`` (default: create_app(settings)) on 127.0.0.1 as `python -m server` does
+    (server/serve.py); yields 'http://127.0.0.1:PORT'."""
     port = free_port()
-    app = create_app(settings, guarded_transport=True)
+    app = app or create_app(settings, guarded_transport=True)
     config = uvicorn_config(app, settings, host="127.0.0.1", port=port, log_level="warning")
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)

@@ -25,49 +25,30 @@ from typing import Any
 import websockets.exceptions
 import websockets.sync.client
 
-from client import schema, wire
-from client.contract import ObservationError, check_observation
+from client import wire
 from client.errors import ServerError, ServerUnreachable
+from client.precheck import RICL_SERVE, ObservationRefused, observation_refusal, reported_limit
+from client.remote import RemotePolicy, Retries
 
 logger = logging.getLogger(__name__)
 
 _NO_RETRY_STATUSES = {400, 401, 403, 404}
 _CLOSE_MESSAGE_TOO_BIG = 1009
-_MAX_BACKOFF_S = 5.0
-_RICL_SERVE = "ricl-serve"
 
-
-class ObservationRefused(ServerError, ObservationError):
-    """An observation the server would refuse, refused on the robot and never sent.
-
-    ``detail`` is the text frame the server would have answered; caught as a
-    ``ServerError`` (a text frame) or as the contract's ``ObservationError``.
-    """
-
-    def __init__(self, detail: str, url: str) -> None:
-        super().__init__(detail, context=f"observation for {url} (checked here, not sent)")
+__all__ = ["ObservationRefused", "WebsocketPolicy", "check_message", "websocket_url"]
 
 
 def check_message(message: bytes, metadata: dict[str, Any]) -> str | None:
     """What a ricl-serve server would answer about ``message`` as a text frame (the
     checks of its ``answer``, with the limits from its metadata frame), or None when it
     accepts it or the server is not ricl-serve (other openpi servers take other keys)."""
-    if metadata.get("server") != _RICL_SERVE:
+    if metadata.get("server") != RICL_SERVE:
         return None
-    limits = metadata.get("limits")
-    limits = limits if isinstance(limits, dict) else {}
     try:
-        obs = wire.unpackb(message, max_bytes=_limit(limits, "max_message_bytes"))
-        check_observation(obs, _limit(limits, "max_image_side") or schema.MAX_IMAGE_SIDE)
-    except (wire.WireError, ObservationError) as exc:
+        obs = wire.unpackb(message, max_bytes=reported_limit(metadata, "max_message_bytes"))
+    except wire.WireError as exc:
         return str(exc)
-    return None
-
-
-def _limit(limits: dict[str, Any], name: str) -> int | None:
-    """A limit the server reports, or None (not reported, or not a positive int)."""
-    value = limits.get(name)
-    return value if isinstance(value, int) and not isinstance(value, bool) and value > 0 else None
+    return observation_refusal(obs, metadata)
 
 
 def websocket_url(url: str, port: int | None = None, task: str | None = None) -> str:
@@ -89,7 +70,7 @@ def websocket_url(url: str, port: int | None = None, task: str | None = None) ->
     return url
 
 
-class WebsocketPolicy:
+class WebsocketPolicy(RemotePolicy):
     """openpi-compatible policy client: ``infer(obs) -> result``, ``reset()``, ``close()``.
 
     Args:
@@ -123,7 +104,7 @@ class WebsocketPolicy:
         self.timeout_s = float(timeout_s)
         self.connect_retries = connect_retries
         self.retry_backoff_s = retry_backoff_s
-        self._sleep = sleep
+        self._retries = Retries(connect_retries, retry_backoff_s, sleep)
         self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         self._conn: websockets.sync.client.ClientConnection | None = None
         self.metadata: dict[str, Any] = {}
@@ -162,22 +143,9 @@ class WebsocketPolicy:
             raise ServerError(reply, context=f"inference at {self.url}")
         return wire.unpackb(reply)
 
-    def reset(self) -> None:
-        """Start of a new episode. The server keeps no per-episode state, so nothing to send."""
-
     def close(self) -> None:
         """Close the connection (idempotent)."""
         self._drop()
-
-    def get_server_metadata(self) -> dict[str, Any]:
-        """The metadata frame (the name openpi-client uses)."""
-        return self.metadata
-
-    def __enter__(self) -> WebsocketPolicy:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
 
     # -- connection handling --------------------------------------------------------------
 
@@ -202,27 +170,20 @@ class WebsocketPolicy:
         self._connect()
 
     def _connect(self) -> None:
-        last_error: Exception | None = None
-        for attempt in range(self.connect_retries + 1):
-            if attempt:
-                self._sleep(min(self.retry_backoff_s * 2 ** (attempt - 1), _MAX_BACKOFF_S))
-            try:
-                self._conn, self.metadata = self._open()
-                return
-            except websockets.exceptions.InvalidStatus as exc:
+        def refused(exc: Exception) -> Exception | None:
+            if isinstance(exc, websockets.exceptions.InvalidStatus):
                 status = exc.response.status_code
                 if status in _NO_RETRY_STATUSES:
-                    raise _handshake_error(self.url, status, exc) from exc
-                last_error = exc
-            except (OSError, TimeoutError, websockets.exceptions.WebSocketException) as exc:
-                last_error = exc
-            logger.info(
-                "connecting to %s failed (attempt %d): %s", self.url, attempt + 1, last_error
-            )
-        raise ServerUnreachable(
-            f"cannot connect to {self.url} after {self.connect_retries + 1} attempts: "
-            f"{last_error}. Is the server running, and is the URL right?"
-        ) from last_error
+                    return _handshake_error(self.url, status, exc)
+            return None
+
+        self._conn, self.metadata = self._retries.connect(
+            self._open,
+            (OSError, TimeoutError, websockets.exceptions.WebSocketException),
+            refused,
+            self.url,
+            "Is the server running, and is the URL right?",
+        )
 
     def _open(self) -> tuple[websockets.sync.client.ClientConnection, dict[str, Any]]:
         conn = websockets.sync.client.connect(

@@ -50,7 +50,8 @@ def _encode_default(obj: Any) -> Any:
     raise TypeError(f"cannot msgpack-encode {type(obj).__name__}")
 
 
-def _parse_dtype(raw: Any) -> np.dtype:
+def parse_dtype(raw: Any) -> np.dtype:
+    """A dtype from its name ('<f4', 'float32'); object, void and complex ones refused."""
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", errors="replace")
     if not isinstance(raw, str):
@@ -64,11 +65,12 @@ def _parse_dtype(raw: Any) -> np.dtype:
     return dtype
 
 
-def _decode_ndarray(obj: dict) -> np.ndarray:
-    dtype = _parse_dtype(obj.get(b"dtype"))
-    shape = obj.get(b"shape")
-    data = obj.get(b"data")
-    if not isinstance(shape, list | tuple) or not all(isinstance(n, int) and n >= 0 for n in shape):
+def array_from_bytes(dtype: np.dtype, shape: Any, data: Any) -> np.ndarray:
+    """A read-only view of ``data`` as an array, once its shape and size are checked (the
+    one check of an encoded array: msgpack here, the protobuf Tensor in client.protowire)."""
+    if not isinstance(shape, list | tuple) or not all(
+        isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape
+    ):
         raise WireError("array 'shape' must be a list of non-negative integers")
     if not isinstance(data, bytes):
         raise WireError("array 'data' must be raw bytes")
@@ -78,14 +80,21 @@ def _decode_ndarray(obj: dict) -> np.ndarray:
             f"array data is {len(data)} bytes but shape {list(shape)} of {dtype.str} "
             f"needs {expected}"
         )
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    try:
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    except (ValueError, OverflowError) as exc:  # over numpy's 64 dims, or sides past intp
+        raise WireError(f"array shape {list(shape)} is not one numpy can hold: {exc}") from exc
+
+
+def _decode_ndarray(obj: dict) -> np.ndarray:
+    return array_from_bytes(parse_dtype(obj.get(b"dtype")), obj.get(b"shape"), obj.get(b"data"))
 
 
 def _decode_hook(obj: dict) -> Any:
     if b"__ndarray__" in obj:
         return _decode_ndarray(obj)
     if b"__npgeneric__" in obj:
-        dtype = _parse_dtype(obj.get(b"dtype"))
+        dtype = parse_dtype(obj.get(b"dtype"))
         data = obj.get(b"data")
         if not isinstance(data, _SCALAR_DATA.get(dtype.kind, ())):
             raise WireError(f"numpy scalar of dtype {dtype.str} cannot hold {type(data).__name__}")

@@ -5,6 +5,7 @@ Importing this module is cheap and touches nothing on disk: the encoder, the pol
 the tasks are loaded when the app starts (its lifespan). `python -m server` (server/serve.py)
 adds the limits only the HTTP server can enforce: header and idle deadlines, a connection
 limit, the websocket frame size; plain `uvicorn server.app:app` warns that they are off.
+The gRPC face (server/rpc/, RICL_GRPC_PORT) runs in the lifespan on the same event loop.
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ from server.errors import ERROR_RESPONSES, install_handlers
 from server.guards import RequestGuard
 from server.metrics import RequestMetrics
 from server.routers import demos, health, infer, tasks, websocket
+from server.rpc.server import GrpcFace
 from server.settings import Settings, misnamed_key_warning
-from server.state import VERSION, build_state
+from server.state import VERSION, ServerState, build_state
 
 log = logging.getLogger("ricl.server")
 DEFAULT_BODY_TIMEOUT_S: float = Settings.model_fields["body_timeout_s"].default
@@ -39,6 +41,15 @@ def startup_warnings(settings: Settings, guarded_transport: bool) -> list[str]:
     return warnings
 
 
+async def start_grpc(settings: Settings, state: ServerState) -> GrpcFace | None:
+    """The gRPC face on RICL_GRPC_HOST:RICL_GRPC_PORT, sharing ``state``; None when 0."""
+    if not settings.grpc_port:
+        return None
+    face = GrpcFace(state)
+    await face.start(settings.grpc_host, settings.grpc_port)
+    return face
+
+
 def create_app(settings: Settings | None = None, guarded_transport: bool = False) -> FastAPI:
     """`guarded_transport`: the app is served by server/serve.py's uvicorn config."""
 
@@ -49,8 +60,15 @@ def create_app(settings: Settings | None = None, guarded_transport: bool = False
         for warning in startup_warnings(resolved, guarded_transport):
             log.warning(warning)
         app.state.ricl = build_state(resolved)
-        yield
-        app.state.ricl.close()
+        grpc_face = None
+        try:
+            grpc_face = await start_grpc(resolved, app.state.ricl)
+            app.state.grpc_port = grpc_face.port if grpc_face else None
+            yield
+        finally:
+            if grpc_face is not None:
+                await grpc_face.stop()
+            app.state.ricl.close()
 
     app = FastAPI(
         title="ricl-serve",

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import hmac
+from collections.abc import Mapping
 
 from fastapi import HTTPException, Request
-from starlette.datastructures import Headers
 
 from server.state import StateDep
 
@@ -13,7 +13,8 @@ SCHEME = "api-key"
 AUTH_DETAIL = "missing or wrong API key: send the header 'Authorization: Api-Key <key>'"
 
 
-def key_is_valid(headers: Headers, keys: frozenset[str]) -> bool:
+def key_is_valid(headers: Mapping[str, str], keys: frozenset[str]) -> bool:
+    """``headers``: HTTP headers, or gRPC metadata (keys lower-case, as gRPC gives them)."""
     if not keys:
         return True
     scheme, _, presented = headers.get("authorization", "").partition(" ")

@@ -1,11 +1,14 @@
-"""Turn an upload body (openpi msgpack or .npz) into a validated Demo."""
+"""Turn an upload (an openpi msgpack or .npz body, or arrays streamed over gRPC) into a
+validated Demo, and store it: the one path REST and gRPC uploads share."""
 
 from __future__ import annotations
 
 import io
+import re
 import zipfile
 import zlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -13,6 +16,7 @@ import numpy as np
 from client import contract, schema
 from client.wire import WireError, unpackb
 from retrieval_store.demo import Demo, DemoError
+from retrieval_store.store import RetrievalStore, StoredDemo
 
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 NPZ_TYPES = ("application/x-npz", "application/npz", "application/zip")
@@ -118,7 +122,8 @@ def _read_msgpack(body: bytes) -> dict[str, Any]:
     return payload
 
 
-def _validate(payload: dict[str, Any], max_steps: int, max_image_side: int) -> Demo:
+def validate_payload(payload: dict[str, Any], max_steps: int, max_image_side: int) -> Demo:
+    """A decoded demo (key -> array) checked by the contract, as the store's Demo."""
     limits = contract.DemoLimits(max_steps, max_image_side)
     return Demo.from_checked(contract.validate_demo(payload, limits))
 
@@ -136,11 +141,57 @@ def parse_demo_body(
         payload = _read_npz(
             body,
             inflation_cap(max_steps, stored_side),
-            lambda declared: _validate(declared, max_steps, max_image_side),
+            lambda declared: validate_payload(declared, max_steps, max_image_side),
         )
     else:
         raise DemoError(
             f"unsupported Content-Type {content_type!r}: send application/msgpack "
             "(openpi encoding) or application/x-npz"
         )
-    return _validate(payload, max_steps, max_image_side)
+    return validate_payload(payload, max_steps, max_image_side)
+
+
+# -- storing ----------------------------------------------------------------------------------
+
+IDEMPOTENCY_KEY_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
+IDEMPOTENCY_KEY_PROBLEM = (
+    "Idempotency-Key must be 1-128 characters of A-Z, a-z, 0-9, '.', '_', ':', '-'"
+)
+
+
+def uploads_busy_message(retry_after_s: int) -> str:
+    return (
+        "busy: the server is storing as many demo uploads as it takes at once; "
+        f"retry in {retry_after_s} s"
+    )
+
+
+def idempotency_key_problem(key: str | None) -> str | None:
+    """What is wrong with an upload's idempotency key, or None (valid, or none sent)."""
+    if key is not None and not IDEMPOTENCY_KEY_RE.fullmatch(key):
+        return IDEMPOTENCY_KEY_PROBLEM
+    return None
+
+
+@dataclass(frozen=True)
+class UploadIdentity:
+    task_id: str
+    incarnation: str  # the task's when the upload arrived: a re-created task refuses it
+    key: str | None  # the idempotency key
+    digest: str  # sha256 of what was sent, when a key was sent ("" otherwise)
+
+
+def store_upload(
+    store: RetrievalStore, upload: UploadIdentity, decode: Callable[[], Demo]
+) -> StoredDemo:
+    """In a worker thread: the demo a retry's key already stored, else ``decode()`` stored.
+    Returns once the demo is durable (fsynced and renamed into the task)."""
+    if upload.key and (found := store.find_upload(upload.task_id, upload.key, upload.digest)):
+        return found
+    return store.add_demo(
+        upload.task_id,
+        decode(),
+        incarnation=upload.incarnation,
+        idempotency_key=upload.key,
+        body_digest=upload.digest,
+    )

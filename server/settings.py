@@ -83,6 +83,13 @@ class Settings(BaseSettings):
         ge=1,
         description="open connections (websockets included) before new ones get 503",
     )
+    grpc_port: int = Field(
+        50051,
+        ge=0,
+        le=65535,
+        description="port of the gRPC face (ricl.v1, beside the websocket, same engine); 0 = off",
+    )
+    grpc_host: str = Field("127.0.0.1", description="address the gRPC face binds")
 
     def keys(self) -> frozenset[str]:
         return frozenset(k.strip() for k in self.api_keys.split(",") if k.strip())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -18,6 +19,9 @@ from server.settings import Settings
 
 # The real EfficientNet-Lite0 at a small input size keeps tests fast.
 TEST_ENCODER = "efficientnet-lite0@64"
+# No app built by a test (nor a server process it starts) binds the gRPC default port:
+# tests run in parallel. tests/test_grpc_*.py ask for a free port of their own.
+os.environ["RICL_GRPC_PORT"] = "0"
 
 
 def fuzz_settings(

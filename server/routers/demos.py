@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -12,7 +11,13 @@ from starlette.concurrency import run_in_threadpool
 
 from retrieval_store.store import StoredDemo
 from server.auth import require_api_key
-from server.demo_upload import parse_demo_body
+from server.demo_upload import (
+    UploadIdentity,
+    idempotency_key_problem,
+    parse_demo_body,
+    store_upload,
+    uploads_busy_message,
+)
 from server.errors import RETRY_AFTER_S
 from server.routers.body import read_body
 from server.state import ServerState, StateDep
@@ -20,8 +25,6 @@ from server.state import ServerState, StateDep
 router = APIRouter(
     prefix="/v1/tasks/{task_id}/demos", tags=["demos"], dependencies=[Depends(require_api_key)]
 )
-
-IDEMPOTENCY_KEY_RE = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 
 
 @router.post("", status_code=201)
@@ -34,10 +37,7 @@ async def upload_demo(task_id: str, request: Request, state: StateDep) -> dict[s
     key = _idempotency_key(request)
     if not state.upload_slots.acquire(blocking=False):
         raise HTTPException(
-            503,
-            "busy: the server is storing as many demo uploads as it takes at once; "
-            f"retry in {RETRY_AFTER_S} s",
-            headers={"Retry-After": str(RETRY_AFTER_S)},
+            503, uploads_busy_message(RETRY_AFTER_S), headers={"Retry-After": str(RETRY_AFTER_S)}
         )
     try:
         body = await read_body(request, state.settings.max_demo_bytes, "demo upload")
@@ -65,32 +65,26 @@ class _Upload:
 
 def _idempotency_key(request: Request) -> str | None:
     key = request.headers.get("idempotency-key")
-    if key is not None and not IDEMPOTENCY_KEY_RE.fullmatch(key):
-        raise HTTPException(
-            422, "Idempotency-Key must be 1-128 characters of A-Z, a-z, 0-9, '.', '_', ':', '-'"
-        )
+    if (problem := idempotency_key_problem(key)) is not None:
+        raise HTTPException(422, problem)
     return key
 
 
 def _store(state: ServerState, upload: _Upload) -> StoredDemo:
     """In a worker thread: decoding and inflating, resizing and embedding are CPU-bound."""
     digest = hashlib.sha256(upload.body).hexdigest() if upload.key else ""
-    if upload.key and (found := state.store.find_upload(upload.task_id, upload.key, digest)):
-        return found
     settings = state.settings
-    demo = parse_demo_body(
-        upload.body,
-        upload.content_type,
-        settings.max_demo_steps,
-        stored_side=state.encoder.image_size,
-        max_image_side=settings.max_image_side,
-    )
-    return state.store.add_demo(
-        upload.task_id,
-        demo,
-        incarnation=upload.incarnation,
-        idempotency_key=upload.key,
-        body_digest=digest,
+    identity = UploadIdentity(upload.task_id, upload.incarnation, upload.key, digest)
+    return store_upload(
+        state.store,
+        identity,
+        lambda: parse_demo_body(
+            upload.body,
+            upload.content_type,
+            settings.max_demo_steps,
+            stored_side=state.encoder.image_size,
+            max_image_side=settings.max_image_side,
+        ),
     )
 
 

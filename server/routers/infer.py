@@ -21,6 +21,13 @@ async def answer(
 ) -> dict[str, Any]:
     """Decode, validate and infer one observation message (shared with the websocket)."""
     payload = unpackb(message, max_bytes=state.settings.max_message_bytes)
+    return await infer_payload(state, payload, task, transport)
+
+
+async def infer_payload(
+    state: ServerState, payload: Any, task: str | None, transport: str
+) -> dict[str, Any]:
+    """Validate and infer one decoded observation (shared with gRPC)."""
     obs = parse_observation(payload, state.settings.max_image_side)
     return await state.engine.infer(obs, task, transport)
 

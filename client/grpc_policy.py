@@ -1,0 +1,271 @@
+"""A policy that runs on a ricl-serve server over its typed gRPC face (ricl.v1), with the
+interface of ``WebsocketPolicy``: ``infer(obs) -> result``, ``reset()``, ``close()``.
+
+    with GrpcPolicy("grpc://127.0.0.1:50051", task="stack-cubes") as policy:
+        result = policy.infer(obs)          # result["actions"]: (15, 8) float32
+
+The observation dict and the result dict are the websocket's (client.protowire converts);
+``ChunkExecutor`` and ``sim_client.run --server grpc://HOST:PORT`` take it as they take
+``WebsocketPolicy``. By default a robot's session is one ``InferStream`` stream; a refusal
+ends the stream (the next ``infer`` opens another), ``streaming=False`` uses unary ``Infer``.
+Every observation first gets the server's own check with the limits ``Info`` reports: a bad
+one raises ``ObservationRefused`` and nothing is sent. A server that went away is reached
+again (bounded retries with exponential backoff) and the observation sent once more.
+grpcio and numpy only; no pickle anywhere.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import grpc
+from google.protobuf import json_format
+
+from client import protowire
+from client.contract import ObservationError, detect_style
+from client.errors import ServerError, ServerUnreachable
+from client.precheck import ObservationRefused, observation_refusal, reported_limit
+from client.remote import RemotePolicy, Retries
+from client.rpc import ricl_pb2 as pb
+from client.rpc import ricl_pb2_grpc
+
+logger = logging.getLogger(__name__)
+
+SCHEME = "grpc://"
+DEFAULT_PORT = 50051
+_END = object()  # closes a stream's request iterator
+_RETRIED = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+
+
+class GrpcServerError(ServerError):
+    """The server refused a call; ``code`` is its gRPC status (INVALID_ARGUMENT, ...)."""
+
+    def __init__(self, detail: str, code: grpc.StatusCode, *, context: str = "") -> None:
+        self.code = code
+        super().__init__(detail, context=f"{context} [{code.name}]")
+
+
+def grpc_target(url: str, port: int | None = None) -> str:
+    """``host:port`` for ``grpc://host:port``, ``host:port`` or a bare host (port 50051)."""
+    target = url[len(SCHEME) :] if url.startswith(SCHEME) else url
+    target = target.rstrip("/")
+    if port is not None:
+        return f"{target}:{port}"
+    return target if ":" in target else f"{target}:{DEFAULT_PORT}"
+
+
+def channel_options(max_message_bytes: int = -1) -> list[tuple[str, int]]:
+    return [
+        ("grpc.max_send_message_length", max_message_bytes),
+        ("grpc.max_receive_message_length", -1),
+    ]
+
+
+def auth_metadata(api_key: str | None) -> tuple[tuple[str, str], ...]:
+    return (("authorization", f"Api-Key {api_key}"),) if api_key else ()
+
+
+def server_error(exc: grpc.RpcError, context: str) -> ServerError | ServerUnreachable:
+    """A failed call as the error every client tool raises."""
+    code, detail = exc.code(), exc.details() or ""
+    if code is grpc.StatusCode.UNAVAILABLE:
+        return ServerUnreachable(f"{context}: {detail}. Is the server running on that port?")
+    return GrpcServerError(detail, code, context=context)
+
+
+class _Session:
+    """One InferStream: observations in through a queue, replies read by a thread."""
+
+    def __init__(self, stub: ricl_pb2_grpc.PolicyStub, metadata: tuple) -> None:
+        self._requests: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._replies: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._call = stub.InferStream(iter(self._requests.get, _END), metadata=metadata)
+        threading.Thread(target=self._read, daemon=True, name="grpc-stream").start()
+
+    def _read(self) -> None:
+        try:
+            for reply in self._call:
+                self._replies.put(reply)
+        except grpc.RpcError as exc:
+            self._replies.put(exc)
+        self._replies.put(_END)
+
+    def exchange(self, message: pb.Observation, timeout_s: float) -> pb.ActionChunk:
+        self._requests.put(message)
+        try:
+            reply = self._replies.get(timeout=timeout_s)
+        except queue.Empty:
+            raise TimeoutError from None
+        if isinstance(reply, grpc.RpcError):
+            raise reply
+        if reply is _END:
+            raise EOFError("the server ended the stream")
+        return reply
+
+    def close(self) -> None:
+        self._requests.put(_END)
+        self._call.cancel()
+
+
+class GrpcPolicy(RemotePolicy):
+    """openpi-style policy client over gRPC.
+
+    Args:
+        url: ``grpc://host:port``, ``host:port`` or a bare host (port 50051).
+        api_key: sent as ``authorization: Api-Key <key>`` metadata on every call.
+        timeout_s: longest wait for the server's Info or one reply.
+        connect_retries: extra attempts to reach the server after the first fails.
+        retry_backoff_s: wait before the first retry; doubles each retry (at most 5 s).
+        port: appended to ``url`` (as ``WebsocketPolicy`` takes it).
+        task: the task to run, sent with every observation that names none.
+        streaming: one InferStream for the session (default) or unary Infer calls.
+        sleep: waits out the retry backoff (``time.sleep``; tests pass a recorder).
+    """
+
+    def __init__(
+        self,
+        url: str = f"{SCHEME}127.0.0.1:{DEFAULT_PORT}",
+        api_key: str | None = None,
+        timeout_s: float = 30,
+        connect_retries: int = 5,
+        *,
+        retry_backoff_s: float = 0.5,
+        port: int | None = None,
+        task: str | None = None,
+        streaming: bool = True,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if connect_retries < 0:
+            raise ValueError(f"connect_retries must be >= 0, got {connect_retries}")
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        self.url = SCHEME + grpc_target(url, port)
+        self.task = task
+        self.streaming = streaming
+        self.timeout_s = float(timeout_s)
+        self.connect_retries = connect_retries
+        self.retry_backoff_s = retry_backoff_s
+        self._retries = Retries(connect_retries, retry_backoff_s, sleep)
+        self._metadata = auth_metadata(api_key)
+        self._channel = grpc.insecure_channel(grpc_target(url, port), options=channel_options())
+        self._stub = ricl_pb2_grpc.PolicyStub(self._channel)
+        self._session: _Session | None = None
+        self.metadata: dict[str, Any] = {}
+        self.reconnects = 0  # times the server was reached again after it went away
+        self.last_round_trip_ms: float | None = None  # send to reply of the last infer()
+        self._connect()
+
+    # -- the policy interface -------------------------------------------------------------
+
+    def infer(self, obs: dict) -> dict:
+        """Send one observation, return the server's result (``actions``, ``server_timing``...).
+
+        Raises ``ObservationRefused`` (nothing sent) for one ricl-serve would refuse,
+        ``GrpcServerError`` for a refusal by the server.
+        """
+        message = protowire.to_observation(obs)  # encoding errors are the caller's
+        if self.task and not message.task:
+            message.task = self.task
+        refusal = self._refusal(message)
+        if refusal is not None:
+            raise ObservationRefused(refusal, self.url)
+        start = time.perf_counter()
+        try:
+            reply = self._exchange(message)
+        except ServerUnreachable:
+            logger.warning("%s went away; reaching it again", self.url)
+            self._reconnect()
+            reply = self._exchange(message)
+        self.last_round_trip_ms = (time.perf_counter() - start) * 1e3
+        return protowire.reply_dict(reply, style=_style(obs))
+
+    def close(self) -> None:
+        """End the stream and close the channel (idempotent)."""
+        self._drop()
+        self._channel.close()
+
+    # -- calls ----------------------------------------------------------------------------
+
+    def _refusal(self, message: pb.Observation) -> str | None:
+        limit = reported_limit(self.metadata, "max_message_bytes")
+        if limit is not None and message.ByteSize() > limit:
+            return f"message is {message.ByteSize()} bytes; the limit is {limit}"
+        return observation_refusal(protowire.observation_dict(message), self.metadata)
+
+    def _exchange(self, message: pb.Observation) -> pb.ActionChunk:
+        context = f"inference at {self.url}"
+        try:
+            if not self.streaming:
+                return self._stub.Infer(message, timeout=self.timeout_s, metadata=self._metadata)
+            if self._session is None:
+                self._session = _Session(self._stub, self._metadata)
+            return self._session.exchange(message, self.timeout_s)
+        except grpc.RpcError as exc:
+            self._drop()
+            if exc.code() is grpc.StatusCode.DEADLINE_EXCEEDED:
+                raise self._timeout() from None
+            raise server_error(exc, context) from exc
+        except TimeoutError:
+            self._drop()  # a late reply would answer the next observation: start afresh
+            raise self._timeout() from None
+        except EOFError as exc:
+            self._drop()
+            raise ServerUnreachable(f"{context}: {exc}", connected=True) from exc
+
+    def _timeout(self) -> TimeoutError:
+        return TimeoutError(
+            f"no reply from {self.url} within {self.timeout_s:g} s; the stream was closed and "
+            "the next infer() opens another (raise timeout_s if the model is slow)"
+        )
+
+    def _reconnect(self) -> None:
+        self._drop()
+        self.reconnects += 1
+        self._connect()
+
+    def _connect(self) -> None:
+        def refused(exc: Exception) -> Exception | None:
+            code = exc.code() if isinstance(exc, grpc.RpcError) else None
+            return None if code in _RETRIED else server_error(exc, f"connecting to {self.url}")
+
+        self.metadata = self._retries.connect(
+            self._info,
+            (grpc.RpcError,),
+            refused,
+            self.url,
+            "Is the server running with RICL_GRPC_PORT, and is the URL right?",
+        )
+
+    def _info(self) -> dict[str, Any]:
+        info = self._stub.Info(pb.InfoRequest(), timeout=self.timeout_s, metadata=self._metadata)
+        return info_dict(info)
+
+    def _drop(self) -> None:
+        if self._session is not None:
+            session, self._session = self._session, None
+            session.close()
+
+
+def info_dict(info: pb.ServerInfo) -> dict[str, Any]:
+    """ServerInfo as /v1/info's dict; integers stay integers (a Struct holds only floats)."""
+    metadata = json_format.MessageToDict(info.metadata)
+    typed = json_format.MessageToDict(
+        info, preserving_proto_field_name=True, always_print_fields_with_no_presence=True
+    )
+    typed.pop("metadata", None)
+    typed["limits"] = {field.name: value for field, value in info.limits.ListFields()}
+    for name in ("image_size", "state_dim", "action_dim", "horizon", "num_neighbours"):
+        typed[name] = getattr(info, name)
+    return {**metadata, **typed}
+
+
+def _style(obs: dict) -> str | None:
+    try:
+        return detect_style(obs)
+    except ObservationError:  # the server accepted it anyway: no RICL keys, no query_actions
+        return None

@@ -1,0 +1,163 @@
+"""The protobuf encoding of ricl.v1 (proto/ricl/v1/ricl.proto): arrays as ``Tensor``, an
+observation dict as ``Observation``, a reply as ``ActionChunk``, and back.
+
+The gRPC twin of ``client.wire``: one definition for the robot (client.grpc_policy) and the
+server (server.rpc). A Tensor is raw C-order little-endian bytes with a numpy dtype name;
+its shape and size get ``client.wire``'s checks, so a malformed one raises the same
+``WireError`` as a malformed msgpack array. Nothing here ever unpickles.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from client import schema
+from client.contract import OBSERVATION_MARKERS, OBSERVATION_PROMPT_KEYS, RICL_STYLE
+from client.rpc import ricl_pb2 as pb
+from client.wire import WireError, array_from_bytes, parse_dtype
+
+PROMPT_KEYS = frozenset(OBSERVATION_PROMPT_KEYS.values())
+# What a policy may add to a reply, each an optional field of ActionChunk.
+POLICY_FIELDS = (
+    "interpolation_weight",
+    "action_head",
+    "decode_ok",
+    "decode_problem",
+    "action_tokens",
+    "neighbours_used",
+    "differs_from_neighbour",
+)
+TIMING_FIELDS = ("infer_ms", "queue_ms", "encode_ms", "retrieval_ms", "policy_ms", "batch_size")
+
+
+# -- arrays -----------------------------------------------------------------------------------
+
+
+def _dtype_name(dtype: np.dtype) -> str:
+    """numpy's name ('float32') where it names the dtype alone, else its string ('<U5')."""
+    return dtype.name if np.dtype(dtype.name) == dtype else dtype.str
+
+
+def to_tensor(value: Any) -> pb.Tensor:
+    array = np.asarray(value)
+    if array.dtype.kind in "VOc":
+        raise WireError(f"cannot send arrays of dtype {array.dtype} (object/void/complex)")
+    little = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+    return pb.Tensor(
+        dtype=_dtype_name(little.dtype), shape=little.shape, data=little.tobytes(order="C")
+    )
+
+
+def from_tensor(tensor: pb.Tensor) -> np.ndarray:
+    """A read-only array over the Tensor's bytes; WireError naming what is wrong."""
+    dtype = parse_dtype(tensor.dtype)
+    if dtype.byteorder == ">":
+        raise WireError(
+            f"Tensor dtype {tensor.dtype!r} is big-endian; Tensor data is little-endian: "
+            f"send {dtype.newbyteorder('<').name!r}"
+        )
+    return array_from_bytes(dtype.newbyteorder("<"), list(tensor.shape), tensor.data)
+
+
+def arrays_from(tensors: Mapping[str, pb.Tensor]) -> dict[str, np.ndarray]:
+    return {key: _named(key, tensor) for key, tensor in tensors.items()}
+
+
+def _named(key: str, tensor: pb.Tensor) -> np.ndarray:
+    try:
+        return from_tensor(tensor)
+    except WireError as exc:
+        raise WireError(f"{key}: {exc}") from exc
+
+
+# -- observations ---------------------------------------------------------------------------
+
+
+def to_observation(obs: Mapping[str, Any]) -> pb.Observation:
+    """An observation dict (any key set the websocket takes) as an Observation message."""
+    message = pb.Observation()
+    for key, value in obs.items():
+        if value is None:
+            continue
+        if isinstance(value, str) and key in PROMPT_KEYS:
+            message.prompt = value
+        elif isinstance(value, str) and key == schema.TASK:
+            message.task = value
+        else:
+            message.arrays[key].CopyFrom(to_tensor(value))
+    return message
+
+
+def observation_dict(message: pb.Observation) -> dict[str, Any]:
+    """What the websocket would have decoded from the same observation: arrays by key, the
+    prompt under the key its key set reads (``prompt``, or ``query_prompt`` for RICL's)."""
+    obs: dict[str, Any] = arrays_from(message.arrays)
+    if message.prompt:
+        obs[_prompt_key(obs)] = message.prompt
+    if message.task:
+        obs[schema.TASK] = message.task
+    return obs
+
+
+def _prompt_key(obs: Mapping[str, Any]) -> str:
+    for style, marker in OBSERVATION_MARKERS.items():
+        if marker in obs:
+            return OBSERVATION_PROMPT_KEYS[style]
+    return schema.PROMPT
+
+
+# -- replies --------------------------------------------------------------------------------
+
+
+def to_action_chunk(reply: Mapping[str, Any]) -> pb.ActionChunk:
+    """The server's reply dict (InferenceEngine) as an ActionChunk."""
+    timing = reply.get("server_timing", {})
+    chunk = pb.ActionChunk(
+        actions=to_tensor(np.asarray(reply["actions"], dtype=np.float32)),
+        task=reply.get("task", ""),
+        policy=reply.get("policy", ""),
+        neighbours=[pb.Neighbour(**n) for n in reply.get("neighbours", [])],
+        server_timing=pb.ServerTiming(**{k: timing[k] for k in TIMING_FIELDS if k in timing}),
+        warnings=list(reply.get("warnings", [])),
+    )
+    if timing.get("prev_total_ms") is not None:
+        chunk.server_timing.prev_total_ms = timing["prev_total_ms"]
+    for name in POLICY_FIELDS:
+        if reply.get(name) is not None:
+            setattr(chunk, name, reply[name])
+    return chunk
+
+
+def reply_dict(chunk: pb.ActionChunk, style: str | None = None) -> dict[str, Any]:
+    """An ActionChunk as the websocket's reply: ``actions``, ``server_timing`` and the
+    neighbours as lists; ``query_actions`` too for an observation in RICL's keys."""
+    timing: dict[str, float] = {k: getattr(chunk.server_timing, k) for k in TIMING_FIELDS}
+    if chunk.server_timing.HasField("prev_total_ms"):
+        timing["prev_total_ms"] = chunk.server_timing.prev_total_ms
+    actions = from_tensor(chunk.actions)
+    reply: dict[str, Any] = {
+        "actions": actions,
+        "task": chunk.task,
+        "policy": chunk.policy,
+        "neighbours": [
+            {"demo_id": n.demo_id, "step": n.step, "distance": n.distance} for n in chunk.neighbours
+        ],
+        "server_timing": timing,
+    }
+    reply.update({name: getattr(chunk, name) for name in POLICY_FIELDS if chunk.HasField(name)})
+    if style == RICL_STYLE:
+        reply["query_actions"] = actions
+    if chunk.warnings:
+        reply["warnings"] = list(chunk.warnings)
+    return reply
+
+
+def demo_steps(demo: Mapping[str, Any], start: int, stop: int) -> pb.DemoUpload:
+    """Steps ``start:stop`` of a demo's keys as one DemoUpload message."""
+    steps = pb.DemoSteps()
+    for key in schema.DEMO_KEYS:
+        steps.arrays[key].CopyFrom(to_tensor(np.asarray(demo[key])[start:stop]))
+    return pb.DemoUpload(steps=steps)

@@ -1,0 +1,79 @@
+"""ricl.v1.Policy: Info, Infer and InferStream over the websocket's engine and checks.
+
+An observation decoded from protobuf goes through the same ``infer_payload`` as a msgpack
+one from the websocket, into the same batcher: a robot on gRPC and one on the websocket
+can share a forward pass.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import AsyncIterator
+from typing import Any
+
+import grpc
+from google.protobuf.struct_pb2 import Struct
+
+from client import protowire
+from client.rpc import ricl_pb2 as pb
+from client.rpc import ricl_pb2_grpc
+from server.routers.infer import infer_payload
+from server.rpc.status import abort, answered
+from server.state import ServerState
+
+TRANSPORT = "grpc"
+
+
+def info_message(info: dict[str, Any]) -> pb.ServerInfo:
+    """/v1/info as a ServerInfo: the common fields typed, everything in ``metadata``."""
+    metadata = Struct()
+    metadata.update(json.loads(json.dumps(info, default=str)))
+    return pb.ServerInfo(
+        server=info["server"],
+        version=info["version"],
+        policy=info["policy"],
+        cameras=info["cameras"],
+        image_size=info["image_size"],
+        state_dim=info["state_dim"],
+        action_dim=info["action_dim"],
+        horizon=info["horizon"],
+        num_neighbours=info["num_neighbours"],
+        encoder=info["encoder"],
+        limits=pb.Limits(**info["limits"]),
+        auth=info["auth"],
+        metadata=metadata,
+    )
+
+
+class PolicyService(ricl_pb2_grpc.PolicyServicer):
+    def __init__(self, state: ServerState) -> None:
+        self.state = state
+
+    async def Info(self, request: pb.InfoRequest, context: grpc.aio.ServicerContext) -> Any:
+        return info_message(self.state.info())
+
+    async def Infer(self, request: pb.Observation, context: grpc.aio.ServicerContext) -> Any:
+        reply = await answered(context, self.state.metrics, "Infer", self._infer(request))
+        return protowire.to_action_chunk(reply)
+
+    async def InferStream(
+        self, request_iterator: AsyncIterator[pb.Observation], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[pb.ActionChunk]:
+        """In order, one at a time; the first refusal ends the stream with its status."""
+        prev_total_ms: float | None = None
+        async for observation in request_iterator:
+            started = time.perf_counter()
+            try:
+                reply = await self._infer(observation)
+            except Exception as exc:
+                await abort(context, exc, self.state.metrics, "InferStream")
+            if prev_total_ms is not None:
+                reply["server_timing"]["prev_total_ms"] = prev_total_ms
+            yield protowire.to_action_chunk(reply)
+            self.state.metrics.requests.labels("grpc InferStream", "OK").inc()
+            prev_total_ms = 1e3 * (time.perf_counter() - started)
+
+    async def _infer(self, observation: pb.Observation) -> dict[str, Any]:
+        payload = protowire.observation_dict(observation)
+        return await infer_payload(self.state, payload, None, TRANSPORT)
