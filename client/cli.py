@@ -9,8 +9,8 @@
     ricl infer --task stack-cubes --npz demos/stack-cubes/demo_0000.npz --step 10
 
 The server address and API key default to $RICL_SERVER (else http://127.0.0.1:8000)
-and $RICL_API_KEY. Exit status: 0 on success, 1 when the server or the input
-refused, 2 on a usage error.
+and $RICL_API_KEY. The CLI speaks REST only: a grpc:// server is refused (exit 2).
+Exit status: 0 on success, 1 when the server or the input refused, 2 on a usage error.
 """
 
 from __future__ import annotations
@@ -264,8 +264,17 @@ def _print_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
         )
 
 
+GRPC_REFUSAL = (
+    "the ricl CLI speaks REST: give the server's HTTP address (--server http://HOST:8000, "
+    "or $RICL_SERVER); for gRPC use client.grpc_tasks.GrpcTasks from Python, or grpcurl"
+)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.server.startswith("grpc://"):
+        print(f"ricl: error: {GRPC_REFUSAL}", file=sys.stderr)
+        return 2
     try:
         with RestClient(args.server, api_key=args.api_key, timeout_s=args.timeout) as rest:
             args.run(rest, args)

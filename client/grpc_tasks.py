@@ -47,6 +47,11 @@ def step_batches(demo: Mapping[str, np.ndarray], batch_bytes: int) -> Iterator[p
         yield protowire.demo_steps(demo, start, min(steps, start + size))
 
 
+def demo_header(task_id: str, demo: Mapping[str, np.ndarray], key: str = "") -> pb.DemoUpload:
+    steps = len(demo[schema.ACTIONS])
+    return pb.DemoUpload(header=pb.DemoHeader(task_id=task_id, idempotency_key=key, steps=steps))
+
+
 class GrpcTasks:
     def __init__(
         self,
@@ -114,7 +119,7 @@ class GrpcTasks:
         validate_demo(demo, self._demo_limits())
         batch_bytes = min(batch_bytes, self._max_message_bytes // 2)  # room for the framing
         key = idempotency_key or uuid.uuid4().hex
-        header = pb.DemoUpload(header=pb.DemoHeader(task_id=task_id, idempotency_key=key))
+        header = demo_header(task_id, demo, key)
         tries = 0
         while True:
             messages = iter([header, *step_batches(demo, batch_bytes)])

@@ -5,9 +5,10 @@
 
 Each control step the observation (three 224x224 images, state, prompt) goes to a
 `client.chunking.ChunkExecutor` over a `client.websocket_policy.WebsocketPolicy`
-(`?task=<task>`): RICL's schedule, 3 of 15 actions per chunk, 8 once a chunk ends
-with the gripper closed; actions clipped to [-1, 1], gripper binarised. The episode
-ends at the task's step limit or a few steps after success. DIR gets
+(`?task=<task>`), or with `--server grpc://HOST:PORT` a `client.grpc_policy.GrpcPolicy`:
+RICL's schedule, 3 of 15 actions per chunk, 8 once a chunk ends with the gripper closed;
+actions clipped to [-1, 1], gripper binarised. The episode ends at the task's step limit
+or a few steps after success. DIR gets
 `episode_0000.json` ({"success", "waypoints", "latency_ms" per query, ...}) and a
 video per episode, plus `summary.json`.
 """
@@ -216,6 +217,11 @@ def run_episodes(
 
 
 def connect(server: str, task: str, api_key: str | None, timeout_s: float = 60.0):
+    """A GrpcPolicy for grpc://HOST:PORT, else a WebsocketPolicy (ws://, http:// or a host)."""
+    if server.startswith("grpc://"):
+        from client.grpc_policy import GrpcPolicy
+
+        return GrpcPolicy(server, api_key=api_key, timeout_s=timeout_s, task=task)
     from client.websocket_policy import WebsocketPolicy
 
     return WebsocketPolicy(server, api_key=api_key, timeout_s=timeout_s, task=task)
@@ -223,7 +229,11 @@ def connect(server: str, task: str, api_key: str | None, timeout_s: float = 60.0
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--server", required=True, help="e.g. http://127.0.0.1:8000 or ws://...")
+    p.add_argument(
+        "--server",
+        required=True,
+        help="e.g. http://127.0.0.1:8000 or ws://... (websocket), grpc://127.0.0.1:50051 (gRPC)",
+    )
     p.add_argument("--task", required=True, help="task name (= the server's task id)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--out", type=Path, required=True)

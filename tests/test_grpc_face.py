@@ -4,12 +4,9 @@ on the websocket in one batch."""
 
 from __future__ import annotations
 
-import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
 import grpc
@@ -18,19 +15,17 @@ import numpy as np
 import pytest
 import websockets.sync.client
 from conftest import TEST_ENCODER, make_demo, observation_from
-from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from google.protobuf import json_format
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_live import Served, serving, upload, worker_held
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
     ProtoReflectionDescriptorDatabase,
 )
-from live_server import free_port, running_server
 
 from client import protowire, schema, wire
-from client.grpc_tasks import step_batches
+from client.grpc_tasks import demo_header
 from client.rpc import ricl_pb2 as pb
-from client.rpc import ricl_pb2_grpc
 from server.app import create_app
 from server.auth import AUTH_DETAIL
 from server.demo_upload import uploads_busy_message
@@ -45,44 +40,6 @@ Code = grpc.StatusCode
 MAX_MESSAGE_BYTES = 2 * 2**20
 MAX_DEMO_BYTES = 2**20
 BODY_TIMEOUT_S = 1.5
-
-
-@dataclass
-class Served:
-    url: str  # http://127.0.0.1:PORT
-    app: FastAPI
-    channel: grpc.Channel
-    metadata: tuple[tuple[str, str], ...] = ()
-
-    @property
-    def target(self) -> str:
-        return f"127.0.0.1:{self.app.state.grpc_port}"
-
-    @property
-    def policy(self) -> ricl_pb2_grpc.PolicyStub:
-        return ricl_pb2_grpc.PolicyStub(self.channel)
-
-    @property
-    def tasks(self) -> ricl_pb2_grpc.TasksStub:
-        return ricl_pb2_grpc.TasksStub(self.channel)
-
-
-@contextmanager
-def serving(data_dir: Path, **overrides: object) -> Iterator[Served]:
-    settings = Settings(
-        data_dir=data_dir,
-        policy="retrieve-and-play",
-        encoder=TEST_ENCODER,
-        grpc_port=free_port(),
-        **overrides,
-    )
-    app = create_app(settings, guarded_transport=True)
-    with running_server(settings, app=app) as url:
-        channel = grpc.insecure_channel(f"127.0.0.1:{settings.grpc_port}")
-        try:
-            yield Served(url, app, channel)
-        finally:
-            channel.close()
 
 
 @pytest.fixture(scope="module")
@@ -106,13 +63,6 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
 def keyed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
     with serving(tmp_path_factory.mktemp("grpc-keyed") / "data", api_keys=KEY) as server:
         yield server
-
-
-def upload(
-    task_id: str, demo: dict[str, np.ndarray], key: str = "", batch_bytes: int = 100_000
-) -> Iterator[pb.DemoUpload]:
-    yield pb.DemoUpload(header=pb.DemoHeader(task_id=task_id, idempotency_key=key))
-    yield from step_batches(demo, batch_bytes)
 
 
 def observation(step: int = 3, **extra: object) -> dict:
@@ -251,47 +201,6 @@ def test_an_observation_over_the_message_limit_gets_resource_exhausted(served: S
     assert served.policy.Infer(protowire.to_observation(observation(task=TASK))).task == TASK
 
 
-@dataclass
-class Held:
-    """The (only) inference worker held on its next batch, and the submissions counted."""
-
-    release: threading.Event
-    submitted: list[object]
-    queued: Callable[[], int]
-
-    def wait_for(self, submitted: int, queued: int, timeout_s: float = 10.0) -> None:
-        """Until ``submitted`` jobs reached the batcher and ``queued`` of them wait in its
-        queue (the batcher's collector holds one more while the worker is busy)."""
-        deadline = time.monotonic() + timeout_s
-        while len(self.submitted) != submitted or self.queued() != queued:
-            assert time.monotonic() < deadline, (len(self.submitted), self.queued())
-            time.sleep(0.005)
-
-
-@contextmanager
-def worker_held(served: Served) -> Iterator[Held]:
-    batcher = served.app.state.ricl.engine.batcher
-    run_batch, submit, first = batcher._run_batch, batcher.submit, threading.Event()
-    held = Held(threading.Event(), [], lambda: batcher._queue.qsize() if batcher._queue else 0)
-
-    def blocking(jobs: list) -> list:
-        if not first.is_set():
-            first.set()
-            held.release.wait(timeout=30)
-        return run_batch(jobs)
-
-    async def counted(job: object) -> object:
-        held.submitted.append(job)
-        return await submit(job)
-
-    batcher._run_batch, batcher.submit = blocking, counted
-    try:
-        yield held
-    finally:
-        held.release.set()
-        batcher._run_batch, batcher.submit = run_batch, submit
-
-
 def test_a_full_queue_gets_resource_exhausted_and_the_queued_are_answered(served: Served) -> None:
     message = protowire.to_observation(observation(task=TASK))
     with ThreadPoolExecutor(4) as pool, worker_held(served) as held:
@@ -362,7 +271,7 @@ def test_a_bad_demo_gets_invalid_argument_with_the_rest_message(served: Served) 
 def test_step_batches_that_do_not_fit_together_are_refused(served: Served) -> None:
     demo, other = make_demo(steps=4), make_demo(steps=4, size=32)
     messages = [
-        pb.DemoUpload(header=pb.DemoHeader(task_id=TASK)),
+        demo_header(TASK, demo),
         protowire.demo_steps(demo, 0, 2),
         protowire.demo_steps(other, 2, 4),
     ]
@@ -383,6 +292,17 @@ def test_upload_stream_refusals(served: Served) -> None:
     too_big = refusal(served.tasks.UploadDemo, upload(TASK, make_demo(steps=40, size=64)))
     assert too_big.code() == Code.RESOURCE_EXHAUSTED
     assert too_big.details() == f"demo upload is over the limit of {MAX_DEMO_BYTES} bytes"
+
+
+def test_a_stream_that_ends_short_of_the_declared_steps_stores_nothing(served: Served) -> None:
+    before = served.tasks.GetTask(pb.TaskRef(task_id=TASK)).num_demos
+    short = list(upload(TASK, make_demo(steps=8), batch_bytes=30_000))[:3]
+    refused = refusal(served.tasks.UploadDemo, iter(short))
+    assert refused.code() == Code.INVALID_ARGUMENT
+    assert refused.details().startswith("the DemoHeader declared 8 steps but 2 arrived")
+    no_count = [pb.DemoUpload(header=pb.DemoHeader(task_id=TASK)), *short[1:]]
+    assert refusal(served.tasks.UploadDemo, iter(no_count)).code() == Code.INVALID_ARGUMENT
+    assert served.tasks.GetTask(pb.TaskRef(task_id=TASK)).num_demos == before
 
 
 def test_a_retry_with_the_same_key_gets_the_stored_demo(served: Served) -> None:

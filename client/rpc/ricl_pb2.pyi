@@ -223,12 +223,14 @@ class Deleted(_message.Message):
     def __init__(self, task_id: _Optional[str] = ..., demo_id: _Optional[str] = ...) -> None: ...
 
 class DemoHeader(_message.Message):
-    __slots__ = ("task_id", "idempotency_key")
+    __slots__ = ("task_id", "idempotency_key", "steps")
     TASK_ID_FIELD_NUMBER: _ClassVar[int]
     IDEMPOTENCY_KEY_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
     task_id: str
     idempotency_key: str
-    def __init__(self, task_id: _Optional[str] = ..., idempotency_key: _Optional[str] = ...) -> None: ...
+    steps: int
+    def __init__(self, task_id: _Optional[str] = ..., idempotency_key: _Optional[str] = ..., steps: _Optional[int] = ...) -> None: ...
 
 class DemoSteps(_message.Message):
     __slots__ = ("arrays",)

@@ -17,7 +17,7 @@ import grpc
 import numpy as np
 from pydantic import ValidationError
 
-from client import protowire
+from client import protowire, schema
 from client.rpc import ricl_pb2 as pb
 from client.rpc import ricl_pb2_grpc
 from retrieval_store.demo import Demo, DemoError
@@ -124,13 +124,17 @@ class TasksService(ricl_pb2_grpc.TasksServicer):
         key = header.idempotency_key or None
         if (problem := idempotency_key_problem(key)) is not None:
             raise InvalidArgument(problem)
+        if header.steps <= 0:
+            raise InvalidArgument(
+                f"DemoHeader.steps must be the demo's step count, got {header.steps}"
+            )
         if not state.upload_slots.acquire(blocking=False):
             raise ServerBusy(uploads_busy_message(RETRY_AFTER_S))
         try:
             steps, digest = await self._receive(header, messages, hashed=key is not None)
             identity = UploadIdentity(header.task_id, incarnation, key, digest)
             stored = await asyncio.to_thread(
-                store_upload, state.store, identity, lambda: self._demo(steps)
+                store_upload, state.store, identity, lambda: self._demo(header, steps)
             )
         finally:
             state.upload_slots.release()
@@ -166,9 +170,15 @@ class TasksService(ricl_pb2_grpc.TasksServicer):
             ) from None
         return steps, digest.hexdigest() if hashed else ""
 
-    def _demo(self, steps: dict[str, list[np.ndarray]]) -> Demo:
+    def _demo(self, header: pb.DemoHeader, steps: dict[str, list[np.ndarray]]) -> Demo:
         """In a worker thread: the batches joined along time, checked by the contract."""
         payload = {name: _joined(name, batches) for name, batches in steps.items()}
+        arrived = len(payload.get(schema.ACTIONS, ()))
+        if arrived != header.steps:
+            raise InvalidArgument(
+                f"the DemoHeader declared {header.steps} steps but {arrived} arrived (in "
+                f"{schema.ACTIONS}); nothing was stored: send the whole demo again"
+            )
         settings = self.state.settings
         return validate_payload(payload, settings.max_demo_steps, settings.max_image_side)
 
