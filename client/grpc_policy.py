@@ -24,7 +24,6 @@ from collections.abc import Callable
 from typing import Any
 
 import grpc
-from google.protobuf import json_format
 
 from client import protowire
 from client.contract import ObservationError, detect_style
@@ -252,16 +251,10 @@ class GrpcPolicy(RemotePolicy):
 
 
 def info_dict(info: pb.ServerInfo) -> dict[str, Any]:
-    """ServerInfo as /v1/info's dict; integers stay integers (a Struct holds only floats)."""
-    metadata = json_format.MessageToDict(info.metadata)
-    typed = json_format.MessageToDict(
-        info, preserving_proto_field_name=True, always_print_fields_with_no_presence=True
-    )
-    typed.pop("metadata", None)
-    typed["limits"] = {field.name: value for field, value in info.limits.ListFields()}
-    for name in ("image_size", "state_dim", "action_dim", "horizon", "num_neighbours"):
-        typed[name] = getattr(info, name)
-    return {**metadata, **typed}
+    """ServerInfo as /v1/info's dict; the typed fields keep their integers (a Struct holds
+    only floats)."""
+    typed = protowire.message_dict(info)
+    return {**typed.pop("metadata"), **typed}
 
 
 def _style(obs: dict) -> str | None:

@@ -19,7 +19,6 @@ from typing import Any
 
 import grpc
 import numpy as np
-from google.protobuf import json_format
 
 from client import protowire, schema
 from client.contract import DemoLimits, validate_demo
@@ -29,12 +28,6 @@ from client.rpc import ricl_pb2_grpc
 
 BATCH_BYTES = 4 * 2**20  # step batches of at most this much array data
 UPLOAD_RETRIES = 2  # tries after the first, for an upload whose answer never came
-
-
-def _as_dict(message: Any) -> dict[str, Any]:
-    return json_format.MessageToDict(
-        message, preserving_proto_field_name=True, always_print_fields_with_no_presence=True
-    )
 
 
 def step_batches(demo: Mapping[str, np.ndarray], batch_bytes: int) -> Iterator[pb.DemoUpload]:
@@ -88,21 +81,25 @@ class GrpcTasks:
 
     def put_task(self, task_id: str, prompt: str, description: str | None = None) -> dict:
         request = pb.PutTaskRequest(task_id=task_id, prompt=prompt, description=description or "")
-        return _as_dict(self._call(self._tasks.PutTask, request, f"creating task {task_id!r}"))
+        return protowire.message_dict(
+            self._call(self._tasks.PutTask, request, f"creating task {task_id!r}")
+        )
 
     def get_task(self, task_id: str) -> dict[str, Any]:
-        return _as_dict(self._call(self._tasks.GetTask, pb.TaskRef(task_id=task_id), "task"))
+        return protowire.message_dict(
+            self._call(self._tasks.GetTask, pb.TaskRef(task_id=task_id), "task")
+        )
 
     def list_tasks(self) -> list[dict[str, Any]]:
         listed = self._call(self._tasks.ListTasks, pb.ListTasksRequest(), "listing tasks")
-        return [_as_dict(task) for task in listed.tasks]
+        return [protowire.message_dict(task) for task in listed.tasks]
 
     def delete_task(self, task_id: str) -> None:
         self._call(self._tasks.DeleteTask, pb.TaskRef(task_id=task_id), f"deleting {task_id!r}")
 
     def list_demos(self, task_id: str) -> list[dict[str, Any]]:
         listed = self._call(self._tasks.ListDemos, pb.TaskRef(task_id=task_id), "listing demos")
-        return [_as_dict(demo) for demo in listed.demos]
+        return [protowire.message_dict(demo) for demo in listed.demos]
 
     def delete_demo(self, task_id: str, demo_id: str) -> None:
         request = pb.DemoRef(task_id=task_id, demo_id=demo_id)
@@ -127,7 +124,7 @@ class GrpcTasks:
                 stored = self._tasks.UploadDemo(
                     messages, timeout=self.timeout_s, metadata=self._metadata
                 )
-                return _as_dict(stored)
+                return protowire.message_dict(stored)
             except grpc.RpcError as exc:
                 tries += 1
                 if exc.code() is not grpc.StatusCode.UNAVAILABLE or tries > UPLOAD_RETRIES:

@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from google.protobuf import json_format
 
 from client import schema
 from client.contract import OBSERVATION_MARKERS, OBSERVATION_PROMPT_KEYS, RICL_STYLE
@@ -30,6 +31,7 @@ POLICY_FIELDS = (
     "neighbours_used",
     "differs_from_neighbour",
 )
+STRUCT = "google.protobuf.Struct"
 TIMING_FIELDS = ("infer_ms", "queue_ms", "encode_ms", "retrieval_ms", "policy_ms", "batch_size")
 
 
@@ -38,7 +40,10 @@ TIMING_FIELDS = ("infer_ms", "queue_ms", "encode_ms", "retrieval_ms", "policy_ms
 
 def _dtype_name(dtype: np.dtype) -> str:
     """numpy's name ('float32') where it names the dtype alone, else its string ('<U5')."""
-    return dtype.name if np.dtype(dtype.name) == dtype else dtype.str
+    try:
+        return dtype.name if np.dtype(dtype.name) == dtype else dtype.str
+    except TypeError:  # 'str96' names no dtype
+        return dtype.str
 
 
 def to_tensor(value: Any) -> pb.Tensor:
@@ -153,6 +158,25 @@ def reply_dict(chunk: pb.ActionChunk, style: str | None = None) -> dict[str, Any
     if chunk.warnings:
         reply["warnings"] = list(chunk.warnings)
     return reply
+
+
+def message_dict(message: Any) -> dict[str, Any]:
+    """A message's set fields as plain Python values, integers as ints (json_format's
+    MessageToDict writes 64-bit integers as strings); for Task, ServerInfo and the like
+    (no map fields)."""
+    out: dict[str, Any] = {}
+    for field in message.DESCRIPTOR.fields:
+        if field.has_presence and not message.HasField(field.name):
+            continue
+        value = getattr(message, field.name)
+        if field.message_type is not None and field.message_type.full_name == STRUCT:
+            value = json_format.MessageToDict(value)
+        elif field.message_type is not None:
+            value = [message_dict(v) for v in value] if field.is_repeated else message_dict(value)
+        elif field.is_repeated:
+            value = list(value)
+        out[field.name] = value
+    return out
 
 
 def demo_steps(demo: Mapping[str, Any], start: int, stop: int) -> pb.DemoUpload:

@@ -58,8 +58,8 @@ def parse_dtype(raw: Any) -> np.dtype:
         raise WireError("array 'dtype' must be a string such as '<f4'")
     try:
         dtype = np.dtype(raw)
-    except TypeError as exc:
-        raise WireError(f"unknown array dtype {raw!r}") from exc
+    except (TypeError, ValueError, SyntaxError) as exc:  # "," reaches a SyntaxError
+        raise WireError(f"unknown array dtype {raw[:40]!r}") from exc
     if dtype.kind in _REFUSED_KINDS or dtype.hasobject:
         raise WireError(f"array dtype {raw!r} is not allowed (object/void/complex)")
     return dtype
