@@ -47,13 +47,20 @@ def _dtype_name(dtype: np.dtype) -> str:
 
 
 def to_tensor(value: Any) -> pb.Tensor:
+    tensor = pb.Tensor()
+    fill_tensor(tensor, value)
+    return tensor
+
+
+def fill_tensor(tensor: pb.Tensor, value: Any) -> None:
+    """Write ``value`` into ``tensor`` in place (a message's field: no copy of a copy)."""
     array = np.asarray(value)
     if array.dtype.kind in "VOc":
         raise WireError(f"cannot send arrays of dtype {array.dtype} (object/void/complex)")
     little = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
-    return pb.Tensor(
-        dtype=_dtype_name(little.dtype), shape=little.shape, data=little.tobytes(order="C")
-    )
+    tensor.dtype = _dtype_name(little.dtype)
+    tensor.shape[:] = little.shape
+    tensor.data = little.tobytes(order="C")
 
 
 def from_tensor(tensor: pb.Tensor) -> np.ndarray:
@@ -92,7 +99,7 @@ def to_observation(obs: Mapping[str, Any]) -> pb.Observation:
         elif isinstance(value, str) and key == schema.TASK:
             message.task = value
         else:
-            message.arrays[key].CopyFrom(to_tensor(value))
+            fill_tensor(message.arrays[key], value)
     return message
 
 
@@ -121,13 +128,13 @@ def to_action_chunk(reply: Mapping[str, Any]) -> pb.ActionChunk:
     """The server's reply dict (InferenceEngine) as an ActionChunk."""
     timing = reply.get("server_timing", {})
     chunk = pb.ActionChunk(
-        actions=to_tensor(np.asarray(reply["actions"], dtype=np.float32)),
         task=reply.get("task", ""),
         policy=reply.get("policy", ""),
         neighbours=[pb.Neighbour(**n) for n in reply.get("neighbours", [])],
         server_timing=pb.ServerTiming(**{k: timing[k] for k in TIMING_FIELDS if k in timing}),
         warnings=list(reply.get("warnings", [])),
     )
+    fill_tensor(chunk.actions, np.asarray(reply["actions"], dtype=np.float32))
     if timing.get("prev_total_ms") is not None:
         chunk.server_timing.prev_total_ms = timing["prev_total_ms"]
     for name in POLICY_FIELDS:
@@ -183,5 +190,5 @@ def demo_steps(demo: Mapping[str, Any], start: int, stop: int) -> pb.DemoUpload:
     """Steps ``start:stop`` of a demo's keys as one DemoUpload message."""
     steps = pb.DemoSteps()
     for key in schema.DEMO_KEYS:
-        steps.arrays[key].CopyFrom(to_tensor(np.asarray(demo[key])[start:stop]))
+        fill_tensor(steps.arrays[key], np.asarray(demo[key])[start:stop])
     return pb.DemoUpload(steps=steps)

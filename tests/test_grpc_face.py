@@ -4,6 +4,7 @@ on the websocket in one batch."""
 
 from __future__ import annotations
 
+import socket
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -399,3 +400,18 @@ def test_port_zero_turns_the_face_off(tmp_path: Path) -> None:
     with TestClient(create_app(settings)) as client:
         assert client.app.state.grpc_port is None
         assert client.get("/healthz").status_code == 200
+
+
+def test_a_taken_port_stops_the_start_with_a_hint(tmp_path: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        settings = Settings(
+            data_dir=tmp_path, policy="retrieve-and-play", encoder=TEST_ENCODER, grpc_port=port
+        )
+        with (
+            pytest.raises(RuntimeError, match="is the port taken"),
+            TestClient(create_app(settings)),
+        ):
+            pass

@@ -46,7 +46,13 @@ class GrpcFace:
 
     async def start(self, host: str, port: int) -> int:
         """Bind ``host:port`` (0: any free port) and serve; returns the port bound."""
-        self.port = self.server.add_insecure_port(f"{host}:{port}")
+        try:
+            self.port = self.server.add_insecure_port(f"{host}:{port}")
+        except RuntimeError as exc:
+            raise RuntimeError(
+                f"cannot serve gRPC on {host}:{port} ({exc}): is the port taken? Set "
+                "RICL_GRPC_PORT to a free port, or to 0 to turn the gRPC face off"
+            ) from exc
         await self.server.start()
         for name in ("", *SERVICES):
             await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)

@@ -1,0 +1,112 @@
+"""Transport overhead side by side: the websocket, gRPC unary Infer and gRPC InferStream.
+
+One in-process uvicorn server with its gRPC face, a small task uploaded over gRPC, then per
+round the same DROID-sized observation (three 224x224x3 images + state) through each of
+the three clients, in a shuffled order each round (interleaved, so that the machine's load
+falls on all three alike). Reported per transport, p50 and p99 over the rounds after the
+warm-up: round trip (client side, ``policy.infer``: encoding, the client's check, the call,
+decoding), server ``infer_ms``, and overhead = round trip - ``infer_ms``.
+
+    .venv/bin/python benchmarks/bench_transports.py [--rounds 200] [--encoder efficientnet-lite0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from bench_serving import synthetic_demo
+from live_server import free_port, running_server
+from tqdm import tqdm
+
+from client import schema
+from client.grpc_policy import GrpcPolicy
+from client.grpc_tasks import GrpcTasks
+from client.websocket_policy import WebsocketPolicy
+from server.settings import Settings
+
+TASK = "bench"
+WARM_UP = 10
+
+
+def percentiles(values: list[float]) -> str:
+    p50, p99 = np.percentile(values, [50, 99])
+    return f"p50 {p50:7.2f} ms   p99 {p99:7.2f} ms"
+
+
+def timed(infer: Callable[[dict], dict], obs: dict) -> tuple[float, float]:
+    """(round trip, server infer_ms) of one query, in ms."""
+    start = time.perf_counter()
+    reply = infer(obs)
+    return 1e3 * (time.perf_counter() - start), float(reply["server_timing"]["infer_ms"])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rounds", type=int, default=200, help="after 10 warm-up rounds")
+    parser.add_argument("--demos", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=30, help="steps per demo")
+    parser.add_argument("--encoder", default="efficientnet-lite0@64", help="RICL_ENCODER")
+    parser.add_argument("--seed", type=int, default=0, help="of the shuffled orders")
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as data_dir:
+        settings = Settings(
+            data_dir=Path(data_dir),
+            policy="retrieve-and-play",
+            encoder=args.encoder,
+            grpc_port=free_port(),
+        )
+        with running_server(settings) as url:
+            target = f"grpc://127.0.0.1:{settings.grpc_port}"
+            with GrpcTasks(target) as tasks:
+                tasks.put_task(TASK, "pick up the cube")
+                for seed in range(args.demos):
+                    tasks.upload_demo(TASK, synthetic_demo(args.steps, seed))
+            figures = run_rounds(url, target, args.rounds, args.seed)
+
+    print(
+        f"\nretrieve-and-play, encoder {args.encoder}, {args.demos} x {args.steps}-step demos; "
+        f"{args.rounds} rounds after {WARM_UP} warm-up, interleaved in shuffled order"
+    )
+    for name, (round_trips, infer) in figures.items():
+        overhead = [total - inside for total, inside in zip(round_trips, infer, strict=True)]
+        print(f"{name:<18} round trip {percentiles(round_trips)}")
+        print(f"{'':<18} infer_ms   {percentiles(infer)}")
+        print(f"{'':<18} overhead   {percentiles(overhead)}   (round trip - infer_ms)")
+
+
+def run_rounds(
+    url: str, target: str, rounds: int, seed: int
+) -> dict[str, tuple[list[float], list[float]]]:
+    probe = synthetic_demo(rounds + WARM_UP, seed=999)
+    websocket = WebsocketPolicy(f"{url}/infer?task={TASK}")
+    unary = GrpcPolicy(target, task=TASK, streaming=False)
+    stream = GrpcPolicy(target, task=TASK, streaming=True)
+    clients = {"websocket": websocket, "gRPC unary": unary, "gRPC stream": stream}
+    figures: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in clients}
+    order = random.Random(seed)
+    try:
+        for step in tqdm(range(rounds + WARM_UP), desc="rounds"):
+            obs = {key: probe[key][step] for key in schema.IMAGE_KEYS}
+            obs[schema.STATE] = probe[schema.STATE][step]
+            names = list(clients)
+            order.shuffle(names)
+            for name in names:
+                round_trip, infer_ms = timed(clients[name].infer, obs)
+                if step >= WARM_UP:
+                    figures[name][0].append(round_trip)
+                    figures[name][1].append(infer_ms)
+    finally:
+        for client in clients.values():
+            client.close()
+    return figures
+
+
+if __name__ == "__main__":
+    main()
