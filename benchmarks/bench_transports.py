@@ -5,7 +5,8 @@ round the same DROID-sized observation (three 224x224x3 images + state) through 
 the three clients, in a shuffled order each round (interleaved, so that the machine's load
 falls on all three alike). Reported per transport, p50 and p99 over the rounds after the
 warm-up: round trip (client side, ``policy.infer``: encoding, the client's check, the call,
-decoding), server ``infer_ms``, and overhead = round trip - ``infer_ms``.
+decoding), server ``infer_ms``, and overhead = round trip - ``infer_ms``; and the median
+of each gRPC overhead minus the websocket's in the same round.
 
     .venv/bin/python benchmarks/bench_transports.py [--rounds 200] [--encoder efficientnet-lite0]
 """
@@ -74,11 +75,20 @@ def main() -> None:
         f"\nretrieve-and-play, encoder {args.encoder}, {args.demos} x {args.steps}-step demos; "
         f"{args.rounds} rounds after {WARM_UP} warm-up, interleaved in shuffled order"
     )
+    overheads = {
+        name: [total - inside for total, inside in zip(round_trips, infer, strict=True)]
+        for name, (round_trips, infer) in figures.items()
+    }
     for name, (round_trips, infer) in figures.items():
-        overhead = [total - inside for total, inside in zip(round_trips, infer, strict=True)]
         print(f"{name:<18} round trip {percentiles(round_trips)}")
         print(f"{'':<18} infer_ms   {percentiles(infer)}")
-        print(f"{'':<18} overhead   {percentiles(overhead)}   (round trip - infer_ms)")
+        print(f"{'':<18} overhead   {percentiles(overheads[name])}   (round trip - infer_ms)")
+    for name in ("gRPC unary", "gRPC stream"):
+        paired = np.subtract(overheads[name], overheads["websocket"])
+        print(
+            f"{name} overhead - websocket overhead, paired per round: "
+            f"median {np.median(paired):+.2f} ms"
+        )
 
 
 def run_rounds(
