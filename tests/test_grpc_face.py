@@ -269,6 +269,16 @@ def test_a_bad_demo_gets_invalid_argument_with_the_rest_message(served: Served) 
     assert (refused.code(), refused.details()) == (Code.INVALID_ARGUMENT, rest.json()["detail"])
 
 
+def test_keys_other_than_the_demos_are_ignored_as_over_rest(served: Served) -> None:
+    demo = make_demo(steps=3, seed=9)
+    messages = list(upload(TASK, demo))
+    messages[1].steps.arrays["prompt"].CopyFrom(protowire.to_tensor(np.array(["ignored"])))
+    messages[1].steps.arrays["extra"].CopyFrom(protowire.to_tensor(np.zeros((5, 2))))
+    stored = served.tasks.UploadDemo(iter(messages))
+    assert stored.steps == 3
+    served.tasks.DeleteDemo(pb.DemoRef(task_id=TASK, demo_id=stored.demo_id))
+
+
 def test_step_batches_that_do_not_fit_together_are_refused(served: Served) -> None:
     demo, other = make_demo(steps=4), make_demo(steps=4, size=32)
     messages = [

@@ -171,16 +171,22 @@ class TasksService(ricl_pb2_grpc.TasksServicer):
         return steps, digest.hexdigest() if hashed else ""
 
     def _demo(self, header: pb.DemoHeader, steps: dict[str, list[np.ndarray]]) -> Demo:
-        """In a worker thread: the batches joined along time, checked by the contract."""
-        payload = {name: _joined(name, batches) for name, batches in steps.items()}
-        arrived = len(payload.get(schema.ACTIONS, ()))
+        """In a worker thread: the batches joined along time, checked by the contract (as
+        REST, other keys are ignored), then against the step count the header declared."""
+        payload = {
+            name: _joined(name, batches)
+            for name, batches in steps.items()
+            if name in schema.DEMO_KEYS
+        }
+        settings = self.state.settings
+        demo = validate_payload(payload, settings.max_demo_steps, settings.max_image_side)
+        arrived = len(payload[schema.ACTIONS])
         if arrived != header.steps:
             raise InvalidArgument(
-                f"the DemoHeader declared {header.steps} steps but {arrived} arrived (in "
-                f"{schema.ACTIONS}); nothing was stored: send the whole demo again"
+                f"the DemoHeader declared {header.steps} steps but {arrived} arrived; "
+                "nothing was stored: send the whole demo again"
             )
-        settings = self.state.settings
-        return validate_payload(payload, settings.max_demo_steps, settings.max_image_side)
+        return demo
 
 
 async def _header(messages: AsyncIterator[pb.DemoUpload]) -> pb.DemoHeader:
