@@ -78,35 +78,44 @@ def server_error(exc: grpc.RpcError, context: str) -> ServerError | ServerUnreac
 
 
 class _Session:
-    """One InferStream: observations in through a queue, replies read by a thread."""
+    """One InferStream. The caller reads its replies itself (no hand-off to a reader thread
+    on the way back); a watchdog cancels the stream when a reply is late, checking a
+    quarter of ``timeout_s`` apart, so a late reply is noticed within 1.25 x ``timeout_s``."""
 
-    def __init__(self, stub: ricl_pb2_grpc.PolicyStub, metadata: tuple) -> None:
+    def __init__(self, stub: ricl_pb2_grpc.PolicyStub, metadata: tuple, timeout_s: float) -> None:
         self._requests: queue.SimpleQueue[Any] = queue.SimpleQueue()
-        self._replies: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._call = stub.InferStream(iter(self._requests.get, _END), metadata=metadata)
-        threading.Thread(target=self._read, daemon=True, name="grpc-stream").start()
+        self._timeout_s = timeout_s
+        self._deadline: float | None = None
+        self._late = False
+        self._closed = threading.Event()
+        threading.Thread(target=self._watch, daemon=True, name="grpc-stream-watchdog").start()
 
-    def _read(self) -> None:
-        try:
-            for reply in self._call:
-                self._replies.put(reply)
-        except grpc.RpcError as exc:
-            self._replies.put(exc)
-        self._replies.put(_END)
+    def _watch(self) -> None:
+        while not self._closed.is_set():
+            deadline = self._deadline
+            if deadline is not None and time.monotonic() >= deadline:
+                self._late = True
+                self._call.cancel()
+                return
+            self._closed.wait(self._timeout_s / 4)
 
-    def exchange(self, message: pb.Observation, timeout_s: float) -> pb.ActionChunk:
+    def exchange(self, message: pb.Observation) -> pb.ActionChunk:
+        self._deadline = time.monotonic() + self._timeout_s
         self._requests.put(message)
         try:
-            reply = self._replies.get(timeout=timeout_s)
-        except queue.Empty:
-            raise TimeoutError from None
-        if isinstance(reply, grpc.RpcError):
-            raise reply
-        if reply is _END:
-            raise EOFError("the server ended the stream")
-        return reply
+            return next(self._call)
+        except StopIteration:
+            raise EOFError("the server ended the stream") from None
+        except grpc.RpcError:
+            if self._late:
+                raise TimeoutError from None
+            raise
+        finally:
+            self._deadline = None
 
     def close(self) -> None:
+        self._closed.set()
         self._requests.put(_END)
         self._call.cancel()
 
@@ -202,8 +211,8 @@ class GrpcPolicy(RemotePolicy):
             if not self.streaming:
                 return self._stub.Infer(message, timeout=self.timeout_s, metadata=self._metadata)
             if self._session is None:
-                self._session = _Session(self._stub, self._metadata)
-            return self._session.exchange(message, self.timeout_s)
+                self._session = _Session(self._stub, self._metadata, self.timeout_s)
+            return self._session.exchange(message)
         except grpc.RpcError as exc:
             self._drop()
             if exc.code() is grpc.StatusCode.DEADLINE_EXCEEDED:

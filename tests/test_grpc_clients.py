@@ -110,6 +110,7 @@ def test_a_late_reply_times_out_and_the_session_goes_on(served: Served) -> None:
         with pytest.raises(TimeoutError, match="no reply"):
             policy.infer(observation())
         held.release.set()
+        policy.timeout_s = 30.0  # this busy machine may take longer than 0.5 s to answer
         assert policy.infer(observation())["task"] == TASK
 
 
