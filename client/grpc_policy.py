@@ -29,7 +29,7 @@ from client import protowire
 from client.contract import ObservationError, detect_style
 from client.errors import ServerError, ServerUnreachable
 from client.precheck import ObservationRefused, observation_refusal, reported_limit
-from client.remote import RemotePolicy, Retries
+from client.remote import RemotePolicy, Retries, check_connection_options
 from client.rpc import ricl_pb2 as pb
 from client.rpc import ricl_pb2_grpc
 
@@ -148,10 +148,7 @@ class GrpcPolicy(RemotePolicy):
         streaming: bool = True,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
-        if connect_retries < 0:
-            raise ValueError(f"connect_retries must be >= 0, got {connect_retries}")
-        if timeout_s <= 0:
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        check_connection_options(timeout_s, connect_retries)
         self.url = SCHEME + grpc_target(url, port)
         self.task = task
         self.streaming = streaming

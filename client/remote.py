@@ -16,6 +16,13 @@ Self = TypeVar("Self", bound="RemotePolicy")
 MAX_BACKOFF_S = 5.0
 
 
+def check_connection_options(timeout_s: float, connect_retries: int) -> None:
+    if connect_retries < 0:
+        raise ValueError(f"connect_retries must be >= 0, got {connect_retries}")
+    if timeout_s <= 0:
+        raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+
+
 class RemotePolicy:
     """openpi's policy interface around a connection: ``infer`` and ``close`` are the
     subclass's; ``metadata`` is what the server said about itself on connecting."""

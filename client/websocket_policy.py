@@ -28,7 +28,7 @@ import websockets.sync.client
 from client import wire
 from client.errors import ServerError, ServerUnreachable
 from client.precheck import RICL_SERVE, ObservationRefused, observation_refusal, reported_limit
-from client.remote import RemotePolicy, Retries
+from client.remote import RemotePolicy, Retries, check_connection_options
 
 logger = logging.getLogger(__name__)
 
@@ -96,10 +96,7 @@ class WebsocketPolicy(RemotePolicy):
         task: str | None = None,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
-        if connect_retries < 0:
-            raise ValueError(f"connect_retries must be >= 0, got {connect_retries}")
-        if timeout_s <= 0:
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        check_connection_options(timeout_s, connect_retries)
         self.url = websocket_url(url, port=port, task=task)
         self.timeout_s = float(timeout_s)
         self.connect_retries = connect_retries
