@@ -23,4 +23,4 @@ if ! command -v chromium >/dev/null; then
         echo "setup: no apt-get as root; install chromium for the browser tests" >&2
     fi
 fi
-.venv/bin/python -c "import torch, faiss, mujoco, fastapi; print('setup ok: torch', torch.__version__)"
+.venv/bin/python -c "import torch, faiss, mujoco, fastapi, grpc, client.rpc.ricl_pb2_grpc; print('setup ok: torch', torch.__version__)"
