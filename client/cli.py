@@ -24,7 +24,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from client import lerobot
 from client.demos import (
     Demo,
     DemoFormatError,
@@ -38,7 +40,9 @@ from client.demos import (
     ricl_prompt_from_folder,
 )
 from client.errors import ServerError, ServerUnreachable
+from client.recorder import read_outcome
 from client.rest import RestClient
+from client.schema import ACTION_DIM, STATE_DIM
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 
@@ -89,8 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     upload = commands.add_parser(
         "upload",
         help="upload a directory of demos (creating the task if needed)",
-        description="DIR holds task.json and demo_*.npz (ours), or with --ricl-layout "
-        "folders with processed_demo.npz (RICL's).",
+        description="DIR holds task.json and demo_*.npz (ours, recorded runs included), "
+        "with --ricl-layout folders with processed_demo.npz (RICL's), or is a LeRobotDataset "
+        "root (meta/info.json; v2.1 or v3.0), imported episode by episode: all or nothing.",
     )
     upload.add_argument("--task", required=True, dest="task_id")
     upload.add_argument("dir", type=Path, metavar="DIR")
@@ -99,6 +104,12 @@ def build_parser() -> argparse.ArgumentParser:
     upload.add_argument(
         "--ricl-layout", action="store_true", help="DIR is in RICL's processed_demo.npz layout"
     )
+    upload.add_argument(
+        "--include-failures",
+        action="store_true",
+        help="also upload recorded runs whose outcome is a failure (skipped by default)",
+    )
+    add_lerobot_arguments(upload)
     upload.add_argument("--no-progress", action="store_true", help="no progress bar")
     upload.set_defaults(run=cmd_upload)
 
@@ -161,20 +172,38 @@ def cmd_demo_delete(rest: RestClient, args: argparse.Namespace) -> None:
     print(f"deleted demo {args.demo_id} of task {args.task_id}")
 
 
+def add_lerobot_arguments(upload: argparse.ArgumentParser) -> None:
+    group = upload.add_argument_group("LeRobotDataset roots")
+    group.add_argument(
+        "--episodes", metavar="A:B", help="episode indices A to B-1 (default: every episode)"
+    )
+    group.add_argument(
+        "--camera",
+        action="append",
+        default=[],
+        metavar="CAMERA=KEY",
+        help="which video feature is our top, side or wrist camera (repeat; default: guessed "
+        "from the feature names, printed)",
+    )
+    group.add_argument("--state-key", default=lerobot.DEFAULT_STATE_KEY)
+    group.add_argument("--action-key", default=lerobot.DEFAULT_ACTION_KEY)
+    group.add_argument(
+        "--tolerance-s",
+        type=float,
+        default=lerobot.DEFAULT_TOLERANCE_S,
+        help="how far a frame's time may be from its row's timestamp (default: %(default)s)",
+    )
+
+
 def cmd_upload(rest: RestClient, args: argparse.Namespace) -> None:
+    if lerobot.is_lerobot_root(args.dir) and not args.ricl_layout:
+        _import_lerobot(rest, args)
+        return
     if args.ricl_layout:
         prompt, demos = _ricl_upload_plan(args.dir, args.prompt)
     else:
-        prompt, demos = _our_upload_plan(args.dir, args.task_id, args.prompt)
-    task = rest.find_task(args.task_id)
-    if task is None:
-        if not prompt:
-            raise DemoFormatError(
-                f"task {args.task_id!r} does not exist and there is no prompt to create it: "
-                f"pass --prompt or put a 'prompt' in {args.dir / 'task.json'}"
-            )
-        rest.put_task(args.task_id, prompt, args.description)
-        print(f"created task {args.task_id} (prompt: {prompt!r})")
+        prompt, demos = _our_upload_plan(args.dir, args.task_id, args.prompt, args.include_failures)
+    _ensure_task(rest, args.task_id, prompt, args.description, args.dir)
     results = rest.upload_demos(args.task_id, demos, progress=not args.no_progress)
     steps = sum(int(r.get("steps", 0)) for r in results)
     print(f"uploaded {len(results)} demo(s), {steps} steps, to task {args.task_id}")
@@ -191,11 +220,94 @@ def cmd_infer(rest: RestClient, args: argparse.Namespace) -> None:
     _print_json(printable)
 
 
+def _import_lerobot(rest: RestClient, args: argparse.Namespace) -> None:
+    """A LeRobotDataset's episodes as demos, all or nothing: a refused episode undoes the
+    import (its demos, and the task when the import created it)."""
+    info = rest.info()
+    plan = lerobot.plan_import(
+        args.dir,
+        cameras=_camera_options(args.camera),
+        state_key=args.state_key,
+        action_key=args.action_key,
+        episodes=args.episodes,
+        state_dim=int(info.get("state_dim", STATE_DIM)),
+        action_dim=int(info.get("action_dim", ACTION_DIM)),
+        tolerance_s=args.tolerance_s,
+    )
+    dataset = plan.dataset
+    print(
+        f"LeRobotDataset {dataset.version}, {len(plan.episodes)} of {len(dataset.episodes)} "
+        f"episode(s) at {dataset.fps:g} fps; cameras: "
+        + ", ".join(f"{camera}={key}" for camera, key in plan.cameras.items())
+        + f"; state={plan.state_key}, actions={plan.action_key}"
+    )
+    prompt = args.prompt or next((e.tasks[0] for e in plan.episodes if e.tasks), None)
+    created = _ensure_task(rest, args.task_id, prompt, args.description, args.dir)
+    demo_ids: list[str] = []
+    bar = tqdm(
+        plan.episodes, desc=f"import {args.task_id}", unit="episode", disable=args.no_progress
+    )
+    try:
+        for episode in bar:
+            demo = lerobot.load_episode(plan, episode)
+            demo_ids.append(str(rest.upload_demo(args.task_id, demo)["demo_id"]))
+    except BaseException as exc:
+        exc.add_note(_roll_back(rest, args.task_id, demo_ids, created))
+        raise
+    finally:
+        bar.close()
+    print(f"imported {len(demo_ids)} episode(s) as demos of task {args.task_id}")
+
+
+def _camera_options(values: Sequence[str]) -> dict[str, str]:
+    cameras = {}
+    for value in values:
+        camera, sep, key = value.partition("=")
+        if not sep or not key:
+            raise DemoFormatError(
+                f"--camera {value!r}: use CAMERA=KEY, e.g. --camera top=observation.images.top"
+            )
+        cameras[camera] = key
+    return cameras
+
+
+def _roll_back(rest: RestClient, task_id: str, demo_ids: Sequence[str], created: bool) -> str:
+    """Undo a failed import: its demos, and the task when the import created it."""
+    try:
+        if created:
+            rest.delete_task(task_id)
+            return f"nothing kept: deleted task {task_id!r}, which this import had created"
+        for demo_id in demo_ids:
+            rest.delete_demo(task_id, demo_id)
+    except (ServerError, ServerUnreachable) as exc:
+        return (
+            f"could not undo the import ({exc}): remove demos {list(demo_ids)} of task "
+            f"{task_id!r} with `ricl demo delete`"
+        )
+    return f"nothing kept: removed the {len(demo_ids)} demo(s) this import had uploaded"
+
+
+def _ensure_task(
+    rest: RestClient, task_id: str, prompt: str | None, description: str | None, source: Path
+) -> bool:
+    """Create the task when the server lacks it; True when created here."""
+    if rest.find_task(task_id) is not None:
+        return False
+    if not prompt:
+        raise DemoFormatError(
+            f"task {task_id!r} does not exist and there is no prompt to create it: "
+            f"pass --prompt or put a 'prompt' in {source / 'task.json'}"
+        )
+    rest.put_task(task_id, prompt, description)
+    print(f"created task {task_id} (prompt: {prompt!r})")
+    return True
+
+
 # -- upload plans: what to send, checked before anything goes to the server ---------------
 
 
 def _our_upload_plan(
-    directory: Path, task_id: str, prompt: str | None
+    directory: Path, task_id: str, prompt: str | None, include_failures: bool = False
 ) -> tuple[str | None, Sequence[Path]]:
     task_dir = _find_task_dir(directory, task_id)
     if not task_dir.demo_paths:
@@ -203,9 +315,28 @@ def _our_upload_plan(
             f"{directory}: no demo_*.npz files; expected DIR/task.json and DIR/demo_0000.npz, "
             "... (use --ricl-layout for RICL's processed_demo.npz folders)"
         )
-    for path in task_dir.demo_paths:
+    paths = list(task_dir.demo_paths)
+    if not include_failures:
+        paths = _skip_failed_runs(paths)
+    for path in paths:
         load_demo(path)  # every demo checked before the first upload
-    return prompt or task_dir.prompt, list(task_dir.demo_paths)
+    return prompt or task_dir.prompt, paths
+
+
+def _skip_failed_runs(paths: Sequence[Path]) -> list[Path]:
+    """Recorded runs (client.recorder) whose outcome is a failure are left out, and said."""
+    kept = [path for path in paths if (read_outcome(path) or {"success": True})["success"]]
+    if len(kept) < len(paths):
+        print(
+            f"skipping {len(paths) - len(kept)} recorded run(s) that failed "
+            "(their .outcome.json says so; --include-failures uploads them too)"
+        )
+    if not kept:
+        raise DemoFormatError(
+            f"every demo in {paths[0].parent} is a failed recorded run; nothing to upload "
+            "(pass --include-failures to upload them anyway)"
+        )
+    return kept
 
 
 def _find_task_dir(directory: Path, task_id: str) -> TaskDir:
