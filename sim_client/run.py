@@ -10,6 +10,12 @@ with the gripper closed; actions clipped to [-1, 1], gripper binarised. The epis
 ends at the task's step limit or a few steps after success. DIR gets
 `episode_0000.json` ({"success", "waypoints", "latency_ms" per query, ...}) and a
 video per episode, plus `summary.json`.
+
+Runs become demos (`client.recorder`): `--record DIR` writes every episode, each control
+step's observation and executed action, as DIR/<task>/demo_NNNN.npz with its outcome in
+demo_NNNN.outcome.json (`ricl upload --task TASK DIR` uploads the successful ones);
+`--promote-successes` uploads each successful episode to the task as soon as it ends,
+so the task's buffer grows from its own successes.
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ import logging
 import os
 import sys
 import time
+import urllib.parse
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +36,8 @@ from tqdm import tqdm
 
 from client.chunking import SCHEDULES, ChunkExecutor, Policy
 from client.errors import ServerError, ServerUnreachable
+from client.recorder import EpisodeRecorder, RecordedEpisode, RecordingExecutor, save_recorded
+from client.rest import RestClient
 from client.schema import CONTROL_HZ
 from sim_client import tasks as task_lib
 from sim_client.env import FrankaEnv
@@ -112,7 +122,7 @@ def _scalar(value):
 def run_policy_episode(
     env: FrankaEnv,
     task: task_lib.Task,
-    executor: ChunkExecutor,
+    executor: ChunkExecutor | RecordingExecutor,
     seed: int,
     episode: int,
     realtime: bool = False,
@@ -169,6 +179,36 @@ def save_episode(record: PolicyEpisode, out: Path, video: str) -> dict:
     return data
 
 
+def keep_run(
+    recorder: EpisodeRecorder,
+    record: PolicyEpisode,
+    task: task_lib.Task,
+    record_dir: Path | None,
+    promote: Promote | None,
+) -> dict:
+    """Save and/or promote the episode the recorder holds; what to add to its JSON record.
+
+    An episode that stopped on an error is recorded (its outcome says so) but never
+    promoted; a refused promotion is logged and recorded, and the run goes on."""
+    info = {"task": task.name, "seed": record.seed, "episode": record.episode}
+    if record.error:
+        info["error"] = record.error
+    run = recorder.finish(success=record.success and not record.error, **info)
+    kept: dict = {}
+    if run is None:
+        return kept
+    if record_dir is not None:
+        path = save_recorded(run, record_dir / task.name, task.name, task.prompt)
+        kept["recorded"] = str(path)
+    if promote is not None and run.success:
+        try:
+            kept["promoted_demo_id"] = promote(task.name, run)
+        except (ServerError, ServerUnreachable, ValueError) as exc:
+            kept["promote_error"] = f"{type(exc).__name__}: {exc}"
+            log.warning("episode %d of %s not promoted: %s", record.episode, task.name, exc)
+    return kept
+
+
 def summarise(records: list[dict]) -> dict:
     """Successes and per-waypoint counts over episodes (the docs/results.json cell)."""
     waypoints: dict[str, int] = {}
@@ -182,6 +222,9 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
+Promote = Callable[[str, RecordedEpisode], str]  # (task, successful run) -> the new demo id
+
+
 def run_episodes(
     policy: Policy,
     task: task_lib.Task,
@@ -193,10 +236,18 @@ def run_episodes(
     max_steps: int | None = None,
     progress_bar: bool = True,
     schedule: str = "chunk",
+    record_dir: Path | None = None,
+    promote: Promote | None = None,
 ) -> list[dict]:
-    """Run `episodes` closed-loop episodes of `task` with `policy`; write records to `out`."""
+    """Run `episodes` closed-loop episodes of `task` with `policy`; write records to `out`.
+
+    With `record_dir` every episode is also written there as a demo with its outcome;
+    with `promote` each successful one is handed to it (uploaded) as soon as it ends."""
     env = make_env(task, render=True)
-    executor = ChunkExecutor(policy, schedule=schedule)
+    executor: ChunkExecutor | RecordingExecutor = ChunkExecutor(policy, schedule=schedule)
+    recorder = EpisodeRecorder() if record_dir or promote else None
+    if recorder is not None:
+        executor = RecordingExecutor(executor, recorder)
     records = []
     try:
         bar = tqdm(
@@ -206,11 +257,19 @@ def run_episodes(
             record = run_policy_episode(
                 env, task, executor, seed, i, realtime, film=video != "none", max_steps=max_steps
             )
-            records.append(save_episode(record, out, video))
+            data = save_episode(record, out, video)
+            if recorder is not None:
+                data.update(keep_run(recorder, record, task, record_dir, promote))
+                (out / f"episode_{record.episode:04d}.json").write_text(
+                    json.dumps(data, indent=2) + "\n"
+                )
+            records.append(data)
             bar.set_postfix(success=sum(r["success"] for r in records))
     finally:
         env.close()
     summary = {"task": task.name, "seed": seed, **summarise(records)}
+    if promote is not None:
+        summary["promoted"] = sum(1 for r in records if r.get("promoted_demo_id"))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return records
 
@@ -219,6 +278,22 @@ def connect(server: str, task: str, api_key: str | None, timeout_s: float = 60.0
     from client.websocket_policy import WebsocketPolicy
 
     return WebsocketPolicy(server, api_key=api_key, timeout_s=timeout_s, task=task)
+
+
+def rest_url(server: str) -> str:
+    """The REST base URL of a server given as ws(s)://host:port/..., http(s)://... or host."""
+    parts = urllib.parse.urlsplit(server if "://" in server else f"http://{server}")
+    scheme = {"ws": "http", "wss": "https"}.get(parts.scheme, parts.scheme)
+    return f"{scheme}://{parts.netloc}"
+
+
+def uploader(rest: RestClient) -> Promote:
+    """Promote a successful run by uploading it as a demo of its task."""
+
+    def promote(task: str, run: RecordedEpisode) -> str:
+        return str(rest.upload_demo(task, run.demo)["demo_id"])
+
+    return promote
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -232,6 +307,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", choices=["mp4", "gif", "none"], default="mp4")
     p.add_argument("--max-steps", type=int, default=None, help="override the task's limit")
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
+    p.add_argument(
+        "--record",
+        type=Path,
+        metavar="DIR",
+        help="write every episode as a demo with its outcome: DIR/<task>/demo_NNNN.npz "
+        "+ .outcome.json (upload the successes with: ricl upload --task TASK DIR)",
+    )
+    p.add_argument(
+        "--promote-successes",
+        action="store_true",
+        help="upload each successful episode to the task as a demo as soon as it ends",
+    )
     add_schedule_argument(p)
     return p
 
@@ -251,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     task = task_lib.get_task(args.task)
     policy = connect(args.server, task.name, args.api_key)
+    rest = RestClient(rest_url(args.server), api_key=args.api_key)
     try:
         records = run_episodes(
             policy,
@@ -262,11 +350,17 @@ def main(argv: list[str] | None = None) -> int:
             args.video,
             args.max_steps,
             schedule=args.schedule,
+            record_dir=args.record,
+            promote=uploader(rest) if args.promote_successes else None,
         )
     finally:
         policy.close()
+        rest.close()
     s = summarise(records)
     print(f"{task.name}: {s['successes']}/{s['episodes']} successes; waypoints {s['waypoints']}")
+    if args.promote_successes:
+        promoted = sum(1 for r in records if r.get("promoted_demo_id"))
+        print(f"promoted {promoted} successful episode(s) to task {task.name}")
     return 0
 
 
