@@ -247,11 +247,13 @@ def _import_lerobot(rest: RestClient, args: argparse.Namespace) -> None:
     bar = tqdm(
         plan.episodes, desc=f"import {args.task_id}", unit="episode", disable=args.no_progress
     )
+    episode = plan.episodes[0]
     try:
         for episode in bar:
             demo = lerobot.load_episode(plan, episode)
             demo_ids.append(str(rest.upload_demo(args.task_id, demo)["demo_id"]))
     except BaseException as exc:
+        exc.add_note(f"while importing episode {episode.index} of {args.dir}")
         exc.add_note(_roll_back(rest, args.task_id, demo_ids, created))
         raise
     finally:

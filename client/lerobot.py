@@ -294,7 +294,7 @@ def _resolve_cameras(dataset: Dataset, overrides: Mapping[str, str]) -> dict[str
         if key not in videos:
             raise DatasetError(
                 f"--camera {camera}={key}: {dataset.root} has no video feature {key!r}; "
-                f"its video features are {videos}"
+                f"its video features are {videos}" + _image_feature_hint(dataset)
             )
     # Guess first among the features not named, then among all (a feature may serve twice).
     unnamed = guess_cameras([k for k in videos if k not in overrides.values()])
@@ -307,8 +307,19 @@ def _resolve_cameras(dataset: Dataset, overrides: Mapping[str, str]) -> dict[str
             f"{' and '.join(missing)} camera; the dataset's video features are {videos}. "
             f"The server wants {list(CAMERAS)}: name one for each, reusing a feature if "
             f"you have fewer, e.g. --camera {missing[0]}={videos[0] if videos else 'KEY'}"
+            + _image_feature_hint(dataset)
         )
     return {camera: chosen[camera] for camera in CAMERAS}
+
+
+def _image_feature_hint(dataset: Dataset) -> str:
+    images = [k for k, spec in dataset.features.items() if spec.get("dtype") == "image"]
+    if not images:
+        return ""
+    return (
+        f". Its image features {images} (frames stored in the parquet) are not read: "
+        "encode them as videos (LeRobot's video=True datasets) to import them"
+    )
 
 
 def _check_vector_feature(

@@ -8,6 +8,7 @@ episode and to leave nothing on the server.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ from fastapi.testclient import TestClient
 from lerobot_datasets import CAMERA_KEYS, SourceEpisode, av1_encoder, build_dataset, write_video
 
 from client import cli, lerobot, schema
+from client.contract import DemoLimits
 from client.rest import RestClient
 from server.settings import Settings
 
@@ -25,11 +27,19 @@ CODEC_TOLERANCE = 6.0  # mean absolute difference per pixel (of 255) after encod
 
 
 @pytest.fixture
-def upload(client: TestClient, monkeypatch: pytest.MonkeyPatch, tmp_path: Path):  # type: ignore[no-untyped-def]
+def demo_limits() -> DemoLimits | None:
+    return None  # the server's
+
+
+@pytest.fixture
+def upload(client: TestClient, monkeypatch: pytest.MonkeyPatch, demo_limits: DemoLimits | None):  # type: ignore[no-untyped-def]
     """`ricl upload --task TASK ROOT ...` served by the in-process app; returns the exit code."""
 
     def make_client(base_url: str, api_key: str | None = None, timeout_s: float = 60):  # type: ignore[no-untyped-def]
-        return RestClient(base_url, api_key, timeout_s, transport=served_by(client))
+        transport = served_by(client)
+        return RestClient(
+            base_url, api_key, timeout_s, transport=transport, demo_limits=demo_limits
+        )
 
     monkeypatch.setattr(cli, "RestClient", make_client)
 
@@ -163,6 +173,26 @@ def test_undecodable_video_is_refused_and_an_existing_task_keeps_its_demos(
     assert "episode 2: camera top" in err and "cannot decode" in err and "re-encode" in err
     assert "removed the 2 demo(s)" in err
     assert client.get(f"/v1/tasks/{TASK}/demos").json()["demos"] == before
+
+
+@pytest.mark.parametrize("demo_limits", [DemoLimits(max_steps=12)])
+def test_an_episode_over_the_step_limit_is_named(upload, client, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    build_dataset(tmp_path / "ds", "v2.1", lengths=(10, 14))
+    err = refused(upload, tmp_path / "ds", capsys)
+    assert "14 steps; the limit is 12" in err and "while importing episode 1" in err
+    assert not task_exists(client)
+
+
+def test_image_features_are_named_when_a_camera_is_missing(tmp_path: Path) -> None:
+    build_dataset(tmp_path / "ds", "v3.0", lengths=(5,), cameras=2)
+    info_path = tmp_path / "ds" / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info["features"]["observation.images.hand"] = {"dtype": "image", "shape": [64, 64, 3]}
+    info_path.write_text(json.dumps(info))
+    with pytest.raises(
+        lerobot.DatasetError, match=r"image features \['observation\.images\.hand'\]"
+    ):
+        lerobot.plan_import(tmp_path / "ds")
 
 
 def test_rows_missing_from_the_parquet_are_refused(tmp_path: Path) -> None:
