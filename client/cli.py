@@ -5,6 +5,8 @@
     ricl task create stack-cubes --prompt "stack the red cube on the blue cube"
     ricl upload --task stack-cubes demos/stack-cubes
     ricl upload --task pick-bowl --ricl-layout ricl_droid/2025-03-09_pick_up_the_bowl
+    ricl upload --task pick-cube ~/datasets/pick_cube --episodes 0:20   # a LeRobotDataset root
+    ricl upload --task pick-cube runs/recorded    # sim_client.run --record: the successes
     ricl demos stack-cubes
     ricl infer --task stack-cubes --npz demos/stack-cubes/demo_0000.npz --step 10
 
