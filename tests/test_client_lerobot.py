@@ -15,7 +15,14 @@ import numpy as np
 import pytest
 from conftest import served_by
 from fastapi.testclient import TestClient
-from lerobot_datasets import CAMERA_KEYS, SourceEpisode, av1_encoder, build_dataset, write_video
+from lerobot_datasets import (
+    CAMERA_KEYS,
+    SourceEpisode,
+    av,
+    av1_encoder,
+    build_dataset,
+    write_video,
+)
 
 from client import cli, lerobot, schema
 from client.contract import DemoLimits
@@ -71,11 +78,24 @@ def check_vectors(demo: dict[str, np.ndarray], source: SourceEpisode, stored: bo
     np.testing.assert_allclose(demo[actions], source.actions, atol=1e-6)
 
 
-@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
-def test_load_episode_matches_the_source(tmp_path: Path, version: str) -> None:
+def encoder(name: str) -> str:
+    if name == "av1":
+        return av1_encoder()
+    try:
+        av.codec.Codec(name, "w")
+    except Exception:  # UnknownCodecError
+        pytest.skip(f"PyAV cannot encode {name} here")
+    return name
+
+
+@pytest.mark.parametrize(
+    ("version", "codec"), [("v2.1", "libx264"), ("v3.0", "av1"), ("v2.1", "libx265")]
+)
+def test_load_episode_matches_the_source(tmp_path: Path, version: str, codec: str) -> None:
     """Every step's three images (within codec tolerance, and nearer their own source frame
-    than any other step's), state and action; v3.0 spans two files per camera."""
-    codec = av1_encoder() if version == "v3.0" else "libx264"
+    than any other step's), state and action; v3.0 spans two files per camera. AV1 when
+    PyAV encodes it here (else H.264), H.264 and HEVC."""
+    codec = encoder(codec)
     sources = build_dataset(tmp_path / "ds", version, codec=codec)
     plan = lerobot.plan_import(tmp_path / "ds")
     assert plan.cameras == dict(zip(schema.CAMERAS, CAMERA_KEYS, strict=True))
