@@ -90,7 +90,7 @@ class Dataset:
 
     @property
     def video_keys(self) -> list[str]:
-        return [key for key, spec in self.features.items() if spec.get("dtype") == "video"]
+        return _video_keys(self.features)
 
 
 @dataclass(frozen=True)
@@ -156,7 +156,7 @@ def _episodes_v2(root: Path, info: Mapping[str, Any]) -> list[EpisodeRef]:
     if not path.is_file():
         raise DatasetError(f"{root}: a {info['codebase_version']} dataset needs {path}")
     chunks_size = int(info.get("chunks_size", 1000))
-    video_keys = [k for k, spec in info["features"].items() if spec.get("dtype") == "video"]
+    video_keys = _video_keys(info["features"])
     episodes = []
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         if not line.strip():
@@ -189,12 +189,22 @@ def _episodes_v3(root: Path, info: Mapping[str, Any]) -> list[EpisodeRef]:
             f"{root}: a {info['codebase_version']} dataset needs "
             "meta/episodes/chunk-*/file-*.parquet (one row per episode)"
         )
-    video_keys = [k for k, spec in info["features"].items() if spec.get("dtype") == "video"]
+    video_keys = _video_keys(info["features"])
     episodes = []
     for path in files:
-        for row in pq.read_table(path).to_pylist():
-            episodes.append(_episode_v3(root, info, path, row, video_keys))
+        try:  # the per-episode statistics (stats/...) are not needed
+            columns = [c for c in pq.read_schema(path).names if not c.startswith("stats/")]
+            rows = pq.read_table(path, columns=columns).to_pylist()
+        except Exception as exc:  # pyarrow's ArrowInvalid, OSError, ...
+            raise DatasetError(
+                f"{path}: not a readable parquet file ({exc}); re-download it"
+            ) from exc
+        episodes += [_episode_v3(root, info, path, row, video_keys) for row in rows]
     return sorted(episodes, key=lambda e: e.index)
+
+
+def _video_keys(features: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    return [key for key, spec in features.items() if spec.get("dtype") == "video"]
 
 
 def _episode_v3(
