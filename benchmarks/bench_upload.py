@@ -45,7 +45,7 @@ def main() -> None:
         clients = {}
         for runtime in args.runtimes:
             data = Path(stack.enter_context(tempfile.TemporaryDirectory()))
-            settings = Settings(data_dir=data, encoder_runtime=runtime)
+            settings = Settings(data_dir=data, encoder_runtime=runtime, grpc_port=0)
             url = stack.enter_context(running_server(settings, startup_timeout_s=300))
             clients[runtime] = stack.enter_context(RestClient(url, timeout_s=300))
             clients[runtime].put_task(TASK, "benchmark task")
