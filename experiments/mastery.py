@@ -26,7 +26,6 @@ already done.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from pathlib import Path
 
@@ -38,6 +37,7 @@ from experiments.reproduce import (
     EVAL,
     PYTHON,
     SERVERS,
+    complete_demo_dir,
     resume_flag,
     run,
     server,
@@ -59,15 +59,10 @@ def checkpoint(name: str) -> Path:
     return CKPTS / f"base-{name}"
 
 
-def collected(folder: Path, task: str, demos: int) -> bool:
-    manifest = folder / task / "collect.json"
-    return manifest.is_file() and len(json.loads(manifest.read_text())["demos"]) >= demos
-
-
 def stage_demos(a: argparse.Namespace) -> None:
     for folder, seed, noise in sets(a.name):
         for task in a.tasks:
-            if collected(folder, task, a.demos):
+            if complete_demo_dir(folder / task, a.demos):
                 continue
             run([PYTHON, "-m", "sim_client.collect", "--task", task, "--demos", str(a.demos),
                  "--seed", str(seed), "--noise", str(noise), "--home-noise", str(a.home_noise),

@@ -156,7 +156,8 @@ def test_mastery_collects_wide_start_demos_and_trains_the_base_on_them(
     task = reproduce.priming()[0]
     done = tmp_path / "demos" / "x-clean" / task
     done.mkdir(parents=True)
-    (done / "collect.json").write_text(json.dumps({"demos": [{}] * 6}))
+    for i in range(6):
+        (done / f"demo_{i:04d}.npz").write_bytes(b"")
     assert mastery.main(["--name", "x", "--tasks", task, "--demos", "6", "--home-noise", "0.25",
                          "--stages", "demos", "train"]) == 0  # fmt: skip
     collect, train = commands  # the clean set is collected already, only the noisy one runs
