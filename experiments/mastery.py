@@ -13,8 +13,10 @@ suite is spent on it:
             DART-style joint noise 0.08 (seed 2), the arm starting HOME_NOISE rad (per
             joint, uniform) from home: wide starts keep the joints from telling the network
             where the reach goes (v3c's shortcut)
-  train     model.train prime --base on them (float32 where the CPU has no native bf16)
-  evaluate  the base served (chunk head), closed loop, seed 1 (initial conditions no demo
+  train     model.train prime --base on them (float32 where the CPU has no native bf16);
+            --front-end-steps N trains the front end alone first (slot loss), and
+            --freeze-front-end then trains the policy on its cached features, ~10x faster a step
+  evaluate  the base served (--head, default chunk), closed loop, seed 1 (initial conditions no demo
             used), the same start-pose spread; sim_client.evaluate's results.json/.md
 
 Layout, under experiments.reproduce's work folder (RICL_WORK_DIR, default data/):
@@ -78,7 +80,9 @@ def stage_train(a: argparse.Namespace) -> None:
     run([PYTHON, "-m", "model.train", "prime", "--base", "--demos", *folders,
          "--encoder", ENCODER, "--cache-dir", str(CACHE), "--out", str(out),
          "--epochs", str(a.epochs), "--lr", "5e-4", "--warmup", "300",
-         "--checkpoint-every", "250", "--threads", str(a.threads), *resume_flag(out)],
+         "--checkpoint-every", "250", "--threads", str(a.threads), *resume_flag(out),
+         "--heads", a.heads, "--front-end-steps", str(a.front_end_steps),
+         *(["--freeze-front-end"] if a.freeze_front_end else [])],
         f"train-{a.name}")  # fmt: skip
 
 
@@ -87,7 +91,7 @@ def stage_evaluate(a: argparse.Namespace) -> None:
     ckpt = checkpoint(a.name)
     if not (ckpt / "config.json").is_file():
         raise SystemExit(f"{ckpt} has no checkpoint yet; run the train stage")
-    settings = {"checkpoint": str(ckpt), "policy": "base", "action_head": "chunk",
+    settings = {"checkpoint": str(ckpt), "policy": "base", "action_head": a.head,
                 "data_dir": str(SERVERS / f"mastery-{a.name}")}  # fmt: skip
     with server(f"mastery-{a.name}", **settings) as url:
         with RestClient(url) as rest:
@@ -109,6 +113,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=float, default=8.0)
     p.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--heads", choices=("both", "tokens", "chunk"), default="both")
+    p.add_argument("--head", choices=("chunk", "tokens"), default="chunk", help="served head")
+    p.add_argument("--front-end-steps", type=int, default=0,
+                   help="train the front end alone to locate the scene items first")  # fmt: skip
+    p.add_argument("--freeze-front-end", action="store_true",
+                   help="then keep it fixed: the policy trains on its cached features")  # fmt: skip
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
     a = p.parse_args(argv)
     for task in a.tasks:

@@ -79,6 +79,9 @@ class TrainingSet:
         self.aux, self.has_aux = _aux_targets(demos, config.aux_dim + 3 * config.aux_slots)
         self.copy_tables = self._copy_tables() if (k and copies) else None
         self.features: np.ndarray | None = None  # (N, cameras, feature_dim) float16
+        # a frozen front end's query features, (N, views, cameras, feature_dim) float16:
+        # view 0 of the images as they are, the others randomly shifted (cache_query_features)
+        self.query_features: np.ndarray | None = None
         prompt_of_task = {d.task_id: d.prompt for d in demos}
         tasks = sorted(prompt_of_task)
         task_of_demo = np.array([tasks.index(d.task_id) for d in demos])
@@ -124,6 +127,42 @@ class TrainingSet:
             out[chunk] = features.float().numpy()
         self.features = out
         model.train(was_training)
+
+    @torch.no_grad()
+    def cache_query_features(
+        self, model: RiclTransformer, views: int, seed: int, progress: bool = True
+    ) -> None:
+        """Encode every step's images ``views`` times with the model's (frozen) front end,
+        view 0 unshifted and the others randomly shifted, so that batches carry features
+        instead of pixels: a step then costs the transformer alone."""
+        was_training = model.training
+        model.eval()
+        cfg = self.config
+        out = np.empty((len(self), views, cfg.cameras, cfg.feature_dim), np.float16)
+        generator = torch.Generator().manual_seed(seed)
+        for start in tqdm(
+            range(0, len(self), FEATURE_BATCH), desc="query features", disable=not progress
+        ):
+            rows = np.arange(start, min(start + FEATURE_BATCH, len(self)))
+            images = torch.from_numpy(self.images(rows))
+            for view in range(views):
+                shown = random_shift(images, generator) if view else images
+                out[rows, view] = model.encode_images(shown).float().numpy()
+        self.query_features = out
+        model.train(was_training)
+
+    def _query_inputs(
+        self, rows: np.ndarray, generator: torch.Generator, shift: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The query's images, or (with cached features) an empty image tensor and one
+        view's features per row: a random view when shifting, else the unshifted one."""
+        if self.query_features is None:
+            images = torch.from_numpy(self.images(rows))
+            return (random_shift(images, generator) if shift else images), None
+        views = self.query_features.shape[1]
+        view = torch.randint(0, views, (len(rows),), generator=generator).numpy() if shift else 0
+        features = torch.from_numpy(self.query_features[rows, view].astype(np.float32))
+        return torch.zeros(len(rows), 0, dtype=torch.uint8), features
 
     def _aligned_copies(self, nearest: int, query: list[int]) -> list[int]:
         assert self.copy_tables is not None
@@ -182,9 +221,7 @@ class TrainingSet:
         """The contexts of ``rows``; ``tokens`` False: just BOS for the query (chunk head only)."""
         cfg, k = self.config, self.config.num_neighbours
         rows = np.asarray(rows)
-        images = torch.from_numpy(self.images(rows))
-        if augment.shift:
-            images = random_shift(images, generator)
+        images, query_features = self._query_inputs(rows, generator, augment.shift)
         if k:
             if self.features is None:
                 raise RuntimeError("call refresh_features(model) before asking for batches")
@@ -237,6 +274,7 @@ class TrainingSet:
             states=states,
             neighbour_chunks=neighbour_chunks,
             query_actions=query_actions,
+            query_features=query_features,
         )
         return Batch(
             context,

@@ -108,12 +108,15 @@ class Decoded:
 class Context:
     """One batch of contexts: B queries, each with K retrieved groups."""
 
-    query_images: torch.Tensor  # (B, cameras, S, S, 3) uint8
+    query_images: torch.Tensor  # (B, cameras, S, S, 3) uint8 (unused with query_features)
     neighbour_features: torch.Tensor  # (B, K, cameras, feature_dim) front-end features
     prompts: torch.Tensor  # (B, K + 1, prompt_dim) float, or (B, K + 1, words) long; query last
     states: torch.Tensor  # (B, K + 1, state_dim) normalised; query last
     neighbour_chunks: torch.Tensor  # (B, K, horizon, action_dim) normalised
     query_actions: torch.Tensor  # (B, Lq) long: BOS, tokens so far (PAD past the end)
+    # (B, cameras, feature_dim): the query's front-end features, computed beforehand (training
+    # on a frozen front end); None: the front end reads query_images
+    query_features: torch.Tensor | None = None
 
 
 class LayerCache:
@@ -268,7 +271,10 @@ class RiclTransformer(nn.Module):
                 f"action sequence of {query_len} tokens; max_action_tokens is "
                 f"{cfg.max_action_tokens}"
             )
-        query_features = self.front_end(ctx.query_images)[:, None]
+        if ctx.query_features is None:
+            query_features = self.front_end(ctx.query_images)[:, None]
+        else:
+            query_features = ctx.query_features.float()[:, None]
         features = torch.cat([ctx.neighbour_features.to(query_features.dtype), query_features], 1)
         prefix = self._prefix(features, ctx.prompts, ctx.states)  # (B, K + 1, 5, d)
         batch = prefix.shape[0]

@@ -55,6 +55,7 @@ DEFAULT_CACHE_DIR = Path(".cache/ricl-demos")
 HORIZON = 15
 HEADS = ("both", "tokens", "chunk")
 AUX_SCALE = 10.0  # aux targets are metres; the loss reads them in decimetres
+FRONT_END_LR = 1e-3  # the front end trained alone (python -m model.train front-end's default)
 
 
 def native_bf16() -> bool:
@@ -88,6 +89,13 @@ class TrainConfig:
     refresh_every: int = 0  # steps between neighbour-feature refreshes; 0: once per epoch
     pool_size: int | None = 25  # training retrieval pools (demos per task and pool)
     bf16: bool = dataclasses.field(default_factory=native_bf16)  # autocast where it is native
+    # prime: train the front end alone to locate the scene items for this many steps first
+    front_end_steps: int = 0
+    # the front end's weights fixed: every step's query features are computed once
+    # (feature_views versions: one unshifted, the rest randomly shifted) and a step costs
+    # the transformer alone
+    freeze_front_end: bool = False
+    feature_views: int = 4
 
 
 def compute_loss(
@@ -186,9 +194,14 @@ def train(
     """Optimise ``ckpt.model`` on ``data``; save to ``out`` periodically and at the end."""
     model = ckpt.model
     torch.manual_seed(cfg.seed)
+    if cfg.freeze_front_end:
+        model.front_end.requires_grad_(False)
+        model.slot_heads.requires_grad_(False)  # they read the front end's features alone
+        data.cache_query_features(model, cfg.feature_views, cfg.seed, progress)
     optimizer = torch.optim.AdamW(
-        model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95)
-    )
+        [p for p in model.parameters() if p.requires_grad],
+        lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95),
+    )  # fmt: skip
     steps_per_epoch = max(1, len(data) // cfg.batch_size)
     total = math.ceil(cfg.epochs * steps_per_epoch)  # the schedule's length
     stop = total if cfg.max_steps is None else min(total, cfg.max_steps)
@@ -304,9 +317,17 @@ def prime(
         )  # fmt: skip
         shutil.rmtree(state_dir(out), ignore_errors=True)
     data = training_set(demos, ckpt, train_config)
-    if not resume:
+    if train_config.front_end_steps and not _has_stage(ckpt, "front-end"):
+        fe_config = dataclasses.replace(train_config, lr=FRONT_END_LR, warmup_steps=100)
+        _front_end_stage(ckpt, data, train_config.front_end_steps, fe_config, progress)
+        save_checkpoint(out, ckpt)  # a resumed run starts the policy from here
+    if not _has_stage(ckpt, "prime"):
         _record_data(ckpt, data, demos_dirs, "prime", init_from)
     return train(ckpt, data, out, train_config, resume=resume, progress=progress)
+
+
+def _has_stage(ckpt: Checkpoint, stage: str) -> bool:
+    return any(s.get("stage") == stage for s in ckpt.meta.training.get("stages", []))
 
 
 def _new_checkpoint(
@@ -566,10 +587,37 @@ def pretrain_front_end(
     ckpt = load_checkpoint(init_from)
     demos = load_demos(demos_dirs, None, ckpt.config.image_size, cache_dir)
     data = training_set(demos, ckpt, cfg, retrieval=False)
+    _front_end_stage(ckpt, data, steps, cfg, progress, init_from)
+    save_checkpoint(out, ckpt)
+    return ckpt
+
+
+def _front_end_stage(
+    ckpt: Checkpoint,
+    data: TrainingSet,
+    steps: int,
+    cfg: TrainConfig,
+    progress: bool,
+    init_from: str | Path | None = None,
+) -> None:
+    """fit_front_end, recorded as a "front-end" stage of the checkpoint's training."""
+    history = fit_front_end(ckpt.model, data, steps, cfg, progress)
+    ckpt.meta.training.setdefault("stages", []).append(
+        {"stage": "front-end", "init_from": Path(init_from).name if init_from else None,
+         "steps": steps, "demos": len(data.demos),
+         "slots_cm_last_50": float(np.mean(history[-50:]))}
+    )  # fmt: skip
+
+
+def fit_front_end(
+    model: RiclTransformer, data: TrainingSet, steps: int, cfg: TrainConfig, progress: bool
+) -> list[float]:
+    """Train the front end and the slot heads alone on the slot loss; RMS cm per step."""
     labelled = np.flatnonzero(data.has_aux)
     if not len(labelled):
         raise ValueError("no privileged labels (demo_*.aux.npy): run python -m sim_client.labels")
-    model, task_dims = ckpt.model.train(), ckpt.config.aux_dim
+    model.train()
+    task_dims = model.config.aux_dim
     params = [*model.front_end.parameters(), *model.slot_heads.parameters()]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
@@ -592,12 +640,7 @@ def pretrain_front_end(
         history.append(rms_cm(loss))
         bar.set_postfix(slots_cm=f"{np.mean(history[-50:]):.2f}")
     model.eval()
-    ckpt.meta.training.setdefault("stages", []).append(
-        {"stage": "front-end", "init_from": Path(init_from).name, "steps": steps,
-         "demos": len(demos), "slots_cm_last_50": float(np.mean(history[-50:]))}
-    )  # fmt: skip
-    save_checkpoint(out, ckpt)
-    return ckpt
+    return history
 
 
 def set_serving(

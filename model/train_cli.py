@@ -58,6 +58,11 @@ def _add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig) -> None:
     p.add_argument("--state-dropout", type=float, default=defaults.state_dropout,
                    help="chance per context of hiding the query joint positions")  # fmt: skip
     p.add_argument("--no-shift", action="store_true", help="no random-shift augmentation")
+    p.add_argument("--freeze-front-end", action="store_true",
+                   help="keep the front end fixed; its features are computed once")  # fmt: skip
+    p.add_argument("--feature-views", type=int, default=defaults.feature_views,
+                   help="with --freeze-front-end: versions of each step's features "
+                   "(one unshifted, the rest randomly shifted)")  # fmt: skip
     p.add_argument("--refresh-every", type=int, default=defaults.refresh_every,
                    help="steps between neighbour-feature refreshes (0: each epoch)")  # fmt: skip
     p.add_argument("--pool-size", type=int, default=defaults.pool_size,
@@ -96,6 +101,9 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         refresh_every=args.refresh_every,
         pool_size=args.pool_size or None,
         bf16=False if args.fp32 else native_bf16(),
+        front_end_steps=getattr(args, "front_end_steps", 0),
+        freeze_front_end=args.freeze_front_end,
+        feature_views=args.feature_views,
     )
 
 
@@ -131,6 +139,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--n-heads", type=int, default=RiclConfig.n_heads)
     p.add_argument("--fast-scale", type=float, default=10.0)
     p.add_argument("--fast-vocab", type=int, default=1024)
+    p.add_argument("--front-end-steps", type=int, default=0,
+                   help="first train the front end alone (slot loss) this many steps")  # fmt: skip
     _add_train_args(p, PRIME_DEFAULTS)
     f = sub.add_parser("finetune", help="finetune a checkpoint on one task's demos")
     f.add_argument("--task-demos", required=True, type=Path, help="DIR with task.json + demos")

@@ -168,7 +168,9 @@ def test_mastery_collects_wide_start_demos_and_trains_the_base_on_them(
     assert train[train.index("--out") + 1] == str(tmp_path / "checkpoints" / "base-x")
     (tmp_path / "checkpoints" / "base-x.train").mkdir(parents=True)
     commands.clear()
-    mastery.main(["--name", "x", "--tasks", task, "--stages", "train"])
-    assert "--resume" in commands[0]
+    mastery.main(["--name", "x", "--tasks", task, "--stages", "train", "--front-end-steps", "9",
+                  "--freeze-front-end"])  # fmt: skip
+    assert "--resume" in commands[0] and "--freeze-front-end" in commands[0]
+    assert commands[0][commands[0].index("--front-end-steps") + 1] == "9"
     with pytest.raises(SystemExit, match="not a priming task"):
         mastery.main(["--name", "x", "--tasks", reproduce.held_out()[0]])

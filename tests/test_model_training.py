@@ -438,6 +438,63 @@ def test_the_front_end_learns_alone_to_locate_items(tmp_path: Path) -> None:
     assert others and all(torch.equal(before[k], after[k]) for k in others)
 
 
+def _label_scene_items(demos_dir: Path, width: int) -> None:
+    for demo in sorted(demos_dir.glob("*/demo_*.npz")):
+        labels = np.full((len(np.load(demo)["actions"]), width), 0.25, np.float32)
+        np.save(aux_labels_path(demo), labels)
+
+
+def test_cached_query_features_give_the_losses_the_images_give(tmp_path: Path) -> None:
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
+    base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    data = training_set(demos, base, train_config())
+    rows = np.arange(len(data))
+    data.refresh_features(base.model, progress=False)
+    from_images = data.batch(rows, torch.Generator(), Augment(shift=False))
+    data.cache_query_features(base.model, views=3, seed=0, progress=False)
+    from_cache = data.batch(rows, torch.Generator(), Augment(shift=False))
+    assert from_cache.context.query_features is not None
+    assert from_cache.context.query_images.numel() == 0  # no pixels are loaded
+    with torch.no_grad():
+        expected = base.model.encode_images(from_images.context.query_images)
+        own, _ = compute_loss(base.model, from_images, 1.0, train_config())
+        cached, _ = compute_loss(base.model, from_cache, 1.0, train_config())
+    torch.testing.assert_close(from_cache.context.query_features, expected, atol=2e-3, rtol=2e-3)
+    assert float(cached) == pytest.approx(float(own), rel=1e-3)
+    views = data.query_features.astype(np.float32)  # type: ignore[union-attr]
+    assert not np.allclose(views[:, 0], views[:, 1])  # the shifted views differ
+    shifted = data.batch(rows, torch.Generator().manual_seed(1), Augment(shift=True))
+    assert not torch.allclose(shifted.context.query_features, from_cache.context.query_features)
+
+
+def test_prime_can_train_the_front_end_first_and_then_freeze_it(tmp_path: Path) -> None:
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
+    _label_scene_items(demos_dir, TINY.aux_dim + 3 * TINY.aux_slots)
+    base_config = RiclConfig(**{**TINY.__dict__, "num_neighbours": 0, "interpolation": False})
+    encoder = TinyEncoder()
+
+    def run(out: Path, steps: int, resume: bool = False):
+        cfg = train_config(
+            max_steps=steps, front_end_steps=4, freeze_front_end=True, feature_views=2
+        )
+        cache = tmp_path / "cache"
+        return prime([demos_dir], out, encoder, encoder.encoder_id, base_config, cfg,
+                     cache_dir=cache, resume=resume, progress=False, **FAST)  # fmt: skip
+
+    run(tmp_path / "front-end-only", steps=0)  # saved by the front-end stage alone
+    trained = run(tmp_path / "policy", steps=3)
+    stages = [s["stage"] for s in trained.meta.training["stages"]]
+    assert stages == ["front-end", "prime"]
+    located, policy = weights(tmp_path / "front-end-only"), weights(tmp_path / "policy")
+    front = [k for k in located if k.startswith("front_end.")]
+    assert front and all(torch.equal(located[k], policy[k]) for k in front)  # frozen
+    assert not torch.equal(located["chunk_head.0.weight"], policy["chunk_head.0.weight"])
+    resumed = run(tmp_path / "policy", steps=5, resume=True)
+    assert [s["stage"] for s in resumed.meta.training["stages"]] == stages  # not redone
+    assert resumed.meta.training["step"] == 5
+
+
 def test_the_command_line_defaults_are_the_config_dataclass() -> None:
     parser = _parser()
     runs = {
