@@ -99,7 +99,7 @@ def stage_evaluate(a: argparse.Namespace) -> None:
                 rest.put_task(task, task_lib.get_task(task).prompt)
         run([PYTHON, "-m", "sim_client.evaluate", "--method", f"base={url}",
              "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", "1",
-             "--home-noise", str(a.home_noise), "--out", str(out)],
+             "--home-noise", str(a.home_noise), "--trace", "--out", str(out)],
             f"evaluate-mastery-{a.name}")  # fmt: skip
     print((out / "results.md").read_text())
 

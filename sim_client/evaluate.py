@@ -37,6 +37,7 @@ from sim_client.env import HOME_NOISE
 from sim_client.run import (
     add_home_noise_argument,
     add_schedule_argument,
+    add_trace_argument,
     connect,
     run_episodes,
     summarise,
@@ -63,6 +64,7 @@ def evaluate(
     api_key: str | None = None,
     schedule: str = "chunk",
     home_noise: float = HOME_NOISE,
+    trace: bool = False,
 ) -> Results:
     """Run every method on every task; returns the results.json cells."""
     results: Results = {}
@@ -81,6 +83,7 @@ def evaluate(
                     max_steps=max_steps,
                     schedule=schedule,
                     home_noise=home_noise,
+                    trace=trace,
                 )
             finally:
                 policy.close()
@@ -236,6 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None)
     add_schedule_argument(p)
     add_home_noise_argument(p)
+    add_trace_argument(p)
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
     p.add_argument("--replot", action="store_true", help="only redraw from OUT/results.json")
     p.add_argument("--merge", action="store_true", help="add to OUT/results.json, keep its cells")
@@ -262,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         args.api_key,
         args.schedule,
         args.home_noise,
+        args.trace,
     )
     command = "python -m sim_client.evaluate " + " ".join(
         shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])

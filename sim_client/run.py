@@ -72,9 +72,13 @@ class PolicyEpisode:
     error: str | None = None
     video: str | None = None
     frames: list[np.ndarray] = field(default_factory=list, repr=False)
+    # --trace: per control step the TCP position, the task's aux target (where its object
+    # is, where it goes) and the action executed (sim_client.trace compares it with the expert)
+    trace: dict[str, list] | None = None
 
     def to_json(self) -> dict:
         latency = [q["latency_ms"] for q in self.queries]
+        extra = {"trace": self.trace} if self.trace is not None else {}
         return {
             "task": self.task,
             "seed": self.seed,
@@ -93,6 +97,7 @@ class PolicyEpisode:
             "wall_s": round(self.wall_s, 3),
             "error": self.error,
             "video": self.video,
+            **extra,
         }
 
 
@@ -136,11 +141,14 @@ def run_policy_episode(
     realtime: bool = False,
     film: bool = True,
     max_steps: int | None = None,
+    trace: bool = False,
 ) -> PolicyEpisode:
     """One closed-loop episode from the seeded initial conditions of (task, seed, episode)."""
     obs, progress = reset_episode(env, task, seed, episode)
     executor.reset()
     record = PolicyEpisode(task=task.name, seed=seed, episode=episode)
+    if trace:
+        record.trace = {"tcp": [], "target": [], "action": []}
     limit = max_steps or task.max_steps
     start = time.perf_counter()
     after_success = 0
@@ -149,6 +157,8 @@ def run_policy_episode(
             if film:
                 record.frames.append(with_status(tile(obs), list(progress.reached.values())))
             action = executor.act(obs)
+            if record.trace is not None:
+                _trace_step(record.trace, env, task, action)
             obs = env.step(action)
             progress.update(env)
             after_success += int(progress.success)
@@ -168,6 +178,15 @@ def run_policy_episode(
     record.queries = [_query_record(q) for q in executor.queries]
     record.waits = executor.waits
     return record
+
+
+def _trace_step(trace: dict[str, list], env: FrankaEnv, task: task_lib.Task, action) -> None:
+    def rounded(values) -> list[float]:
+        return [round(float(v), 4) for v in values]
+
+    trace["tcp"].append(rounded(env.tcp_pos()))
+    trace["target"].append(rounded(task.goal.aux_target(env)))
+    trace["action"].append(rounded(np.asarray(action)))
 
 
 def _pace(start: float, steps: int) -> None:
@@ -254,6 +273,7 @@ def run_episodes(
     asynchronous: bool = False,
     record_dir: Path | None = None,
     promote: Promote | None = None,
+    trace: bool = False,
 ) -> list[dict]:
     """Run `episodes` closed-loop episodes of `task` with `policy`; write records to `out`.
 
@@ -273,8 +293,9 @@ def run_episodes(
         )
         for i in bar:
             record = run_policy_episode(
-                env, task, executor, seed, i, realtime, film=video != "none", max_steps=max_steps
-            )
+                env, task, executor, seed, i, realtime, film=video != "none",
+                max_steps=max_steps, trace=trace,
+            )  # fmt: skip
             data = save_episode(record, out, video)
             if recorder is not None:
                 data.update(keep_run(recorder, record, task, record_dir, promote))
@@ -357,7 +378,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_schedule_argument(p)
     add_home_noise_argument(p)
+    add_trace_argument(p)
     return p
+
+
+def add_trace_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--trace",
+        action="store_true",
+        help="log each step's TCP position, task target and action in the episode JSON "
+        "(compare with the expert: python -m sim_client.trace)",
+    )
 
 
 def add_schedule_argument(p: argparse.ArgumentParser) -> None:
@@ -401,6 +432,7 @@ def main(argv: list[str] | None = None) -> int:
             asynchronous=args.asynchronous,
             record_dir=args.record,
             promote=uploader(rest) if args.promote_successes else None,
+            trace=args.trace,
         )
     finally:
         policy.close()

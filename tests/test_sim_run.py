@@ -21,7 +21,7 @@ from client import schema
 from client.demos import aux_labels_path, load_demo, load_task_dir
 from client.rest import RestClient
 from server.settings import Settings
-from sim_client import collect, evaluate, labels, run
+from sim_client import collect, evaluate, labels, run, trace
 from sim_client import tasks as task_lib
 from sim_client.scene import HOME_QPOS
 
@@ -177,6 +177,29 @@ def test_the_asynchronous_loop_waits_less_than_it_queries(
     assert starts == sorted(starts) and starts[0] == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["asynchronous"] and summary["waits"] == record["waits"]
+
+
+def test_a_traced_episode_is_compared_with_the_expert_from_the_same_start(
+    server_url: str, demo_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "run"
+    record = run_one_episode(server_url, out, "--video", "none", "--trace")
+    steps = record["steps"]
+    assert [len(record["trace"][k]) for k in ("tcp", "target", "action")] == [steps] * 3
+    assert trace.main([str(out)]) == 0
+    (row,) = json.loads((out / "trace.json").read_text())
+    policy, expert = row["policy"], row["expert"]
+    assert len(policy["distance_m"]) == steps
+    # the same initial conditions: both start at the same distance from the block
+    assert policy["start_distance_m"] == pytest.approx(expert["start_distance_m"], abs=1e-3)
+    assert expert["first_step_within_reach"] is not None  # the expert gets there
+    assert expert["reach_joint_speed"] > 0.05
+    assert (out / "trace.png").stat().st_size > 5_000
+    assert "| 0 |" in capsys.readouterr().out
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "plain" / "episode_0000.json").write_text(json.dumps({"task": TASK.name}))
+    with pytest.raises(SystemExit, match="no trace"):
+        trace.main([str(tmp_path / "plain")])
 
 
 def test_evaluate_writes_results_in_the_docs_shape(
