@@ -16,8 +16,10 @@ services:
     image: ricl-serve:${RICL_IMAGE_TAG:-cpu}
     ports:
       - "8000:8000"
+      - "50051:50051"
     environment:
       RICL_DATA_DIR: /data
+      RICL_GRPC_HOST: 0.0.0.0
       RICL_POLICY: ${RICL_POLICY:-ricl}
       RICL_API_KEYS: ${RICL_API_KEYS:-}
     volumes:

@@ -19,6 +19,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 DOCKER = REPO_ROOT / "docker"
 DOCKERFILES = ["Dockerfile.cpu", "Dockerfile.cuda"]
 PORT = 8000
+GRPC_PORT = 50051  # server.settings' default RICL_GRPC_PORT
 
 
 def instructions(path: Path) -> list[tuple[str, str]]:
@@ -115,9 +116,10 @@ def test_entry_point_port_volume_and_healthcheck(name: str) -> None:
     assert command[:3] == ["python", "-m", "server"]
     assert command[command.index("--host") + 1] == "0.0.0.0"
     assert int(command[command.index("--port") + 1]) == PORT
-    assert [rest for keyword, rest in steps if keyword == "EXPOSE"] == [str(PORT)]
+    assert [rest for keyword, rest in steps if keyword == "EXPOSE"] == [f"{PORT} {GRPC_PORT}"]
     env = " ".join(rest for keyword, rest in steps if keyword == "ENV")
     assert "RICL_DATA_DIR=/data" in env
+    assert "RICL_GRPC_HOST=0.0.0.0" in env, "the gRPC face binds 127.0.0.1 unless told"
     assert any(keyword == "VOLUME" and "/data" in rest for keyword, rest in steps)
     health = [rest for keyword, rest in steps if keyword == "HEALTHCHECK"]
     assert len(health) == 1 and f"127.0.0.1:{PORT}/healthz" in health[0]
@@ -171,7 +173,9 @@ def test_compose_server_health_volume_and_port() -> None:
     config = compose()
     server = config["services"]["server"]
     assert f"{PORT}:{PORT}" in server["ports"]
+    assert f"{GRPC_PORT}:{GRPC_PORT}" in server["ports"]
     assert server["environment"]["RICL_DATA_DIR"] == "/data"
+    assert server["environment"]["RICL_GRPC_HOST"] == "0.0.0.0"
     volume, _, mount = server["volumes"][0].partition(":")
     assert mount == "/data" and volume in config["volumes"], "data on a named volume"
     test = server["healthcheck"]["test"]
