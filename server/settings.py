@@ -109,7 +109,8 @@ class Settings(BaseSettings):
     max_connections: int = Field(
         256,
         ge=1,
-        description="open connections (websockets included) before new ones get 503",
+        description="open connections (websockets included) before new ones get 503; "
+        "on the gRPC face, concurrent calls before new ones get RESOURCE_EXHAUSTED",
     )
     grpc_port: int = Field(
         50051,

@@ -403,6 +403,35 @@ def test_reflection_describes_the_service_without_the_proto_file(keyed: Served) 
     assert methods["UploadDemo"].client_streaming and not methods["UploadDemo"].server_streaming
 
 
+def test_calls_beyond_the_connection_limit_get_resource_exhausted(tmp_path: Path) -> None:
+    import threading
+
+    with serving(tmp_path / "data", max_connections=1) as server:
+        server.tasks.PutTask(pb.PutTaskRequest(task_id=TASK, prompt=PROMPT))
+        server.tasks.UploadDemo(upload(TASK, make_demo(seed=0), batch_bytes=20_000))
+        answered, release = threading.Event(), threading.Event()
+
+        def session() -> Iterator[pb.Observation]:
+            yield protowire.to_observation(observation(2, prompt=PROMPT))
+            release.wait(30)  # the stream stays open, holding the one slot
+
+        def robot() -> int:
+            replies = 0
+            for _ in server.policy.InferStream(session()):
+                replies += 1
+                answered.set()
+            return replies
+
+        with ThreadPoolExecutor(1) as pool:
+            stream = pool.submit(robot)
+            assert answered.wait(30), "the stream was not answered"
+            refused = refusal(server.policy.Info, pb.InfoRequest(), timeout=5)
+            release.set()
+            assert stream.result(timeout=10) == 1
+        assert refused.code() == Code.RESOURCE_EXHAUSTED
+        assert server.policy.Info(pb.InfoRequest(), timeout=5).version  # the slot is free
+
+
 def test_port_zero_turns_the_face_off(tmp_path: Path) -> None:
     settings = Settings(
         data_dir=tmp_path, policy="retrieve-and-play", encoder=TEST_ENCODER, grpc_port=0

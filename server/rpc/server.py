@@ -31,6 +31,9 @@ class GrpcFace:
         refused = state.metrics.errors.labels("auth").inc
         self.server = grpc.aio.server(
             interceptors=[ApiKeyInterceptor(state.api_keys, refused)],
+            # the HTTP face's connection limit, per call here (an open stream holds one):
+            # calls beyond it get RESOURCE_EXHAUSTED instead of piling up
+            maximum_concurrent_rpcs=state.settings.max_connections,
             options=[
                 ("grpc.max_receive_message_length", state.settings.max_message_bytes),
                 # Two servers on one port would share its calls silently: fail to bind instead.
