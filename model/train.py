@@ -198,6 +198,8 @@ def train(
         model.front_end.requires_grad_(False)
         model.slot_heads.requires_grad_(False)  # they read the front end's features alone
         data.cache_query_features(model, cfg.feature_views, cfg.seed, progress)
+        if model.config.num_neighbours:  # a fixed front end: the neighbours' never change
+            data.features = data.query_features[:, 0].copy()  # type: ignore[index]
     optimizer = torch.optim.AdamW(
         [p for p in model.parameters() if p.requires_grad],
         lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95),
@@ -220,7 +222,7 @@ def train(
                initial=start, total=stop)  # fmt: skip
     every = _refresh_every(steps_per_epoch, cfg)
     for step in bar:
-        if step % every == 0 or step == start:
+        if (step % every == 0 or step == start) and not cfg.freeze_front_end:
             # a run resumed between two refreshes reads the features of the last one
             between = step == start and step % every != 0
             _neighbour_features(data, model, out, resumed=between, progress=progress)

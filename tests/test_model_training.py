@@ -495,6 +495,32 @@ def test_prime_can_train_the_front_end_first_and_then_freeze_it(tmp_path: Path) 
     assert resumed.meta.training["step"] == 5
 
 
+def test_a_frozen_front_end_gives_the_neighbours_the_cached_features(
+    demos_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from model.dataset import TrainingSet
+
+    def never(*_: object, **__: object) -> None:
+        raise AssertionError("a fixed front end needs no feature refresh")
+
+    monkeypatch.setattr(TrainingSet, "refresh_features", never)
+    seen: list[TrainingSet] = []
+    cache = TrainingSet.cache_query_features
+
+    def caching(self: TrainingSet, *args: object, **kwargs: object) -> None:
+        cache(self, *args, **kwargs)  # type: ignore[arg-type]
+        seen.append(self)
+
+    monkeypatch.setattr(TrainingSet, "cache_query_features", caching)
+    encoder = TinyEncoder()
+    cfg = train_config(max_steps=3, freeze_front_end=True, feature_views=2)
+    prime([demos_dir], tmp_path / "ricl", encoder, encoder.encoder_id, TINY, cfg,
+          cache_dir=tmp_path / "cache", progress=False, **FAST)  # fmt: skip
+    (data,) = seen
+    assert data.features is not None and data.query_features is not None
+    np.testing.assert_array_equal(data.features, data.query_features[:, 0])
+
+
 def test_the_command_line_defaults_are_the_config_dataclass() -> None:
     parser = _parser()
     runs = {
