@@ -158,6 +158,7 @@ def free_port() -> int:
 def server(name: str, **settings: str) -> Iterator[str]:
     """`uvicorn server.app:app` with RICL_* settings; yields its URL, stops it on exit."""
     port = free_port()
+    settings = {"grpc_port": "0", **settings}  # several servers at once: no shared gRPC port
     env = {**os.environ, **{f"RICL_{k.upper()}": v for k, v in settings.items()}}
     LOGS.mkdir(parents=True, exist_ok=True)
     log = open(LOGS / f"server-{name}.log", "ab")  # noqa: SIM115 - closed below
