@@ -20,9 +20,9 @@ suite is spent on it:
             used), the same start-pose spread; sim_client.evaluate's results.json/.md
 
 Layout, under experiments.reproduce's work folder (RICL_WORK_DIR, default data/):
-demos/NAME-clean, demos/NAME-noisy, checkpoints/base-NAME (+ .train/ while training:
-`--stages train` again resumes), eval/mastery-NAME, logs/. Each stage skips what is
-already done.
+demos/NAME-clean, demos/NAME-noisy (--demos-of OTHER: OTHER's), checkpoints/base-NAME
+(+ .train/ while training: `--stages train` again resumes), eval/mastery-NAME, logs/.
+Each stage skips what is already done.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def checkpoint(name: str) -> Path:
 
 
 def stage_demos(a: argparse.Namespace) -> None:
-    for folder, seed, noise in sets(a.name):
+    for folder, seed, noise in sets(a.demos_of or a.name):
         for task in a.tasks:
             if complete_demo_dir(folder / task, a.demos):
                 continue
@@ -76,13 +76,14 @@ def stage_train(a: argparse.Namespace) -> None:
     out = checkpoint(a.name)
     if trained(out):
         return
-    folders = [str(folder) for folder, _, _ in sets(a.name)]
+    folders = [str(folder) for folder, _, _ in sets(a.demos_of or a.name)]
     run([PYTHON, "-m", "model.train", "prime", "--base", "--demos", *folders,
          "--encoder", ENCODER, "--cache-dir", str(CACHE), "--out", str(out),
          "--epochs", str(a.epochs), "--lr", "5e-4", "--warmup", "300",
          "--checkpoint-every", "250", "--threads", str(a.threads), *resume_flag(out),
          "--heads", a.heads, "--front-end-steps", str(a.front_end_steps),
-         *(["--freeze-front-end"] if a.freeze_front_end else [])],
+         *(["--freeze-front-end"] if a.freeze_front_end else []),
+         *(["--no-shift"] if a.no_shift else [])],
         f"train-{a.name}")  # fmt: skip
 
 
@@ -107,6 +108,7 @@ def stage_evaluate(a: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--name", required=True, help="this attempt's name")
+    p.add_argument("--demos-of", help="use the demos of this earlier attempt (default: NAME's)")
     p.add_argument("--tasks", nargs="+", required=True, help="priming tasks")
     p.add_argument("--demos", type=int, default=60, help="per task and set (clean, noisy)")
     p.add_argument("--home-noise", type=float, default=0.3)
@@ -117,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--head", choices=("chunk", "tokens"), default="chunk", help="served head")
     p.add_argument("--front-end-steps", type=int, default=0,
                    help="train the front end alone to locate the scene items first")  # fmt: skip
+    p.add_argument("--no-shift", action="store_true",
+                   help="no random-shift augmentation (cameras are fixed)")  # fmt: skip
     p.add_argument("--freeze-front-end", action="store_true",
                    help="then keep it fixed: the policy trains on its cached features")  # fmt: skip
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))

@@ -169,8 +169,13 @@ def test_mastery_collects_wide_start_demos_and_trains_the_base_on_them(
     (tmp_path / "checkpoints" / "base-x.train").mkdir(parents=True)
     commands.clear()
     mastery.main(["--name", "x", "--tasks", task, "--stages", "train", "--front-end-steps", "9",
-                  "--freeze-front-end"])  # fmt: skip
+                  "--freeze-front-end", "--no-shift"])  # fmt: skip
     assert "--resume" in commands[0] and "--freeze-front-end" in commands[0]
+    assert "--no-shift" in commands[0]
     assert commands[0][commands[0].index("--front-end-steps") + 1] == "9"
+    commands.clear()
+    mastery.main(["--name", "y", "--demos-of", "x", "--tasks", task, "--stages", "train"])
+    assert str(tmp_path / "demos" / "x-clean") in commands[0]  # x's demos, y's checkpoint
+    assert commands[0][commands[0].index("--out") + 1] == str(tmp_path / "checkpoints" / "base-y")
     with pytest.raises(SystemExit, match="not a priming task"):
         mastery.main(["--name", "x", "--tasks", reproduce.held_out()[0]])
