@@ -83,7 +83,8 @@ def stage_train(a: argparse.Namespace) -> None:
          "--checkpoint-every", "250", "--threads", str(a.threads), *resume_flag(out),
          "--heads", a.heads, "--front-end-steps", str(a.front_end_steps),
          *(["--freeze-front-end"] if a.freeze_front_end else []),
-         *(["--no-shift"] if a.no_shift else [])],
+         *(["--no-shift"] if a.no_shift else []),
+         *(["--wrist-relative"] if a.wrist_relative else [])],
         f"train-{a.name}")  # fmt: skip
 
 
@@ -121,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="train the front end alone to locate the scene items first")  # fmt: skip
     p.add_argument("--no-shift", action="store_true",
                    help="no random-shift augmentation (cameras are fixed)")  # fmt: skip
+    p.add_argument("--wrist-relative", action="store_true",
+                   help="the wrist camera locates items relative to the hand")  # fmt: skip
     p.add_argument("--freeze-front-end", action="store_true",
                    help="then keep it fixed: the policy trains on its cached features")  # fmt: skip
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))

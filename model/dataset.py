@@ -25,6 +25,7 @@ from model.normalize import NormStats
 from model.vision import random_shift
 
 FEATURE_BATCH = 256
+HAND_COLUMNS = 4  # aux labels after the slots: TCP x, y, z and the hand's yaw (sim_client)
 
 
 @dataclass
@@ -76,7 +77,8 @@ class TrainingSet:
             self.offsets[neighbours.demo] + neighbours.step if neighbours is not None else None
         )
         self.distance = neighbours.distance[:, 0] if neighbours is not None else None
-        self.aux, self.has_aux = _aux_targets(demos, config.aux_dim + 3 * config.aux_slots)
+        width = config.aux_dim + 3 * config.aux_slots + HAND_COLUMNS
+        self.aux, self.has_aux = _aux_targets(demos, width)
         self.copy_tables = self._copy_tables() if (k and copies) else None
         self.features: np.ndarray | None = None  # (N, cameras, feature_dim) float16
         # a frozen front end's query features, (N, views, cameras, feature_dim) float16:

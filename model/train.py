@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from client import schema
 from model.batch import Batch
 from model.checkpoint import (
     Checkpoint,
@@ -42,7 +43,7 @@ from model.checkpoint import (
     save_checkpoint,
 )
 from model.data import DemoRecord, load_demos, step_chunks, training_neighbours
-from model.dataset import Augment, TrainingSet
+from model.dataset import HAND_COLUMNS, Augment, TrainingSet
 from model.fast import FastTokenizer
 from model.interpolation import interpolated_nll, interpolation_weight_torch, plain_nll
 from model.model import RiclConfig, RiclTransformer
@@ -55,6 +56,7 @@ DEFAULT_CACHE_DIR = Path(".cache/ricl-demos")
 HORIZON = 15
 HEADS = ("both", "tokens", "chunk")
 AUX_SCALE = 10.0  # aux targets are metres; the loss reads them in decimetres
+WRIST_CAMERA = schema.CAMERAS.index("wrist")
 FRONT_END_LR = 1e-3  # the front end trained alone (python -m model.train front-end's default)
 
 
@@ -96,6 +98,8 @@ class TrainConfig:
     # the transformer alone
     freeze_front_end: bool = False
     feature_views: int = 4
+    # the wrist camera's slot heads locate items relative to the hand (hand_relative)
+    wrist_relative: bool = False
 
 
 def compute_loss(
@@ -130,18 +134,47 @@ def compute_loss(
         parts["chunk_l1"] = float(chunk_loss.detach())
     if cfg.aux_loss_weight > 0 and batch.aux is not None and bool(batch.has_aux.any()):
         task_loss = masked_mse(aux, batch.aux[:, : mc.aux_dim])
-        slots_loss = slot_loss(slots, batch.aux, mc.aux_dim)
+        slots_loss = slot_loss(slots, batch.aux, mc.aux_dim, _hand_frame(cfg))
         loss = loss + cfg.aux_loss_weight * (task_loss + slots_loss)
         parts["aux_cm"] = rms_cm(task_loss)
         parts["slots_cm"] = rms_cm(slots_loss)
     return loss, parts
 
 
-def slot_loss(slots: torch.Tensor, aux: torch.Tensor, task_dims: int) -> torch.Tensor:
+def slot_loss(
+    slots: torch.Tensor, aux: torch.Tensor, task_dims: int, hand_frame: tuple[int, ...] = ()
+) -> torch.Tensor:
     """masked_mse of every camera's (B, cameras, slots, 3) item positions against the aux
-    labels' slot columns (those after the task's ``task_dims``)."""
-    targets = aux[:, task_dims:].view(len(aux), 1, -1, 3).expand_as(slots)
+    labels' slot columns (those after the task's ``task_dims``). The cameras in
+    ``hand_frame`` (a wrist camera) are asked instead for each item relative to the TCP,
+    in the hand's yaw frame: what a camera that moves with the hand can see (labels
+    without the hand columns give no such targets)."""
+    batch, cameras, count = slots.shape[:3]
+    items = aux[:, task_dims : task_dims + 3 * count].reshape(batch, 1, count, 3)
+    targets = items.expand(batch, cameras, count, 3)
+    if hand_frame:
+        targets = targets.clone()
+        relative = hand_relative(items[:, 0], aux, task_dims + 3 * count)
+        for camera in hand_frame:
+            targets[:, camera] = relative
     return masked_mse(slots, targets)
+
+
+def hand_relative(items: torch.Tensor, aux: torch.Tensor, hand_column: int) -> torch.Tensor:
+    """(B, slots, 3) world positions -> relative to the TCP, rotated by minus the hand's yaw
+    (aux columns hand_column.. : TCP x, y, z, yaw; NaN where a label file lacks them)."""
+    if aux.shape[1] < hand_column + HAND_COLUMNS:
+        return torch.full_like(items, float("nan"))
+    tcp = aux[:, hand_column : hand_column + 3]
+    yaw = aux[:, hand_column + 3]
+    offset = items - tcp[:, None]
+    cos, sin = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+    x, y = offset[..., 0], offset[..., 1]
+    return torch.stack([cos * x + sin * y, -sin * x + cos * y, offset[..., 2]], dim=-1)
+
+
+def _hand_frame(cfg: TrainConfig) -> tuple[int, ...]:
+    return (WRIST_CAMERA,) if cfg.wrist_relative else ()
 
 
 def rms_cm(mse: torch.Tensor) -> float:
@@ -634,7 +667,8 @@ def fit_front_end(
             images = random_shift(images, torch.Generator().manual_seed(cfg.seed + step))
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             features = model.front_end(images)
-        loss = slot_loss(model.locate_items(features), torch.from_numpy(data.aux[rows]), task_dims)
+        labels = torch.from_numpy(data.aux[rows])
+        loss = slot_loss(model.locate_items(features), labels, task_dims, _hand_frame(cfg))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)

@@ -60,6 +60,8 @@ def _add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig) -> None:
     p.add_argument("--no-shift", action="store_true", help="no random-shift augmentation")
     p.add_argument("--freeze-front-end", action="store_true",
                    help="keep the front end fixed; its features are computed once")  # fmt: skip
+    p.add_argument("--wrist-relative", action="store_true",
+                   help="wrist camera slot heads: items relative to the hand")  # fmt: skip
     p.add_argument("--feature-views", type=int, default=defaults.feature_views,
                    help="with --freeze-front-end: versions of each step's features "
                    "(one unshifted, the rest randomly shifted)")  # fmt: skip
@@ -104,6 +106,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         front_end_steps=getattr(args, "front_end_steps", 0),
         freeze_front_end=args.freeze_front_end,
         feature_views=args.feature_views,
+        wrist_relative=args.wrist_relative,
     )
 
 
@@ -159,6 +162,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--from", dest="init_from", required=True, type=Path, help="a checkpoint")
     e.add_argument("--out", required=True, type=Path)
     e.add_argument("--steps", type=int, default=3000)
+    e.add_argument("--wrist-relative", action="store_true",
+                   help="wrist camera slot heads: items relative to the hand")  # fmt: skip
     e.add_argument("--lr", type=float, default=1e-3)
     e.add_argument("--batch-size", type=int, default=64)
     e.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
@@ -194,7 +199,8 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(ckpt.meta.serve_choices, indent=2))
         return
     if args.command == "front-end":
-        cfg = TrainConfig(lr=args.lr, batch_size=args.batch_size, warmup_steps=100)
+        cfg = TrainConfig(lr=args.lr, batch_size=args.batch_size, warmup_steps=100,
+                          wrist_relative=args.wrist_relative)  # fmt: skip
         ckpt = pretrain_front_end(
             args.demos, args.init_from, args.out, args.steps, cfg, args.cache_dir
         )

@@ -22,6 +22,7 @@ import numpy as np
 
 from client.schema import TASK_ID_PATTERN
 from sim_client.env import FrankaEnv, Layout
+from sim_client.expert import hand_yaw
 from sim_client.goals import (
     WORKSPACE_X,
     WORKSPACE_Y,
@@ -276,13 +277,15 @@ SCENE_ITEMS: tuple[str, ...] = tuple(
 def aux_labels(task: Task, env: FrankaEnv) -> np.ndarray:
     """Privileged per-step training targets (never a policy input): the goal's aux target
     (where the task's object is, where it goes), then (x, y, z) of every SCENE_ITEMS slot,
-    NaN for the items not in this scene."""
+    NaN for the items not in this scene, then the TCP's (x, y, z) and the hand's yaw (so
+    a wrist camera's targets can be put in the hand's frame)."""
     present = {item.key: item.body for item in (*task.objects, *task.receptacles)}
     slots = np.full((len(SCENE_ITEMS), 3), np.nan)
     for i, key in enumerate(SCENE_ITEMS):
         if key in present:
             slots[i] = env.body_pos(present[key])
-    return np.concatenate([task.goal.aux_target(env), slots.ravel()]).astype(np.float32)
+    hand = [*env.tcp_pos(), hand_yaw(env)]
+    return np.concatenate([task.goal.aux_target(env), slots.ravel(), hand]).astype(np.float32)
 
 
 def get_task(name: str) -> Task:

@@ -444,6 +444,32 @@ def _label_scene_items(demos_dir: Path, width: int) -> None:
         np.save(aux_labels_path(demo), labels)
 
 
+def test_a_wrist_camera_is_asked_where_items_are_relative_to_the_hand() -> None:
+    from model.train import WRIST_CAMERA, hand_relative, slot_loss
+
+    slots_per_camera, task_dims = 2, 5
+    item, tcp, yaw = np.array([0.6, 0.2, 0.1]), np.array([0.5, 0.1, 0.3]), np.pi / 2
+    row = np.full(task_dims + 3 * slots_per_camera + 4, np.nan, np.float32)
+    row[task_dims : task_dims + 3] = item  # slot 1: not in the scene (NaN)
+    row[-4:] = [*tcp, yaw]
+    aux = torch.from_numpy(row[None])
+    relative = hand_relative(aux[:, task_dims:][:, :3].view(1, 1, 3), aux, row.size - 4)
+    # 0.1 m along world x and y from the hand, turned by -90 degrees: (0.1, -0.1), 0.2 below
+    np.testing.assert_allclose(relative[0, 0].numpy(), [0.1, -0.1, -0.2], atol=1e-6)
+    world = torch.from_numpy(item).float()
+    slots = torch.zeros(1, 3, slots_per_camera, 3)
+    slots[:, :, 0] = world  # every camera says where the item is in the world
+    assert float(slot_loss(slots, aux, task_dims)) == pytest.approx(0.0, abs=1e-10)
+    in_hand_frame = float(slot_loss(slots, aux, task_dims, (WRIST_CAMERA,)))
+    assert in_hand_frame > 0.1  # the wrist camera should have said (0.1, -0.1, -0.2)
+    slots[:, WRIST_CAMERA, 0] = relative[0, 0]
+    assert float(slot_loss(slots, aux, task_dims, (WRIST_CAMERA,))) == pytest.approx(0, abs=1e-8)
+    old_labels = aux[:, :-4]  # label files written before the hand columns: no such target
+    slots[:, WRIST_CAMERA, 0] = 99.0
+    assert float(slot_loss(slots, old_labels, task_dims, (WRIST_CAMERA,))) == 0.0
+    assert float(slot_loss(slots, old_labels, task_dims)) > 1.0  # world targets as before
+
+
 def test_cached_query_features_give_the_losses_the_images_give(tmp_path: Path) -> None:
     demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
     base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)

@@ -110,9 +110,13 @@ def test_collect_writes_aux_labels_that_a_replay_reproduces(demo_root: Path, tmp
     aux = np.load(aux_labels_path(demo), allow_pickle=False)
     with np.load(demo, allow_pickle=False) as raw:
         steps = len(raw[schema.ACTIONS])
-    assert aux.shape == (steps, 5 + 3 * len(task_lib.SCENE_ITEMS)) and aux.dtype == np.float32
+    assert aux.shape == (steps, 5 + 3 * len(task_lib.SCENE_ITEMS) + 4) and aux.dtype == np.float32
     assert np.abs(aux[0, :2] - aux[-1, :2]).max() > 0.05  # the object was moved
-    slots = aux[:, 5:].reshape(steps, -1, 3)
+    items = len(task_lib.SCENE_ITEMS)
+    slots = aux[:, 5 : 5 + 3 * items].reshape(steps, -1, 3)
+    tcp, yaw = aux[:, -4:-1], aux[:, -1]
+    assert np.isfinite(aux[:, -4:]).all() and (np.abs(yaw) <= np.pi + 1e-6).all()
+    assert np.linalg.norm(tcp - aux[:, :3], axis=1).min() < 0.03  # the expert's grasp
     present = {o.key for o in (*TASK.objects, *TASK.receptacles)}
     for i, key in enumerate(task_lib.SCENE_ITEMS):  # every item of the scene, NaN otherwise
         assert np.isfinite(slots[:, i]).all() == (key in present)
