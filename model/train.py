@@ -230,7 +230,8 @@ def train(
     if cfg.freeze_front_end:
         model.front_end.requires_grad_(False)
         model.slot_heads.requires_grad_(False)  # they read the front end's features alone
-        data.cache_query_features(model, cfg.feature_views, cfg.seed, progress)
+        views = cfg.feature_views if cfg.shift else 1  # unshifted only: no other is read
+        data.cache_query_features(model, views, cfg.seed, progress)
         if model.config.num_neighbours:  # a fixed front end: the neighbours' never change
             data.features = data.query_features[:, 0].copy()  # type: ignore[index]
     optimizer = torch.optim.AdamW(
