@@ -1,0 +1,151 @@
+"""Transport overhead against a minimal openpi-style server, side by side in one run.
+
+The reference is what openpi's websocket policy server does, and nothing more: on connect
+it sends its metadata, then per message it unpacks msgpack-numpy, calls the policy on the
+event loop, and packs the reply with the policy's time in ``server_timing.infer_ms``. Its
+policy returns a zero chunk, so its ``infer_ms`` is ~0. Ours is the real server (uvicorn,
+the retrieve-and-play engine, one small task found from the prompt). Both are driven by
+openpi's own PyPI client (``openpi_client.WebsocketClientPolicy``) with the same
+DROID-sized observation (openpi's DROID keys: three 224x224x3 images, joint and gripper
+positions, prompt), interleaved in a shuffled order each round. Reported per server, p50
+and p99 after the warm-up: round trip, ``infer_ms`` and overhead = round trip -
+``infer_ms``; then the ratio of the overhead medians (issue 12's target: ours <= 1.5x
+the reference's).
+
+    .venv/bin/python benchmarks/bench_openpi_overhead.py [--rounds 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import random
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+from bench_serving import synthetic_demo
+from bench_transports import WARM_UP, percentiles, timed
+from live_server import free_port, running_server
+from openpi_client import msgpack_numpy
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from tqdm import tqdm
+from websockets.asyncio.server import serve
+
+from client import schema
+from client.rest import RestClient
+from server.settings import Settings
+
+TASK, PROMPT = "bench", "pick up the cube"
+HORIZON, ACTION_DIM = 15, 8
+
+
+async def _reference_session(websocket) -> None:
+    packer = msgpack_numpy.Packer()
+    await websocket.send(packer.pack({"server": "minimal openpi-style reference"}))
+    async for message in websocket:
+        observation = msgpack_numpy.unpackb(message)
+        started = time.perf_counter()
+        actions = _zero_policy(observation)
+        infer_ms = 1e3 * (time.perf_counter() - started)
+        await websocket.send(
+            packer.pack({"actions": actions, "server_timing": {"infer_ms": infer_ms}})
+        )
+
+
+def _zero_policy(observation: dict) -> np.ndarray:
+    if "observation/joint_position" not in observation:
+        raise ValueError("not a DROID observation")
+    return np.zeros((HORIZON, ACTION_DIM), np.float32)
+
+
+@contextmanager
+def reference_server() -> Iterator[int]:
+    """The reference on a free loopback port, its event loop in a thread; yields the port."""
+    port = free_port()
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    ready = threading.Event()
+
+    async def main() -> None:
+        async with serve(_reference_session, "127.0.0.1", port, compression=None, max_size=None):
+            ready.set()
+            await stop.wait()
+
+    thread = threading.Thread(target=loop.run_until_complete, args=(main(),), daemon=True)
+    thread.start()
+    if not ready.wait(10):
+        raise RuntimeError("the reference server did not start")
+    try:
+        yield port
+    finally:
+        loop.call_soon_threadsafe(stop.set)
+        thread.join(10)
+
+
+def droid_observation(demo: dict, step: int) -> dict:
+    return {
+        "observation/exterior_image_1_left": demo[schema.TOP_IMAGE][step],
+        "observation/exterior_image_2_left": demo[schema.SIDE_IMAGE][step],
+        "observation/wrist_image_left": demo[schema.WRIST_IMAGE][step],
+        "observation/joint_position": demo[schema.STATE][step][:7].astype(np.float64),
+        "observation/gripper_position": demo[schema.STATE][step][7:].astype(np.float64),
+        "prompt": PROMPT,
+    }
+
+
+def run_rounds(ours: int, reference: int, rounds: int, seed: int) -> dict[str, tuple[list, list]]:
+    probe = synthetic_demo(rounds + WARM_UP, seed=999)
+    clients = {
+        "ricl-serve": WebsocketClientPolicy("127.0.0.1", ours),
+        "reference": WebsocketClientPolicy("127.0.0.1", reference),
+    }
+    figures: dict[str, tuple[list, list]] = {name: ([], []) for name in clients}
+    order = random.Random(seed)
+    for step in tqdm(range(rounds + WARM_UP), desc="rounds"):
+        obs = droid_observation(probe, step)
+        names = list(clients)
+        order.shuffle(names)
+        for name in names:
+            round_trip, infer_ms = timed(clients[name].infer, obs)
+            if step >= WARM_UP:
+                figures[name][0].append(round_trip)
+                figures[name][1].append(infer_ms)
+    return figures
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rounds", type=int, default=300, help="after 10 warm-up rounds")
+    parser.add_argument("--encoder", default="efficientnet-lite0@64", help="RICL_ENCODER")
+    parser.add_argument("--seed", type=int, default=0, help="of the shuffled orders")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as data_dir:
+        settings = Settings(
+            data_dir=Path(data_dir), policy="retrieve-and-play", encoder=args.encoder, grpc_port=0
+        )
+        with running_server(settings) as url, reference_server() as reference:
+            with RestClient(url) as rest:
+                rest.put_task(TASK, PROMPT)
+                for seed in range(2):
+                    rest.upload_demo(TASK, synthetic_demo(30, seed))
+            ours = int(url.rsplit(":", 1)[1])
+            figures = run_rounds(ours, reference, args.rounds, args.seed)
+    print(f"\nopenpi_client.WebsocketClientPolicy, DROID observation (3 x 224x224x3 + joints); "
+          f"{args.rounds} rounds after {WARM_UP} warm-up, interleaved, shuffled")  # fmt: skip
+    overhead = {}
+    for name, (round_trips, infer) in figures.items():
+        overhead[name] = np.subtract(round_trips, infer)
+        print(f"{name:<11} round trip {percentiles(round_trips)}")
+        print(f"{'':<11} infer_ms   {percentiles(infer)}")
+        print(f"{'':<11} overhead   {percentiles(list(overhead[name]))}   (round trip - infer_ms)")
+    ratio = np.median(overhead["ricl-serve"]) / np.median(overhead["reference"])
+    print(f"overhead ratio ricl-serve / reference (medians): {ratio:.2f}x (target <= 1.5x)")
+
+
+if __name__ == "__main__":
+    main()
