@@ -9,8 +9,9 @@ openpi's own PyPI client (``openpi_client.WebsocketClientPolicy``) with the same
 DROID-sized observation (openpi's DROID keys: three 224x224x3 images, joint and gripper
 positions, prompt), interleaved in a shuffled order each round. Reported per server, p50
 and p99 after the warm-up: round trip, ``infer_ms`` and overhead = round trip -
-``infer_ms``; then the ratio of the overhead medians (issue 12's target: ours <= 1.5x
-the reference's).
+``infer_ms`` (for ours also ``queue_ms``, the part of it spent handing the query to the
+inference worker); then the ratio of the overhead medians (issue 12's target: ours <=
+1.5x the reference's).
 
     .venv/bin/python benchmarks/bench_openpi_overhead.py [--rounds 300]
 """
@@ -29,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 from bench_serving import synthetic_demo
-from bench_transports import WARM_UP, percentiles, timed
+from bench_transports import WARM_UP, percentiles
 from live_server import free_port, running_server
 from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
@@ -98,23 +99,32 @@ def droid_observation(demo: dict, step: int) -> dict:
     }
 
 
-def run_rounds(ours: int, reference: int, rounds: int, seed: int) -> dict[str, tuple[list, list]]:
+def timed(infer, obs: dict) -> tuple[float, float, float]:
+    """(round trip, server infer_ms, server queue_ms: submitted to the worker) in ms."""
+    start = time.perf_counter()
+    timing = infer(obs)["server_timing"]
+    round_trip = 1e3 * (time.perf_counter() - start)
+    return round_trip, float(timing["infer_ms"]), float(timing.get("queue_ms", 0.0))
+
+
+def run_rounds(ours: int, reference: int, rounds: int, seed: int) -> dict[str, tuple[list, ...]]:
     probe = synthetic_demo(rounds + WARM_UP, seed=999)
     clients = {
         "ricl-serve": WebsocketClientPolicy("127.0.0.1", ours),
         "reference": WebsocketClientPolicy("127.0.0.1", reference),
     }
-    figures: dict[str, tuple[list, list]] = {name: ([], []) for name in clients}
+    figures: dict[str, tuple[list, ...]] = {name: ([], [], []) for name in clients}
     order = random.Random(seed)
     for step in tqdm(range(rounds + WARM_UP), desc="rounds"):
         obs = droid_observation(probe, step)
         names = list(clients)
         order.shuffle(names)
         for name in names:
-            round_trip, infer_ms = timed(clients[name].infer, obs)
             if step >= WARM_UP:
-                figures[name][0].append(round_trip)
-                figures[name][1].append(infer_ms)
+                for values, value in zip(figures[name], timed(clients[name].infer, obs), strict=True):
+                    values.append(value)
+            else:
+                clients[name].infer(obs)
     return figures
 
 
@@ -138,11 +148,13 @@ def main() -> None:
     print(f"\nopenpi_client.WebsocketClientPolicy, DROID observation (3 x 224x224x3 + joints); "
           f"{args.rounds} rounds after {WARM_UP} warm-up, interleaved, shuffled")  # fmt: skip
     overhead = {}
-    for name, (round_trips, infer) in figures.items():
+    for name, (round_trips, infer, queue) in figures.items():
         overhead[name] = np.subtract(round_trips, infer)
         print(f"{name:<11} round trip {percentiles(round_trips)}")
         print(f"{'':<11} infer_ms   {percentiles(infer)}")
         print(f"{'':<11} overhead   {percentiles(list(overhead[name]))}   (round trip - infer_ms)")
+        if name == "ricl-serve":  # of the overhead: the hop from the event loop to the worker
+            print(f"{'':<11} queue_ms   {percentiles(queue)}")
     ratio = np.median(overhead["ricl-serve"]) / np.median(overhead["reference"])
     print(f"overhead ratio ricl-serve / reference (medians): {ratio:.2f}x (target <= 1.5x)")
 
