@@ -121,7 +121,8 @@ def run_rounds(ours: int, reference: int, rounds: int, seed: int) -> dict[str, t
         order.shuffle(names)
         for name in names:
             if step >= WARM_UP:
-                for values, value in zip(figures[name], timed(clients[name].infer, obs), strict=True):
+                measured = timed(clients[name].infer, obs)
+                for values, value in zip(figures[name], measured, strict=True):
                     values.append(value)
             else:
                 clients[name].infer(obs)
