@@ -111,47 +111,50 @@ class TrainingSet:
     def images(self, rows: np.ndarray) -> np.ndarray:
         return np.stack([self.demos[self.demo_of_row[r]].images[self.step_of_row[r]] for r in rows])
 
-    @torch.no_grad()
     def refresh_features(self, model: RiclTransformer, progress: bool = True) -> None:
         """Encode every step with the model's current front end (neighbours read these)."""
         if not self.config.num_neighbours:
             return
-        was_training = model.training
-        model.eval()
-        out = np.empty((len(self), self.config.cameras, self.config.feature_dim), np.float16)
-        rows = np.arange(len(self))
-        for start in tqdm(
-            range(0, len(self), FEATURE_BATCH), desc="neighbour features", disable=not progress
-        ):
-            chunk = rows[start : start + FEATURE_BATCH]
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                features = model.encode_images(torch.from_numpy(self.images(chunk)))
-            out[chunk] = features.float().numpy()
-        self.features = out
-        model.train(was_training)
+        unshifted = torch.Generator()  # one view: never shifts
+        encoded = self._encode_steps(model, 1, unshifted, "neighbour features", progress, True)
+        self.features = encoded[:, 0]
 
-    @torch.no_grad()
     def cache_query_features(
         self, model: RiclTransformer, views: int, seed: int, progress: bool = True
     ) -> None:
         """Encode every step's images ``views`` times with the model's (frozen) front end,
         view 0 unshifted and the others randomly shifted, so that batches carry features
         instead of pixels: a step then costs the transformer alone."""
+        generator = torch.Generator().manual_seed(seed)
+        self.query_features = self._encode_steps(
+            model, views, generator, "query features", progress
+        )
+
+    @torch.no_grad()
+    def _encode_steps(
+        self,
+        model: RiclTransformer,
+        views: int,
+        generator: torch.Generator,
+        desc: str,
+        progress: bool,
+        bf16: bool = False,
+    ) -> np.ndarray:
+        """(N, views, cameras, feature_dim) float16: every step's images through the front end
+        in eval mode, view 0 as they are and the others randomly shifted by ``generator``."""
         was_training = model.training
         model.eval()
         cfg = self.config
         out = np.empty((len(self), views, cfg.cameras, cfg.feature_dim), np.float16)
-        generator = torch.Generator().manual_seed(seed)
-        for start in tqdm(
-            range(0, len(self), FEATURE_BATCH), desc="query features", disable=not progress
-        ):
+        for start in tqdm(range(0, len(self), FEATURE_BATCH), desc=desc, disable=not progress):
             rows = np.arange(start, min(start + FEATURE_BATCH, len(self)))
             images = torch.from_numpy(self.images(rows))
             for view in range(views):
                 shown = random_shift(images, generator) if view else images
-                out[rows, view] = model.encode_images(shown).float().numpy()
-        self.query_features = out
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    out[rows, view] = model.encode_images(shown).float().numpy()
         model.train(was_training)
+        return out
 
     def _query_inputs(
         self, rows: np.ndarray, generator: torch.Generator, shift: bool
