@@ -29,15 +29,14 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from bench_serving import synthetic_demo
-from bench_transports import WARM_UP, percentiles
+from bench_serving import droid_observation, percentiles, synthetic_demo
+from bench_transports import WARM_UP, report
 from live_server import free_port, running_server
 from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from tqdm import tqdm
 from websockets.asyncio.server import serve
 
-from client import schema
 from client.rest import RestClient
 from server.settings import Settings
 
@@ -88,17 +87,6 @@ def reference_server() -> Iterator[int]:
         thread.join(10)
 
 
-def droid_observation(demo: dict, step: int) -> dict:
-    return {
-        "observation/exterior_image_1_left": demo[schema.TOP_IMAGE][step],
-        "observation/exterior_image_2_left": demo[schema.SIDE_IMAGE][step],
-        "observation/wrist_image_left": demo[schema.WRIST_IMAGE][step],
-        "observation/joint_position": demo[schema.STATE][step][:7].astype(np.float64),
-        "observation/gripper_position": demo[schema.STATE][step][7:].astype(np.float64),
-        "prompt": PROMPT,
-    }
-
-
 def timed(infer, obs: dict) -> tuple[float, float, float]:
     """(round trip, server infer_ms, server queue_ms: submitted to the worker) in ms."""
     start = time.perf_counter()
@@ -116,7 +104,7 @@ def run_rounds(ours: int, reference: int, rounds: int, seed: int) -> dict[str, t
     figures: dict[str, tuple[list, ...]] = {name: ([], [], []) for name in clients}
     order = random.Random(seed)
     for step in tqdm(range(rounds + WARM_UP), desc="rounds"):
-        obs = droid_observation(probe, step)
+        obs = droid_observation(probe, step, PROMPT)
         names = list(clients)
         order.shuffle(names)
         for name in names:
@@ -150,10 +138,7 @@ def main() -> None:
           f"{args.rounds} rounds after {WARM_UP} warm-up, interleaved, shuffled")  # fmt: skip
     overhead = {}
     for name, (round_trips, infer, queue) in figures.items():
-        overhead[name] = np.subtract(round_trips, infer)
-        print(f"{name:<11} round trip {percentiles(round_trips)}")
-        print(f"{'':<11} infer_ms   {percentiles(infer)}")
-        print(f"{'':<11} overhead   {percentiles(list(overhead[name]))}   (round trip - infer_ms)")
+        overhead[name] = report(name, round_trips, infer, width=11)
         if name == "ricl-serve":  # of the overhead: the hop from the event loop to the worker
             print(f"{'':<11} queue_ms   {percentiles(queue)}")
     ratio = np.median(overhead["ricl-serve"]) / np.median(overhead["reference"])

@@ -43,6 +43,18 @@ def synthetic_demo(steps: int, seed: int) -> dict[str, np.ndarray]:
     }
 
 
+def droid_observation(demo: dict[str, np.ndarray], step: int, prompt: str) -> dict:
+    """Step ``step`` of a demo as openpi's DROID example sends it (both exterior cameras)."""
+    return {
+        "observation/exterior_image_1_left": demo[schema.TOP_IMAGE][step],
+        "observation/exterior_image_2_left": demo[schema.SIDE_IMAGE][step],
+        "observation/wrist_image_left": demo[schema.WRIST_IMAGE][step],
+        "observation/joint_position": demo[schema.STATE][step][:7].astype(np.float64),
+        "observation/gripper_position": demo[schema.STATE][step][7:].astype(np.float64),
+        "prompt": prompt,
+    }
+
+
 def percentiles(values: list[float]) -> str:
     p50, p99 = np.percentile(values, [50, 99])
     return f"p50 {p50:7.2f} ms   p99 {p99:7.2f} ms"

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from bench_serving import synthetic_demo
+from bench_serving import percentiles, synthetic_demo
 from live_server import free_port, running_server
 from tqdm import tqdm
 
@@ -35,9 +35,13 @@ TASK = "bench"
 WARM_UP = 10
 
 
-def percentiles(values: list[float]) -> str:
-    p50, p99 = np.percentile(values, [50, 99])
-    return f"p50 {p50:7.2f} ms   p99 {p99:7.2f} ms"
+def report(name: str, round_trips: list[float], infer: list[float], width: int) -> list[float]:
+    """Print one transport's round trip, infer_ms and overhead percentiles; its overheads."""
+    overheads = [total - inside for total, inside in zip(round_trips, infer, strict=True)]
+    print(f"{name:<{width}} round trip {percentiles(round_trips)}")
+    print(f"{'':<{width}} infer_ms   {percentiles(infer)}")
+    print(f"{'':<{width}} overhead   {percentiles(overheads)}   (round trip - infer_ms)")
+    return overheads
 
 
 def timed(infer: Callable[[dict], dict], obs: dict) -> tuple[float, float]:
@@ -76,13 +80,9 @@ def main() -> None:
         f"{args.rounds} rounds after {WARM_UP} warm-up, interleaved in shuffled order"
     )
     overheads = {
-        name: [total - inside for total, inside in zip(round_trips, infer, strict=True)]
+        name: report(name, round_trips, infer, width=18)
         for name, (round_trips, infer) in figures.items()
     }
-    for name, (round_trips, infer) in figures.items():
-        print(f"{name:<18} round trip {percentiles(round_trips)}")
-        print(f"{'':<18} infer_ms   {percentiles(infer)}")
-        print(f"{'':<18} overhead   {percentiles(overheads[name])}   (round trip - infer_ms)")
     for name in ("gRPC unary", "gRPC stream"):
         paired = np.subtract(overheads[name], overheads["websocket"])
         print(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from bench_serving import droid_observation
 from conftest import make_demo
 from live_server import running_server
 from openpi_client import action_chunk_broker, websocket_client_policy
@@ -12,17 +13,7 @@ from client import schema
 from client.wire import packb
 from server.settings import Settings
 
-
-def droid_observation(demo: dict, step: int) -> dict:
-    """What openpi's DROID example sends (with the second exterior camera)."""
-    return {
-        "observation/exterior_image_1_left": demo[schema.TOP_IMAGE][step],
-        "observation/exterior_image_2_left": demo[schema.SIDE_IMAGE][step],
-        "observation/wrist_image_left": demo[schema.WRIST_IMAGE][step],
-        "observation/joint_position": demo[schema.STATE][step][:7].astype(np.float64),
-        "observation/gripper_position": demo[schema.STATE][step][7:].astype(np.float64),
-        "prompt": "put the cube in the bowl",
-    }
+PROMPT = "put the cube in the bowl"  # what openpi's DROID example sends as its prompt
 
 
 def test_openpi_websocket_client_and_chunk_broker(settings: Settings) -> None:
@@ -30,7 +21,7 @@ def test_openpi_websocket_client_and_chunk_broker(settings: Settings) -> None:
 
     demos = [make_demo(steps=10, seed=s) for s in range(3)]
     with running_server(settings) as url:
-        httpx.put(f"{url}/v1/tasks/cube-bowl", json={"prompt": "put the cube in the bowl"})
+        httpx.put(f"{url}/v1/tasks/cube-bowl", json={"prompt": PROMPT})
         for demo in demos:
             response = httpx.post(
                 f"{url}/v1/tasks/cube-bowl/demos",
@@ -42,22 +33,22 @@ def test_openpi_websocket_client_and_chunk_broker(settings: Settings) -> None:
         # No path, no task: the task is found from the prompt.
         policy = websocket_client_policy.WebsocketClientPolicy(host, int(port))
         assert policy.get_server_metadata()["action_dim"] == 8
-        result = policy.infer(droid_observation(demos[1], 2))
+        result = policy.infer(droid_observation(demos[1], 2, PROMPT))
         assert result["actions"].shape == (15, 8)
         assert result["neighbours"][0]["step"] == 2
 
         broker = action_chunk_broker.ActionChunkBroker(policy, action_horizon=15)
-        first = broker.infer(droid_observation(demos[2], 0))
+        first = broker.infer(droid_observation(demos[2], 0, PROMPT))
         assert first["actions"].shape == (8,)
         np.testing.assert_allclose(first["actions"], demos[2][schema.ACTIONS][0])
-        second = broker.infer(droid_observation(demos[2], 1))  # served from the same chunk
+        second = broker.infer(droid_observation(demos[2], 1, PROMPT))  # served from the same chunk
         np.testing.assert_allclose(second["actions"], demos[2][schema.ACTIONS][1])
 
         with pytest.raises(RuntimeError, match="shape"):
-            bad = droid_observation(demos[0], 0)
+            bad = droid_observation(demos[0], 0, PROMPT)
             bad["observation/joint_position"] = np.zeros(3)
             policy.infer(bad)
-        assert policy.infer(droid_observation(demos[0], 3))["actions"].shape == (15, 8)
+        assert policy.infer(droid_observation(demos[0], 3, PROMPT))["actions"].shape == (15, 8)
 
         keyed = websocket_client_policy.WebsocketClientPolicy(
             f"ws://{host}:{port}/infer?task=cube-bowl"
