@@ -37,6 +37,7 @@ from experiments.reproduce import (
     CKPTS,
     DEMOS,
     EVAL,
+    HEADS,
     PYTHON,
     SERVERS,
     complete_demo_dir,
@@ -116,8 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=float, default=8.0)
     p.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--heads", choices=("both", "tokens", "chunk"), default="both")
-    p.add_argument("--head", choices=("chunk", "tokens"), default="chunk", help="served head")
+    p.add_argument("--heads", choices=("both", *HEADS), default="both", help="heads trained")
+    p.add_argument("--head", choices=HEADS, default="chunk", help="served head")
     p.add_argument("--front-end-steps", type=int, default=0,
                    help="train the front end alone to locate the scene items first")  # fmt: skip
     p.add_argument("--no-shift", action="store_true",

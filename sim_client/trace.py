@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from client import schema
 from sim_client import tasks as task_lib
 from sim_client.env import HOME_NOISE
 from sim_client.episode import make_env, run_expert_episode
@@ -28,7 +29,6 @@ from sim_client.goals import AUX_DIM
 
 REACH_M = 0.05  # "got to the object": the TCP within 5 cm of it
 REACH_WINDOW = 30  # control steps (2 s) at the start of an episode: the reach
-JOINTS = 7
 
 
 def expert_trace(task: task_lib.Task, seed: int, episode: int, home_noise: float) -> dict:
@@ -55,7 +55,7 @@ def compare(trace: dict) -> dict:
     actions = np.asarray(trace["action"], dtype=float)
     distance = np.linalg.norm(tcp - target, axis=1)
     close = np.flatnonzero(distance < REACH_M)
-    window = actions[:REACH_WINDOW, :JOINTS]
+    window = actions[:REACH_WINDOW, : schema.GRIPPER_INDEX]  # the joint velocities
     return {
         "distance_m": distance.round(4).tolist(),
         "start_distance_m": float(distance[0]),
