@@ -7,13 +7,19 @@ are already running (the server is under load), whatever arrives within
 one forward pass over several robots. At most ``workers`` batches run at once, so
 a slow batch does not hold up the next. A full queue refuses at once
 (``ServerBusy``) instead of growing without bound.
+
+Each thread hop costs: measured on a 2-core VM, handing a query to a worker thread and
+its reply back took ~0.2 ms each way. So a request that finds the server idle goes
+straight to a worker (not through the queue and the collector task), and a finished
+batch wakes its waiters with one callback on the loop (not an awaiting task).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Generic, TypeVar
 
 Job = TypeVar("Job")
@@ -57,7 +63,12 @@ class Batcher(Generic[Job, Result]):
         if self._loop_task is None or self._loop_task.done():
             self._start()
         assert self._queue is not None
+        assert self._slots is not None
         future: asyncio.Future[Result] = asyncio.get_running_loop().create_future()
+        if self.in_flight == 0 and self._queue.empty() and not self._slots.locked():
+            await self._slots.acquire()  # free, so it returns at once
+            self._dispatch([(job, future)])
+            return await future
         try:
             self._queue.put_nowait((job, future))
         except asyncio.QueueFull:
@@ -76,8 +87,7 @@ class Batcher(Generic[Job, Result]):
             self._drain_into(batch)
             if self.in_flight > 0 and len(batch) < self.max_batch and self.window_s > 0:
                 await self._wait_for_more(batch)
-            self.in_flight += 1
-            asyncio.get_running_loop().create_task(self._run(batch))
+            self._dispatch(batch)
 
     def _drain_into(self, batch: list) -> None:
         assert self._queue is not None
@@ -97,20 +107,29 @@ class Batcher(Generic[Job, Result]):
             except TimeoutError:
                 return
 
-    async def _run(self, batch: list[tuple[Job, asyncio.Future[Result]]]) -> None:
+    def _dispatch(self, batch: list[tuple[Job, asyncio.Future[Result]]]) -> None:
+        """On the loop, holding a worker slot: run the batch on a worker thread."""
+        self.in_flight += 1
+        loop = asyncio.get_running_loop()
+        work = self._pool.submit(self._run_batch, [job for job, _ in batch])
+
+        def finished(work: Future) -> None:  # on the worker thread
+            with contextlib.suppress(RuntimeError):  # a closed loop: nobody waits any more
+                loop.call_soon_threadsafe(self._finish, batch, work)
+
+        work.add_done_callback(finished)
+
+    def _finish(self, batch: list[tuple[Job, asyncio.Future[Result]]], work: Future) -> None:
+        """On the loop: free the slot, hand every waiter its outcome."""
         assert self._slots is not None
-        jobs = [job for job, _ in batch]
+        self.in_flight -= 1
+        self._slots.release()
         try:
-            outcomes = await asyncio.get_running_loop().run_in_executor(
-                self._pool, self._run_batch, jobs
-            )
+            outcomes = work.result()
             if len(outcomes) != len(batch):
                 raise RuntimeError(f"run_batch gave {len(outcomes)} outcomes for {len(batch)} jobs")
         except BaseException as exc:  # the whole batch failed: every waiter hears why
             outcomes = [exc] * len(batch)
-        finally:
-            self.in_flight -= 1
-            self._slots.release()
         for (_, future), outcome in zip(batch, outcomes, strict=True):
             if future.done():  # the client went away
                 continue

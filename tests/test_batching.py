@@ -103,3 +103,21 @@ def test_full_queue_says_busy_and_errors_reach_their_own_request() -> None:
     assert first == 2 and third == 6
     assert isinstance(failed, ValueError)
     assert model.calls == [[1], [-1], [3]]
+
+
+def test_a_request_that_finds_the_server_idle_skips_the_queue() -> None:
+    """The first of a burst goes to the idle worker at once, alone (no hop through the
+    queue and the collector); the rest queue behind it and share the next batch."""
+    model = GatedDoubler()
+    batcher = Batcher(model, max_batch=8, window_s=0.0, workers=1)
+
+    async def scenario() -> list[int]:
+        jobs = [asyncio.ensure_future(batcher.submit(i)) for i in range(5)]
+        await until(lambda: bool(model.calls) and _queued(batcher) + 1 == 4)
+        model.release.set()
+        return await asyncio.wait_for(asyncio.gather(*jobs), HANG_S)
+
+    results = asyncio.run(scenario())
+    batcher.close()
+    assert results == [0, 2, 4, 6, 8]
+    assert model.calls == [[0], [1, 2, 3, 4]]

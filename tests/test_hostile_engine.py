@@ -132,7 +132,7 @@ def test_a_thin_top_image_is_answered_beside_its_batchmates(store: RetrievalStor
 
 
 def test_batcher_answers_every_waiter_when_run_batch_miscounts() -> None:
-    batcher: Batcher[int, int] = Batcher(lambda jobs: [1], max_batch=8, workers=1)
+    batcher: Batcher[int, int] = Batcher(lambda jobs: [], max_batch=8, workers=1)
 
     async def scenario() -> list:
         waiters = [asyncio.ensure_future(batcher.submit(i)) for i in range(3)]
@@ -140,7 +140,7 @@ def test_batcher_answers_every_waiter_when_run_batch_miscounts() -> None:
 
     outcomes = asyncio.run(scenario())
     batcher.close()
-    assert all(isinstance(o, RuntimeError) and "1 outcomes for 3 jobs" in str(o) for o in outcomes)
+    assert all(isinstance(o, RuntimeError) and "0 outcomes for" in str(o) for o in outcomes)
 
 
 def test_batcher_delivers_each_outcome_to_its_own_waiter() -> None:
