@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -93,9 +94,13 @@ class InferenceEngine:
     ) -> dict[str, Any]:
         job = self.prepare(obs, task_param, transport)
         reply = await self.batcher.submit(job)
-        if self.query_log is not None:
+        if self.query_log is not None and self.query_log.enabled:
+            # Logged on the loop's next turn, once the caller has sent the reply: the
+            # console's record (a thumbnail copy) stays off the robot's round trip.
             task = (job.buffer.info.task_id, job.buffer.info.incarnation)
-            self.query_log.record(task, transport, obs.top_image, reply)
+            asyncio.get_running_loop().call_soon(
+                self.query_log.record, task, transport, obs.top_image, reply
+            )
         return reply
 
     def run_batch(self, jobs: list[Job]) -> list[dict[str, Any] | BaseException]:
