@@ -3,8 +3,10 @@
 The reference is what openpi's websocket policy server does, and nothing more: on connect
 it sends its metadata, then per message it unpacks msgpack-numpy, calls the policy on the
 event loop, and packs the reply with the policy's time in ``server_timing.infer_ms``. Its
-policy returns a zero chunk, so its ``infer_ms`` is ~0. Ours is the real server (uvicorn,
-the retrieve-and-play engine, one small task found from the prompt). Both are driven by
+policy returns a zero chunk, so its ``infer_ms`` is ~0. Ours is the real server
+(``python -m server``, the retrieve-and-play engine, one small task found from the
+prompt). Each server runs in its own process, as both are deployed (run in threads of the
+benchmark's process, they would share its GIL with each other and the client). Both are driven by
 openpi's own PyPI client (``openpi_client.WebsocketClientPolicy``) with the same
 DROID-sized observation (openpi's DROID keys: three 224x224x3 images, joint and gripper
 positions, prompt), interleaved in a shuffled order each round. Reported per server, p50
@@ -14,6 +16,8 @@ inference worker); then the ratio of the overhead medians (issue 12's target: ou
 1.5x the reference's).
 
     .venv/bin/python benchmarks/bench_openpi_overhead.py [--rounds 300]
+    (.venv/bin/python benchmarks/bench_openpi_overhead.py --serve-reference PORT: only the
+    reference, in the foreground; the benchmark starts it so)
 """
 
 from __future__ import annotations
@@ -21,24 +25,23 @@ from __future__ import annotations
 import argparse
 import asyncio
 import random
+import subprocess
+import sys
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 
 import numpy as np
 from bench_serving import droid_observation, percentiles, synthetic_demo
 from bench_transports import WARM_UP, report
-from live_server import free_port, running_server
+from live_server import free_port, server_process
 from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from tqdm import tqdm
 from websockets.asyncio.server import serve
 
 from client.rest import RestClient
-from server.settings import Settings
 
 TASK, PROMPT = "bench", "pick up the cube"
 HORIZON, ACTION_DIM = 15, 8
@@ -63,28 +66,40 @@ def _zero_policy(observation: dict) -> np.ndarray:
     return np.zeros((HORIZON, ACTION_DIM), np.float32)
 
 
+async def serve_reference(port: int) -> None:
+    async with serve(_reference_session, "127.0.0.1", port, compression=None, max_size=None):
+        print("ready", flush=True)
+        await asyncio.Future()  # until killed
+
+
 @contextmanager
 def reference_server() -> Iterator[int]:
-    """The reference on a free loopback port, its event loop in a thread; yields the port."""
+    """The reference in its own process on a free loopback port; yields the port."""
     port = free_port()
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-    ready = threading.Event()
-
-    async def main() -> None:
-        async with serve(_reference_session, "127.0.0.1", port, compression=None, max_size=None):
-            ready.set()
-            await stop.wait()
-
-    thread = threading.Thread(target=loop.run_until_complete, args=(main(),), daemon=True)
-    thread.start()
-    if not ready.wait(10):
-        raise RuntimeError("the reference server did not start")
+    command = [sys.executable, __file__, "--serve-reference", str(port)]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
     try:
+        if process.stdout is None or process.stdout.readline().strip() != "ready":
+            raise RuntimeError("the reference server did not start")
         yield port
     finally:
-        loop.call_soon_threadsafe(stop.set)
-        thread.join(10)
+        process.kill()
+        process.wait(10)
+
+
+@contextmanager
+def our_server(encoder: str) -> Iterator[int]:
+    """`python -m server` (retrieve-and-play) in its own process with one small task of
+    two demos; yields its port."""
+    with tempfile.TemporaryDirectory() as data_dir:
+        env = {"RICL_DATA_DIR": data_dir, "RICL_POLICY": "retrieve-and-play",
+               "RICL_ENCODER": encoder, "RICL_GRPC_PORT": "0"}  # fmt: skip
+        with server_process(env, startup_timeout_s=300, entry_point=True) as (url, _):
+            with RestClient(url) as rest:
+                rest.put_task(TASK, PROMPT)
+                for seed in range(2):
+                    rest.upload_demo(TASK, synthetic_demo(30, seed))
+            yield int(url.rsplit(":", 1)[1])
 
 
 def timed(infer, obs: dict) -> tuple[float, float, float]:
@@ -122,18 +137,13 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=300, help="after 10 warm-up rounds")
     parser.add_argument("--encoder", default="efficientnet-lite0@64", help="RICL_ENCODER")
     parser.add_argument("--seed", type=int, default=0, help="of the shuffled orders")
+    parser.add_argument("--serve-reference", type=int, metavar="PORT", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as data_dir:
-        settings = Settings(
-            data_dir=Path(data_dir), policy="retrieve-and-play", encoder=args.encoder, grpc_port=0
-        )
-        with running_server(settings) as url, reference_server() as reference:
-            with RestClient(url) as rest:
-                rest.put_task(TASK, PROMPT)
-                for seed in range(2):
-                    rest.upload_demo(TASK, synthetic_demo(30, seed))
-            ours = int(url.rsplit(":", 1)[1])
-            figures = run_rounds(ours, reference, args.rounds, args.seed)
+    if args.serve_reference:
+        asyncio.run(serve_reference(args.serve_reference))
+        return
+    with our_server(args.encoder) as ours, reference_server() as reference:
+        figures = run_rounds(ours, reference, args.rounds, args.seed)
     print(f"\nopenpi_client.WebsocketClientPolicy, DROID observation (3 x 224x224x3 + joints); "
           f"{args.rounds} rounds after {WARM_UP} warm-up, interleaved, shuffled")  # fmt: skip
     overhead = {}
