@@ -54,6 +54,7 @@ def _collect_episode(
     out_dir: str,
     noise: float = 0.0,
     home_noise: float = HOME_NOISE,
+    miss_rate: float = 0.0,
 ) -> EpisodeOutcome:
     """Worker: run one expert episode and stage its demo file if it succeeded."""
     start = time.perf_counter()
@@ -62,7 +63,15 @@ def _collect_episode(
     env = _ENVS.get(key)
     if env is None:
         env = _ENVS[key] = make_env(task, render=True, home_noise=home_noise)
-    result = run_expert_episode(env, task, seed, episode, record=True, action_noise=noise)  # type: ignore[arg-type]
+    result = run_expert_episode(
+        env,  # type: ignore[arg-type]
+        task,
+        seed,
+        episode,
+        record=True,
+        action_noise=noise,
+        miss_rate=miss_rate,
+    )
     path = None
     if result.success:
         staged = Path(out_dir) / f"{STAGING_PREFIX}{episode:05d}.npz"
@@ -99,12 +108,15 @@ def collect_task(
     pool: ProcessPoolExecutor | None = None,
     noise: float = 0.0,
     home_noise: float = HOME_NOISE,
+    miss_rate: float = 0.0,
 ) -> list[Path]:
     """Collect `demos` successful expert demos of `task` into OUT/<task>/.
 
     ``noise`` > 0: the arm executes the expert's joint velocities plus correlated noise
     of that std (rad/s, DART-style) while the demo records the expert's own actions.
-    ``home_noise``: the spread (rad per joint) of the arm's start pose around home."""
+    ``home_noise``: the spread (rad per joint) of the arm's start pose around home.
+    ``miss_rate``: the share of episodes that begin with a staged missed grasp
+    (episode.run_expert_episode)."""
     task_dir = out / task.name
     task_dir.mkdir(parents=True, exist_ok=True)
     _remove_old_demos(task_dir)
@@ -119,7 +131,9 @@ def collect_task(
                 raise RuntimeError(f"{task.name}: the expert failed too often ({outcomes})")
             batch = range(next_episode, next_episode + missing)
             next_episode += missing
-            args = [(task.name, seed, i, str(task_dir), noise, home_noise) for i in batch]
+            args = [
+                (task.name, seed, i, str(task_dir), noise, home_noise, miss_rate) for i in batch
+            ]
             if pool is None:
                 results = (_collect_episode(*a) for a in args)
             else:
@@ -139,12 +153,19 @@ def collect_task(
     for extra in task_dir.glob(f"{STAGING_PREFIX}*.npz"):
         extra.unlink()
         aux_labels_path(extra).unlink(missing_ok=True)
-    _write_manifest(task_dir, task, seed, outcomes, kept, noise, home_noise)
+    _write_manifest(task_dir, task, seed, outcomes, kept, noise, home_noise, miss_rate)
     return paths
 
 
 def _write_manifest(
-    task_dir: Path, task, seed: int, outcomes, kept, noise: float, home_noise: float
+    task_dir: Path,
+    task,
+    seed: int,
+    outcomes,
+    kept,
+    noise: float,
+    home_noise: float,
+    miss_rate: float,
 ) -> None:
     """collect.json: how the demos were made (seed, episode indices, expert failures)."""
     manifest = {
@@ -152,6 +173,7 @@ def _write_manifest(
         "seed": seed,
         "action_noise": noise,
         "home_noise": home_noise,
+        "miss_rate": miss_rate,
         "demos": [
             {"file": f"demo_{k:04d}.npz", "episode": o.episode, "steps": o.steps}
             for k, o in enumerate(kept)
@@ -205,6 +227,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="spread (rad, uniform per joint) of the arm's start pose around home; wide "
         "spreads stop the start joints from telling a policy where the reach goes",
     )
+    p.add_argument(
+        "--miss-rate",
+        type=float,
+        default=0.0,
+        help="share of episodes that begin with a staged missed grasp (the arm closes "
+        "beside the object) while the demo records the expert's recovery",
+    )
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument("--upload", metavar="URL", help="server base URL, e.g. http://127.0.0.1:8000")
     p.add_argument("--api-key", default=os.environ.get("RICL_API_KEY"))
@@ -228,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
                 pool=pool,
                 noise=args.noise,
                 home_noise=args.home_noise,
+                miss_rate=args.miss_rate,
             )
             total += len(paths)
             if args.upload:

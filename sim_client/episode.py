@@ -16,7 +16,7 @@ import numpy as np
 from client import schema
 from sim_client.env import HOME_NOISE, FrankaEnv
 from sim_client.expert import ScriptedExpert
-from sim_client.goals import Progress
+from sim_client.goals import Progress, missed_grasp_phases
 from sim_client.tasks import Task, aux_labels
 
 EXPERT_HOLD_STEPS = 3  # steps recorded after the expert's plan ends
@@ -91,6 +91,19 @@ class JointNoise:
         return out
 
 
+def staged_miss(
+    env: FrankaEnv, task: Task, seed: int, episode: int, rate: float
+) -> ScriptedExpert | None:
+    """The episode's staged missed grasp, if its draw falls under `rate` and its plan
+    grasps an object at its centre first."""
+    obj = task.goal.miss_target()
+    key = zlib.crc32(task.name.encode())
+    rng = np.random.default_rng(np.random.SeedSequence([seed, key, episode, 2]))
+    if obj is None or rng.uniform() >= rate:
+        return None
+    return ScriptedExpert(env, missed_grasp_phases(obj, rng))
+
+
 def noise_rng(task: str, seed: int, episode: int) -> np.random.Generator:
     """Noise draws independent of the layout's (episode_rng stays what it always was)."""
     return np.random.default_rng(
@@ -106,26 +119,39 @@ def run_expert_episode(
     record: bool = True,
     on_step: Callable[[dict], None] | None = None,
     action_noise: float = 0.0,
+    miss_rate: float = 0.0,
 ) -> EpisodeResult:
     """Let the scripted expert do the task; obs[t] pairs with the action taken after it.
 
     ``action_noise`` > 0 perturbs the executed joint velocities (JointNoise); the
     recorded actions stay the expert's.
+    ``miss_rate``: the share of episodes (drawn per episode, seeded) that begin with a
+    staged missed grasp (goals.missed_grasp_phases): the arm goes down beside the object
+    and closes on nothing, while the demo records the expert's own actions from those
+    states, so the demos show how to recover from a miss (open, go back above, grasp).
     """
     obs, progress = reset_episode(env, task, seed, episode)
     expert = ScriptedExpert(env, task.goal.plan())
     noise = JointNoise(action_noise, noise_rng(task.name, seed, episode))
+    miss = staged_miss(env, task, seed, episode, miss_rate)
     observations, actions, aux = [], [], []
     hold = 0
     while env.steps < task.max_steps and hold < EXPERT_HOLD_STEPS:
-        action = expert.act().astype(np.float32)
+        executed = miss.act() if miss is not None else None
+        if miss is not None and not miss.done:
+            # The demo records what the expert would do from here (open, back above the
+            # object), while the arm carries out the staged miss.
+            action = ScriptedExpert(env, task.goal.plan()).act().astype(np.float32)
+        else:
+            miss = None  # the expert takes over from wherever the miss left the arm
+            action = executed = expert.act().astype(np.float32)
         if record:
             observations.append(obs)
             actions.append(action)
             aux.append(aux_labels(task, env))
         if on_step is not None:
             on_step(obs)
-        obs = env.step(noise.perturb(action))
+        obs = env.step(noise.perturb(executed.astype(np.float32)))
         progress.update(env)
         hold += int(expert.done)
     return EpisodeResult(

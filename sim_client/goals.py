@@ -35,6 +35,8 @@ PUSH_DIST = 0.18
 PUSH_TCP_HEIGHT = 0.022  # finger tips about 1.3 cm above the table
 UP = np.array([0.0, 0.0, 1.0])
 DIRECTIONS = {"left": np.array([0.0, 1.0]), "right": np.array([0.0, -1.0])}
+MISS_CLEARANCE = (0.025, 0.04)  # a staged missed grasp closes this far beyond the object (m)
+MISS_RISE = 0.06  # and how far it rises, closed on nothing, before the expert takes over
 WORKSPACE_X = (0.38, 0.66)
 WORKSPACE_Y = (-0.26, 0.26)
 
@@ -118,6 +120,40 @@ def pick_phases(obj: ObjectSpec) -> list[ex.PhaseFactory]:
     return [pre_grasp, descend, close, lift]
 
 
+def missed_grasp_phases(obj: ObjectSpec, rng: np.random.Generator) -> list[ex.PhaseFactory]:
+    """A grasp that misses `obj` (one grasped at its centre): down beside it, close on
+    nothing, rise a little.
+
+    The hand goes down offset along its own x axis (the fingers close along y) past the
+    object's footprint, so the open fingers straddle empty table instead of landing on it."""
+    radius = obj.footprint_radius
+    if radius is None:
+        raise ValueError(f"{obj.key} is not grasped at its centre: no staged miss beside it")
+    distance = radius + rng.uniform(*MISS_CLEARANCE)
+    side = rng.choice([-1.0, 1.0])
+    memo: dict[str, tuple[np.ndarray, float]] = {}
+
+    def above(env: FrankaEnv) -> ex.Phase:
+        pos, yaw = grasp_pose(env, obj)
+        beside = pos + side * distance * np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        memo["beside"] = (beside, yaw)
+        return ex.Phase("miss_above", beside + 0.1 * UP, yaw, 0.0, tol=0.012, max_ticks=70)
+
+    def descend(env: FrankaEnv) -> ex.Phase:
+        pos, yaw = memo["beside"]
+        return ex.Phase("miss_descend", pos, yaw, 0.0, tol=0.006, max_ticks=40, max_speed=0.15)
+
+    def close(env: FrankaEnv) -> ex.Phase:
+        pos, yaw = memo["beside"]
+        return ex.Phase("miss_close", pos, yaw, 1.0, tol=0.02, min_ticks=7, max_ticks=12)
+
+    def rise(env: FrankaEnv) -> ex.Phase:
+        pos, yaw = memo["beside"]
+        return ex.Phase("miss_rise", pos + MISS_RISE * UP, yaw, 1.0, tol=0.015, max_ticks=30)
+
+    return [above, descend, close, rise]
+
+
 def place_phases(obj: ObjectSpec, place_xy, floor_z: float) -> list[ex.PhaseFactory]:
     """Carry to above `place_xy(env)`, lower until the object is near `floor_z`, open, up."""
     memo: dict[str, np.ndarray] = {}
@@ -173,6 +209,17 @@ class Goal:
         """Where the primary object's initial position is sampled (x range, y range)."""
         return WORKSPACE_X, WORKSPACE_Y
 
+    def first_grasp(self) -> ObjectSpec | None:
+        """The object the expert's plan grasps first (a staged missed grasp goes down
+        beside it); None when the plan grasps nothing (a push)."""
+        return None
+
+    def miss_target(self) -> ObjectSpec | None:
+        """The object a staged missed grasp goes down beside: the first one grasped, if it
+        is grasped at its centre."""
+        obj = self.first_grasp()
+        return obj if obj is not None and obj.footprint_radius is not None else None
+
     def reserved(self, primary_xy: np.ndarray) -> list[np.ndarray]:
         """Points the primary object (or the hand) will pass: keep other things away."""
         return []
@@ -198,6 +245,9 @@ class PutIn(Goal):
 
     def begin(self, env: FrankaEnv) -> None:
         self.start["z"] = env.body_pos(self.obj.body)[2]
+
+    def first_grasp(self) -> ObjectSpec | None:
+        return self.obj
 
     def check(self, env: FrankaEnv) -> dict[str, bool]:
         holding = grasped(env, self.obj)
@@ -250,6 +300,9 @@ class MoveSide(Goal):
     def begin(self, env: FrankaEnv) -> None:
         self.start["pos"] = env.body_pos(self.obj.body)
 
+    def first_grasp(self) -> ObjectSpec | None:
+        return self.obj
+
     def displacement(self, env: FrankaEnv) -> float:
         delta = env.body_pos(self.obj.body)[:2] - self.start["pos"][:2]
         return float(delta @ DIRECTIONS[self.direction])
@@ -292,6 +345,9 @@ class AlongTable(Goal):
         self.start["pos"] = env.body_pos(self.obj.body)
         self.start["lifted"] = np.array(False)
 
+    def first_grasp(self) -> ObjectSpec | None:
+        return self.obj  # Drag grasps it; Push (below) grasps nothing
+
     def moved_along(self, env: FrankaEnv) -> float:
         """Distance moved in the asked direction; latches `lifted` if it left the table."""
         pos = env.body_pos(self.obj.body)
@@ -310,6 +366,9 @@ class Push(AlongTable):
 
     def __post_init__(self) -> None:
         self.waypoints = ("reached", "touched", "pushed_halfway", "pushed")
+
+    def first_grasp(self) -> ObjectSpec | None:
+        return None
 
     def reserved(self, primary_xy: np.ndarray) -> list[np.ndarray]:
         d = DIRECTIONS[self.direction]
@@ -405,6 +464,9 @@ class Sequence(Goal):
 
     def primary_region(self):
         return self.stages[0].primary_region()
+
+    def first_grasp(self) -> ObjectSpec | None:
+        return self.stages[0].first_grasp()
 
     def begin(self, env: FrankaEnv) -> None:
         for g in self.stages:

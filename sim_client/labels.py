@@ -32,7 +32,13 @@ _ENVS: dict[str, object] = {}
 
 
 def label_demo(
-    task_name: str, demo: str, seed: int, episode: int, noise: float, home_noise: float
+    task_name: str,
+    demo: str,
+    seed: int,
+    episode: int,
+    noise: float,
+    home_noise: float,
+    miss_rate: float = 0.0,
 ) -> str | None:
     """Replay one demo's episode; write its aux labels. Returns a problem, or None."""
     task = task_lib.get_task(task_name)
@@ -40,7 +46,14 @@ def label_demo(
     env = _ENVS.get(key)
     if env is None:
         env = _ENVS[key] = make_env(task, render=False, home_noise=home_noise)
-    result = run_expert_episode(env, task, seed, episode, action_noise=noise)  # type: ignore[arg-type]
+    result = run_expert_episode(
+        env,  # type: ignore[arg-type]
+        task,
+        seed,
+        episode,
+        action_noise=noise,
+        miss_rate=miss_rate,
+    )
     with np.load(demo, allow_pickle=False) as npz:
         recorded = npz[schema.STATE]
     replayed = np.stack([o[schema.STATE] for o in result.observations])
@@ -50,7 +63,7 @@ def label_demo(
     return None
 
 
-def jobs(folders: list[Path]) -> list[tuple[str, str, int, int, float, float]]:
+def jobs(folders: list[Path]) -> list[tuple[str, str, int, int, float, float, float]]:
     found = []
     for folder in folders:
         for manifest in sorted(folder.glob("*/collect.json")):
@@ -60,8 +73,17 @@ def jobs(folders: list[Path]) -> list[tuple[str, str, int, int, float, float]]:
                 if not aux_labels_path(path).is_file():
                     noise = float(record.get("action_noise", 0.0))
                     home = float(record.get("home_noise", HOME_NOISE))
+                    miss = float(record.get("miss_rate", 0.0))
                     found.append(
-                        (record["task"], str(path), record["seed"], demo["episode"], noise, home)
+                        (
+                            record["task"],
+                            str(path),
+                            record["seed"],
+                            demo["episode"],
+                            noise,
+                            home,
+                            miss,
+                        )
                     )
     return found
 

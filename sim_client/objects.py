@@ -66,6 +66,18 @@ class ObjectSpec:
         return 2 * self.half_height
 
     @property
+    def footprint_radius(self) -> float | None:
+        """How far the object reaches from its centre across the table; None for the
+        shapes grasped off their centre (a dish's rim, a squeegee's handle)."""
+        if self.shape == "box":
+            return float(np.hypot(self.size[0], self.size[1]))
+        if self.shape == "ellipsoid":
+            return max(self.size[0], self.size[1])
+        if self.shape in ("cylinder", "sphere"):
+            return self.size[0]
+        return None
+
+    @property
     def grasp_height(self) -> float:
         """Height of the TCP above the table when grasping."""
         if self.shape == "dish":

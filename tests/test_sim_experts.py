@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from client import schema
+from client.schema import GRIPPER_INDEX
 from sim_client import tasks as task_lib
 from sim_client.env import FrankaEnv
 from sim_client.episode import (
@@ -13,6 +15,7 @@ from sim_client.episode import (
     make_env,
     reset_episode,
     run_expert_episode,
+    staged_miss,
 )
 from sim_client.expert import EXPERT_MAX_JOINT_VEL
 
@@ -82,3 +85,38 @@ def test_noisy_expert_episodes_record_the_experts_own_actions() -> None:
     assert not np.array_equal(a[: min(len(a), len(b))], b[: min(len(a), len(b))])
     assert np.abs(b[:, :7]).max() <= EXPERT_MAX_JOINT_VEL + 1e-6  # the expert's, not noisy
     assert set(np.unique(b[:, 7])) <= {0.0, 1.0}
+
+
+def _closed_on_open_labels(result) -> int:
+    """Steps before the first grasp where the gripper is closed but the demo says open."""
+    grasps = [step for name, step in result.info["first_step"].items() if "grasped" in name]
+    grasp = min(grasps, default=result.steps)
+    state = np.stack([o[schema.STATE] for o in result.observations])[:grasp]
+    labels = np.stack(result.actions)[:grasp]
+    return int(((state[:, GRIPPER_INDEX] > 0.5) & (labels[:, GRIPPER_INDEX] < 0.5)).sum())
+
+
+GRASPING = [t for t in task_lib.SUITE if t.goal.miss_target() is not None]
+
+
+@pytest.mark.parametrize("task", GRASPING, ids=lambda t: t.name)
+def test_a_staged_miss_closes_on_nothing_and_the_demo_shows_the_recovery(
+    task: task_lib.Task,
+) -> None:
+    """The arm closes beside the object first; the demo's labels say open and go back, and
+    the expert still finishes the task. The same episode without the miss never closes
+    before its grasp while the labels say open."""
+    env = physics_env(task)
+    staged = run_expert_episode(env, task, 3, 0, action_noise=0.08, miss_rate=1.0)
+    assert staged.success, staged.info
+    assert _closed_on_open_labels(staged) >= 3
+    plain = run_expert_episode(env, task, 3, 0, action_noise=0.08)
+    assert _closed_on_open_labels(plain) == 0
+
+
+def test_no_staged_miss_where_the_plan_grasps_nothing_at_its_centre() -> None:
+    """A push grasps nothing; a dish is held at its rim."""
+    for name in ("push-brown-box-right", "move-purple-dish-left"):
+        task = task_lib.get_task(name)
+        assert task.goal.miss_target() is None
+        assert staged_miss(physics_env(task), task, 0, 0, rate=1.0) is None

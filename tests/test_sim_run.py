@@ -78,12 +78,14 @@ def test_collect_writes_the_upload_format(demo_root: Path) -> None:
 
 
 def test_wide_start_demos_record_their_spread_and_replay(tmp_path: Path) -> None:
-    """collect.json keeps --home-noise, so `sim_client.labels` replays the same states."""
+    """collect.json keeps --home-noise and --miss-rate, so `sim_client.labels` replays the
+    same states (it reports a demo whose replay differs)."""
     out = tmp_path / "wide"
     collect.main(["--task", TASK.name, "--demos", "1", "--out", str(out), "--workers", "1",
-                  "--home-noise", "0.3"])  # fmt: skip
+                  "--home-noise", "0.3", "--miss-rate", "1"])  # fmt: skip
     task_dir = out / TASK.name
-    assert json.loads((task_dir / "collect.json").read_text())["home_noise"] == 0.3
+    manifest = json.loads((task_dir / "collect.json").read_text())
+    assert manifest["home_noise"] == 0.3 and manifest["miss_rate"] == 1.0
     demo = task_dir / "demo_0000.npz"
     with np.load(demo, allow_pickle=False) as raw:
         assert np.abs(raw[schema.STATE][0, :7] - HOME_QPOS).max() > 0.05
