@@ -12,7 +12,8 @@ suite is spent on it:
   demos     sim_client.collect: per task DEMOS clean expert demos (seed 0) and DEMOS with
             DART-style joint noise 0.08 (seed 2), the arm starting HOME_NOISE rad (per
             joint, uniform) from home: wide starts keep the joints from telling the network
-            where the reach goes (v3c's shortcut)
+            where the reach goes (v3c's shortcut); --miss-demos N more noisy ones (seed 3)
+            that each begin with a staged missed grasp, recorded with the expert's recovery
   train     model.train prime --base on them (float32 where the CPU has no native bf16);
             --front-end-steps N trains the front end alone first (slot loss), and
             --freeze-front-end then trains the policy on its cached features, ~10x faster a step
@@ -20,7 +21,8 @@ suite is spent on it:
             used), the same start-pose spread; sim_client.evaluate's results.json/.md
 
 Layout, under experiments.reproduce's work folder (RICL_WORK_DIR, default data/):
-demos/NAME-clean, demos/NAME-noisy (--demos-of OTHER: OTHER's), checkpoints/base-NAME
+demos/NAME-clean, demos/NAME-noisy (--demos-of OTHER: OTHER's), demos/NAME-miss (always
+NAME's own), checkpoints/base-NAME
 (+ .train/ while training: `--stages train` again resumes), eval/mastery-NAME, logs/.
 Each stage skips what is already done.
 """
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 from client.rest import RestClient
@@ -53,9 +56,23 @@ NOISE = 0.08
 STAGES = ("demos", "train", "evaluate")
 
 
-def sets(name: str) -> list[tuple[Path, int, float]]:
-    """(folder, seed, action noise) of the clean and the noisy demos."""
-    return [(DEMOS / f"{name}-clean", 0, 0.0), (DEMOS / f"{name}-noisy", 2, NOISE)]
+@dataclass(frozen=True)
+class DemoSet:
+    folder: Path
+    count: int
+    seed: int
+    noise: float
+    miss_rate: float = 0.0
+
+
+def sets(a: argparse.Namespace) -> list[DemoSet]:
+    """The clean and the noisy demos (--demos-of's), and the staged-miss ones if asked."""
+    source = a.demos_of or a.name
+    chosen = [DemoSet(DEMOS / f"{source}-clean", a.demos, 0, 0.0),
+              DemoSet(DEMOS / f"{source}-noisy", a.demos, 2, NOISE)]  # fmt: skip
+    if a.miss_demos:
+        chosen.append(DemoSet(DEMOS / f"{a.name}-miss", a.miss_demos, 3, NOISE, miss_rate=1.0))
+    return chosen
 
 
 def checkpoint(name: str) -> Path:
@@ -63,13 +80,15 @@ def checkpoint(name: str) -> Path:
 
 
 def stage_demos(a: argparse.Namespace) -> None:
-    for folder, seed, noise in sets(a.demos_of or a.name):
+    for demo_set in sets(a):
         for task in a.tasks:
-            if complete_demo_dir(folder / task, a.demos):
+            if complete_demo_dir(demo_set.folder / task, demo_set.count):
                 continue
-            run([PYTHON, "-m", "sim_client.collect", "--task", task, "--demos", str(a.demos),
-                 "--seed", str(seed), "--noise", str(noise), "--home-noise", str(a.home_noise),
-                 "--workers", str(a.threads), "--out", str(folder)],
+            run([PYTHON, "-m", "sim_client.collect", "--task", task,
+                 "--demos", str(demo_set.count), "--seed", str(demo_set.seed),
+                 "--noise", str(demo_set.noise), "--miss-rate", str(demo_set.miss_rate),
+                 "--home-noise", str(a.home_noise), "--workers", str(a.threads),
+                 "--out", str(demo_set.folder)],
                 f"collect-{a.name}")  # fmt: skip
 
 
@@ -77,12 +96,13 @@ def stage_train(a: argparse.Namespace) -> None:
     out = checkpoint(a.name)
     if trained(out):
         return
-    folders = [str(folder) for folder, _, _ in sets(a.demos_of or a.name)]
+    folders = [str(demo_set.folder) for demo_set in sets(a)]
     run([PYTHON, "-m", "model.train", "prime", "--base", "--demos", *folders,
          "--encoder", ENCODER, "--cache-dir", str(CACHE), "--out", str(out),
          "--epochs", str(a.epochs), "--lr", "5e-4", "--warmup", "300",
          "--checkpoint-every", "250", "--threads", str(a.threads), *resume_flag(out),
          "--heads", a.heads, "--front-end-steps", str(a.front_end_steps),
+         *(["--init-from", str(checkpoint(a.init_from))] if a.init_from else []),
          *(["--freeze-front-end"] if a.freeze_front_end else []),
          *(["--no-shift"] if a.no_shift else []),
          *(["--wrist-relative"] if a.wrist_relative else [])],
@@ -111,8 +131,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--name", required=True, help="this attempt's name")
     p.add_argument("--demos-of", help="use the demos of this earlier attempt (default: NAME's)")
+    p.add_argument("--init-from", metavar="OTHER",
+                   help="start from this attempt's checkpoint")  # fmt: skip
     p.add_argument("--tasks", nargs="+", required=True, help="priming tasks")
     p.add_argument("--demos", type=int, default=60, help="per task and set (clean, noisy)")
+    p.add_argument("--miss-demos", type=int, default=0,
+                   help="per task: noisy demos that begin with a staged missed grasp")  # fmt: skip
     p.add_argument("--home-noise", type=float, default=0.3)
     p.add_argument("--epochs", type=float, default=8.0)
     p.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))

@@ -177,5 +177,20 @@ def test_mastery_collects_wide_start_demos_and_trains_the_base_on_them(
     mastery.main(["--name", "y", "--demos-of", "x", "--tasks", task, "--stages", "train"])
     assert str(tmp_path / "demos" / "x-clean") in commands[0]  # x's demos, y's checkpoint
     assert commands[0][commands[0].index("--out") + 1] == str(tmp_path / "checkpoints" / "base-y")
+    commands.clear()
+    noisy = tmp_path / "demos" / "x-noisy" / task
+    noisy.mkdir(parents=True)
+    for i in range(6):
+        (noisy / f"demo_{i:04d}.npz").write_bytes(b"")
+    mastery.main(["--name", "z", "--demos-of", "x", "--demos", "6", "--miss-demos", "4",
+                  "--init-from", "x", "--tasks", task, "--stages", "demos", "train"])  # fmt: skip
+    collect, train = commands  # x's sets are there; z's staged-miss set is collected
+    assert collect[collect.index("--out") + 1] == str(tmp_path / "demos" / "z-miss")
+    assert collect[collect.index("--miss-rate") + 1] == "1.0"
+    assert collect[collect.index("--demos") + 1] == "4"
+    assert (
+        str(tmp_path / "demos" / "z-miss") in train and str(tmp_path / "demos" / "x-noisy") in train
+    )
+    assert train[train.index("--init-from") + 1] == str(tmp_path / "checkpoints" / "base-x")
     with pytest.raises(SystemExit, match="not a priming task"):
         mastery.main(["--name", "x", "--tasks", reproduce.held_out()[0]])
