@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -15,7 +16,7 @@ from client.demos import aux_labels_path
 from model.batch import STATE_HIDDEN
 from model.checkpoint import load_checkpoint
 from model.data import load_demos, training_neighbours
-from model.dataset import Augment
+from model.dataset import HAND_COLUMNS, Augment
 from model.inference import Predictor
 from model.model import RiclConfig
 from model.train import (
@@ -573,3 +574,46 @@ def test_bf16_autocast_is_the_default_only_where_the_cpu_has_it(monkeypatch) -> 
         monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda v=avx512_bf16: v)
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda v=amx: v)
         assert TrainConfig().bf16 is expected
+
+
+def test_perception_scores_each_cameras_read_out_of_the_primary_object(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """experiments.perception: the slot heads made to answer one fixed point, so each
+    camera's error is the distance from it to the object's labelled slot (found by
+    matching the task's own target), in the world and, for the wrist, relative to the hand."""
+    from experiments import perception
+    from model.checkpoint import save_checkpoint
+
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
+    ckpt = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
+    cfg = ckpt.config
+    answer = np.zeros((cfg.aux_slots, 3), np.float32)
+    answer[2] = (0.30, 0.20, 0.10)  # the object's slot answers this point, every camera
+    with torch.no_grad():
+        for head in ckpt.model.slot_heads:
+            head.weight.zero_()
+            head.bias.copy_(torch.from_numpy(answer.reshape(-1)))
+    save_checkpoint(tmp_path / "fixed", ckpt)
+    width = cfg.aux_dim + 3 * cfg.aux_slots + HAND_COLUMNS
+    for demo in sorted((demos_dir / "task-0").glob("demo_*.npz")):
+        labels = np.full((len(np.load(demo)["actions"]), width), np.nan, np.float32)
+        labels[:, :3] = (0.25, 0.25, 0.25)  # the task's object ...
+        labels[:, cfg.aux_dim + 6 : cfg.aux_dim + 9] = (0.25, 0.25, 0.25)  # ... is slot 2
+        labels[:, cfg.aux_dim : cfg.aux_dim + 3] = (0.30, 0.20, 0.10)  # another item
+        labels[:, -4:] = (0.25, 0.20, 0.25, 0.0)  # the hand 5 cm from it, yaw 0
+        np.save(aux_labels_path(demo), labels)
+    out = tmp_path / "perception.json"
+    args = [str(tmp_path / "fixed"), str(demos_dir / "task-0"), "--out", str(out)]
+    assert perception.main(args) == 0
+    world = json.loads(out.read_text())["all_steps"]
+    expected = 100 * float(np.linalg.norm([0.05, -0.05, -0.15]))
+    assert all(world[c]["rms_cm"] == pytest.approx(expected, rel=1e-4) for c in world)
+    assert perception.main([*args, "--wrist-relative"]) == 0
+    relative = json.loads(out.read_text())["all_steps"]
+    # relative to the hand the object is at (0, 0.05, 0); the head still answers (0.3, 0.2, 0.1)
+    assert relative["wrist"]["rms_cm"] == pytest.approx(
+        100 * float(np.linalg.norm([0.30, 0.15, 0.10])), rel=1e-4
+    )
+    assert relative["top"]["rms_cm"] == pytest.approx(expected, rel=1e-4)
+    assert "wrist relative to the hand" in capsys.readouterr().out
