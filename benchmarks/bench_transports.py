@@ -1,6 +1,7 @@
 """Transport overhead side by side: the websocket, gRPC unary Infer and gRPC InferStream.
 
-One in-process uvicorn server with its gRPC face, a small task uploaded over gRPC, then per
+One server (`python -m server`, its own process, as deployed) with its gRPC face, a small
+task uploaded over gRPC, then per
 round the same DROID-sized observation (three 224x224x3 images + state) through each of
 the three clients, in a shuffled order each round (interleaved, so that the machine's load
 falls on all three alike). Reported per transport, p50 and p99 over the rounds after the
@@ -18,18 +19,16 @@ import random
 import tempfile
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 from bench_serving import percentiles, synthetic_demo
-from live_server import free_port, running_server
+from live_server import free_port, server_process
 from tqdm import tqdm
 
 from client import schema
 from client.grpc_policy import GrpcPolicy
 from client.grpc_tasks import GrpcTasks
 from client.websocket_policy import WebsocketPolicy
-from server.settings import Settings
 
 TASK = "bench"
 WARM_UP = 10
@@ -61,14 +60,11 @@ def main() -> None:
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as data_dir:
-        settings = Settings(
-            data_dir=Path(data_dir),
-            policy="retrieve-and-play",
-            encoder=args.encoder,
-            grpc_port=free_port(),
-        )
-        with running_server(settings) as url:
-            target = f"grpc://127.0.0.1:{settings.grpc_port}"
+        grpc_port = free_port()
+        env = {"RICL_DATA_DIR": data_dir, "RICL_POLICY": "retrieve-and-play",
+               "RICL_ENCODER": args.encoder, "RICL_GRPC_PORT": str(grpc_port)}  # fmt: skip
+        with server_process(env, startup_timeout_s=300, entry_point=True) as (url, _):
+            target = f"grpc://127.0.0.1:{grpc_port}"
             with GrpcTasks(target) as tasks:
                 tasks.put_task(TASK, "pick up the cube")
                 for seed in range(args.demos):
