@@ -9,6 +9,7 @@ Directions are the robot's: it stands at the origin facing +x, so "left" is +y.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import mujoco
@@ -96,28 +97,39 @@ def _rim_grasp(env, obj, centre, base_z, current) -> tuple[np.ndarray, float]:
 
 
 # --- plans ----------------------------------------------------------------------------
-def pick_phases(obj: ObjectSpec) -> list[ex.PhaseFactory]:
-    """Above the object, down, close, lift."""
+def grasp_approach(
+    pose: Callable[[FrankaEnv], tuple[np.ndarray, float]], names: tuple[str, str, str]
+) -> tuple[list[ex.PhaseFactory], dict[str, tuple[np.ndarray, float]]]:
+    """Above the TCP pose `pose(env)` (fixed when the first phase starts), down to it,
+    close. Returns the phases and the memo that holds the pose for the phases after."""
     memo: dict[str, tuple[np.ndarray, float]] = {}
 
-    def pre_grasp(env: FrankaEnv) -> ex.Phase:
-        pos, yaw = grasp_pose(env, obj)
-        memo["grasp"] = (pos, yaw)
-        return ex.Phase("pre_grasp", pos + 0.1 * UP, yaw, 0.0, tol=0.012, max_ticks=70)
+    def above(env: FrankaEnv) -> ex.Phase:
+        pos, yaw = memo["pose"] = pose(env)
+        return ex.Phase(names[0], pos + 0.1 * UP, yaw, 0.0, tol=0.012, max_ticks=70)
 
     def descend(env: FrankaEnv) -> ex.Phase:
-        pos, yaw = memo["grasp"]
-        return ex.Phase("descend", pos, yaw, 0.0, tol=0.006, max_ticks=40, max_speed=0.15)
+        pos, yaw = memo["pose"]
+        return ex.Phase(names[1], pos, yaw, 0.0, tol=0.006, max_ticks=40, max_speed=0.15)
 
     def close(env: FrankaEnv) -> ex.Phase:
-        pos, yaw = memo["grasp"]
-        return ex.Phase("close", pos, yaw, 1.0, tol=0.02, min_ticks=7, max_ticks=12)
+        pos, yaw = memo["pose"]
+        return ex.Phase(names[2], pos, yaw, 1.0, tol=0.02, min_ticks=7, max_ticks=12)
+
+    return [above, descend, close], memo
+
+
+def pick_phases(obj: ObjectSpec) -> list[ex.PhaseFactory]:
+    """Above the object, down, close, lift."""
+    approach, memo = grasp_approach(
+        lambda env: grasp_pose(env, obj), ("pre_grasp", "descend", "close")
+    )
 
     def lift(env: FrankaEnv) -> ex.Phase:
-        pos, yaw = memo["grasp"]
+        pos, yaw = memo["pose"]
         return ex.Phase("lift", np.array([pos[0], pos[1], LIFT_Z]), yaw, 1.0, tol=0.02)
 
-    return [pre_grasp, descend, close, lift]
+    return [*approach, lift]
 
 
 def missed_grasp_phases(obj: ObjectSpec, rng: np.random.Generator) -> list[ex.PhaseFactory]:
@@ -131,27 +143,18 @@ def missed_grasp_phases(obj: ObjectSpec, rng: np.random.Generator) -> list[ex.Ph
         raise ValueError(f"{obj.key} is not grasped at its centre: no staged miss beside it")
     distance = radius + rng.uniform(*MISS_CLEARANCE)
     side = rng.choice([-1.0, 1.0])
-    memo: dict[str, tuple[np.ndarray, float]] = {}
 
-    def above(env: FrankaEnv) -> ex.Phase:
+    def beside(env: FrankaEnv) -> tuple[np.ndarray, float]:
         pos, yaw = grasp_pose(env, obj)
-        beside = pos + side * distance * np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        memo["beside"] = (beside, yaw)
-        return ex.Phase("miss_above", beside + 0.1 * UP, yaw, 0.0, tol=0.012, max_ticks=70)
+        return pos + side * distance * np.array([np.cos(yaw), np.sin(yaw), 0.0]), yaw
 
-    def descend(env: FrankaEnv) -> ex.Phase:
-        pos, yaw = memo["beside"]
-        return ex.Phase("miss_descend", pos, yaw, 0.0, tol=0.006, max_ticks=40, max_speed=0.15)
-
-    def close(env: FrankaEnv) -> ex.Phase:
-        pos, yaw = memo["beside"]
-        return ex.Phase("miss_close", pos, yaw, 1.0, tol=0.02, min_ticks=7, max_ticks=12)
+    approach, memo = grasp_approach(beside, ("miss_above", "miss_descend", "miss_close"))
 
     def rise(env: FrankaEnv) -> ex.Phase:
-        pos, yaw = memo["beside"]
+        pos, yaw = memo["pose"]
         return ex.Phase("miss_rise", pos + MISS_RISE * UP, yaw, 1.0, tol=0.015, max_ticks=30)
 
-    return [above, descend, close, rise]
+    return [*approach, rise]
 
 
 def place_phases(obj: ObjectSpec, place_xy, floor_z: float) -> list[ex.PhaseFactory]:
