@@ -29,7 +29,7 @@ from tqdm import tqdm
 from client.demos import aux_labels_path, demo_paths, save_demo, write_task_file
 from sim_client import tasks as task_lib
 from sim_client.env import HOME_NOISE
-from sim_client.episode import make_env, run_expert_episode
+from sim_client.episode import expert_episode
 
 MAX_ATTEMPTS_FACTOR = 2  # try at most this many episodes per wanted demo
 STAGING_PREFIX = ".episode_"
@@ -44,9 +44,6 @@ class EpisodeOutcome:
     seconds: float
 
 
-_ENVS: dict[str, object] = {}  # one env per task in each worker process
-
-
 def _collect_episode(
     task_name: str,
     seed: int,
@@ -58,20 +55,8 @@ def _collect_episode(
 ) -> EpisodeOutcome:
     """Worker: run one expert episode and stage its demo file if it succeeded."""
     start = time.perf_counter()
-    task = task_lib.get_task(task_name)
-    key = f"{task_name}@{home_noise}"
-    env = _ENVS.get(key)
-    if env is None:
-        env = _ENVS[key] = make_env(task, render=True, home_noise=home_noise)
-    result = run_expert_episode(
-        env,  # type: ignore[arg-type]
-        task,
-        seed,
-        episode,
-        record=True,
-        action_noise=noise,
-        miss_rate=miss_rate,
-    )
+    result = expert_episode(task_name, seed, episode, noise=noise, home_noise=home_noise,
+                            miss_rate=miss_rate, render=True)  # fmt: skip
     path = None
     if result.success:
         staged = Path(out_dir) / f"{STAGING_PREFIX}{episode:05d}.npz"

@@ -17,7 +17,7 @@ from client import schema
 from sim_client.env import HOME_NOISE, FrankaEnv
 from sim_client.expert import ScriptedExpert
 from sim_client.goals import Progress, missed_grasp_phases
-from sim_client.tasks import Task, aux_labels
+from sim_client.tasks import Task, aux_labels, get_task
 
 EXPERT_HOLD_STEPS = 3  # steps recorded after the expert's plan ends
 NOISE_CORRELATION = 0.8  # per control step: noise that persists ~5 steps moves the arm visibly
@@ -30,6 +30,29 @@ def episode_rng(task: str, seed: int, episode: int) -> np.random.Generator:
 
 def make_env(task: Task, render: bool = True, home_noise: float = HOME_NOISE) -> FrankaEnv:
     return FrankaEnv(task.scene, prompt=task.prompt, render=render, home_noise=home_noise)
+
+
+_ENVS: dict[tuple[str, float, bool], FrankaEnv] = {}  # this process's, reused across episodes
+
+
+def expert_episode(
+    task_name: str,
+    seed: int,
+    episode: int,
+    *,
+    noise: float,
+    home_noise: float,
+    miss_rate: float,
+    render: bool,
+) -> EpisodeResult:
+    """run_expert_episode in this process's env for (task, start spread, rendering), made
+    once: what collect's and labels' pool workers run per episode."""
+    task = get_task(task_name)
+    key = (task_name, home_noise, render)
+    env = _ENVS.get(key)
+    if env is None:
+        env = _ENVS[key] = make_env(task, render=render, home_noise=home_noise)
+    return run_expert_episode(env, task, seed, episode, action_noise=noise, miss_rate=miss_rate)
 
 
 def reset_episode(env: FrankaEnv, task: Task, seed: int, episode: int) -> tuple[dict, Progress]:

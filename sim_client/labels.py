@@ -23,12 +23,9 @@ from tqdm import tqdm
 
 from client import schema
 from client.demos import aux_labels_path
-from sim_client import tasks as task_lib
 from sim_client.collect import make_pool, save_aux
 from sim_client.env import HOME_NOISE
-from sim_client.episode import make_env, run_expert_episode
-
-_ENVS: dict[str, object] = {}
+from sim_client.episode import expert_episode
 
 
 def label_demo(
@@ -41,19 +38,8 @@ def label_demo(
     miss_rate: float = 0.0,
 ) -> str | None:
     """Replay one demo's episode; write its aux labels. Returns a problem, or None."""
-    task = task_lib.get_task(task_name)
-    key = f"{task_name}@{home_noise}"
-    env = _ENVS.get(key)
-    if env is None:
-        env = _ENVS[key] = make_env(task, render=False, home_noise=home_noise)
-    result = run_expert_episode(
-        env,  # type: ignore[arg-type]
-        task,
-        seed,
-        episode,
-        action_noise=noise,
-        miss_rate=miss_rate,
-    )
+    result = expert_episode(task_name, seed, episode, noise=noise, home_noise=home_noise,
+                            miss_rate=miss_rate, render=False)  # fmt: skip
     with np.load(demo, allow_pickle=False) as npz:
         recorded = npz[schema.STATE]
     replayed = np.stack([o[schema.STATE] for o in result.observations])
