@@ -16,16 +16,15 @@ grpcio and numpy only; no pickle anywhere.
 
 from __future__ import annotations
 
+import asyncio
 import logging
-import queue
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
 import grpc
 
-from client import protowire
+from client import protowire, schema
 from client.contract import ObservationError, detect_style
 from client.errors import ServerError, ServerUnreachable
 from client.precheck import ObservationRefused, observation_refusal, reported_limit
@@ -37,7 +36,6 @@ logger = logging.getLogger(__name__)
 
 SCHEME = "grpc://"
 DEFAULT_PORT = 50051
-_END = object()  # closes a stream's request iterator
 _RETRIED = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
 
 
@@ -78,46 +76,49 @@ def server_error(exc: grpc.RpcError, context: str) -> ServerError | ServerUnreac
 
 
 class _Session:
-    """One InferStream. The caller reads its replies itself (no hand-off to a reader thread
-    on the way back); a watchdog cancels the stream when a reply is late, checking a
-    quarter of ``timeout_s`` apart, so a late reply is noticed within 1.25 x ``timeout_s``."""
+    """One InferStream, driven on a private event loop (grpc.aio) by the caller's thread:
+    it writes the observation and reads the reply itself. The sync API would hand each
+    request to a thread that consumes the request iterator; without that hop the stream's
+    overhead fell by ~0.5 ms a round (docs/benchmarks/bench_transports.txt). A reply later
+    than ``timeout_s`` raises ``TimeoutError``."""
 
-    def __init__(self, stub: ricl_pb2_grpc.PolicyStub, metadata: tuple, timeout_s: float) -> None:
-        self._requests: queue.SimpleQueue[Any] = queue.SimpleQueue()
-        self._call = stub.InferStream(iter(self._requests.get, _END), metadata=metadata)
+    def __init__(self, target: str, metadata: tuple, timeout_s: float) -> None:
+        self._loop = asyncio.new_event_loop()
         self._timeout_s = timeout_s
-        self._deadline: float | None = None
-        self._late = False
-        self._closed = threading.Event()
-        threading.Thread(target=self._watch, daemon=True, name="grpc-stream-watchdog").start()
+        self._channel, self._call = self._loop.run_until_complete(_open_stream(target, metadata))
 
-    def _watch(self) -> None:
-        while not self._closed.is_set():
-            deadline = self._deadline
-            if deadline is not None and time.monotonic() >= deadline:
-                self._late = True
-                self._call.cancel()
-                return
-            self._closed.wait(self._timeout_s / 4)
+    def exchange(self, message: bytes) -> pb.ActionChunk:
+        reply = self._loop.run_until_complete(
+            asyncio.wait_for(self._round(message), self._timeout_s)
+        )
+        if reply is grpc.aio.EOF:
+            raise EOFError("the server ended the stream")
+        return reply
 
-    def exchange(self, message: pb.Observation) -> pb.ActionChunk:
-        self._deadline = time.monotonic() + self._timeout_s
-        self._requests.put(message)
-        try:
-            return next(self._call)
-        except StopIteration:
-            raise EOFError("the server ended the stream") from None
-        except grpc.RpcError:
-            if self._late:
-                raise TimeoutError from None
-            raise
-        finally:
-            self._deadline = None
+    async def _round(self, message: bytes) -> Any:
+        await self._call.write(message)
+        return await self._call.read()
 
     def close(self) -> None:
-        self._closed.set()
-        self._requests.put(_END)
+        if self._loop.is_closed():
+            return
         self._call.cancel()
+        self._loop.run_until_complete(self._channel.close())
+        self._loop.close()
+
+
+async def _open_stream(target: str, metadata: tuple) -> tuple[grpc.aio.Channel, Any]:
+    """A channel and its InferStream call, made on the loop that will drive them."""
+    channel = grpc.aio.insecure_channel(target, options=channel_options())
+    stream = channel.stream_stream(
+        method_path("InferStream"), response_deserializer=pb.ActionChunk.FromString
+    )  # takes serialized Observations
+    return channel, stream(metadata=metadata)
+
+
+def method_path(method: str) -> str:
+    """``/ricl.v1.Policy/<method>``, as the generated stub calls it."""
+    return f"/{pb.DESCRIPTOR.services_by_name['Policy'].full_name}/{method}"
 
 
 class GrpcPolicy(RemotePolicy):
@@ -157,8 +158,12 @@ class GrpcPolicy(RemotePolicy):
         self.retry_backoff_s = retry_backoff_s
         self._retries = Retries(connect_retries, retry_backoff_s, sleep)
         self._metadata = auth_metadata(api_key)
-        self._channel = grpc.insecure_channel(grpc_target(url, port), options=channel_options())
+        self._target = grpc_target(url, port)
+        self._channel = grpc.insecure_channel(self._target, options=channel_options())
         self._stub = ricl_pb2_grpc.PolicyStub(self._channel)
+        self._infer = self._channel.unary_unary(
+            method_path("Infer"), response_deserializer=pb.ActionChunk.FromString
+        )  # takes the serialized Observation
         self._session: _Session | None = None
         self.metadata: dict[str, Any] = {}
         self.reconnects = 0  # times the server was reached again after it went away
@@ -173,10 +178,11 @@ class GrpcPolicy(RemotePolicy):
         Raises ``ObservationRefused`` (nothing sent) for one ricl-serve would refuse,
         ``GrpcServerError`` for a refusal by the server.
         """
-        message = protowire.to_observation(obs)  # encoding errors are the caller's
+        message, sent = protowire.encoded_observation(obs)  # encoding errors are the caller's
         if self.task and not message.task:
-            message.task = self.task
-        refusal = self._refusal(message)
+            message.task = sent[schema.TASK] = self.task
+        message = message.SerializeToString()  # once: its size is checked, then it is sent
+        refusal = self._refusal(message, sent)
         if refusal is not None:
             raise ObservationRefused(refusal, self.url)
         start = time.perf_counter()
@@ -196,19 +202,19 @@ class GrpcPolicy(RemotePolicy):
 
     # -- calls ----------------------------------------------------------------------------
 
-    def _refusal(self, message: pb.Observation) -> str | None:
+    def _refusal(self, message: bytes, sent: dict[str, Any]) -> str | None:
         limit = reported_limit(self.metadata, "max_message_bytes")
-        if limit is not None and message.ByteSize() > limit:
-            return f"message is {message.ByteSize()} bytes; the limit is {limit}"
-        return observation_refusal(protowire.observation_dict(message), self.metadata)
+        if limit is not None and len(message) > limit:
+            return f"message is {len(message)} bytes; the limit is {limit}"
+        return observation_refusal(sent, self.metadata)
 
-    def _exchange(self, message: pb.Observation) -> pb.ActionChunk:
+    def _exchange(self, message: bytes) -> pb.ActionChunk:
         context = f"inference at {self.url}"
         try:
             if not self.streaming:
-                return self._stub.Infer(message, timeout=self.timeout_s, metadata=self._metadata)
+                return self._infer(message, timeout=self.timeout_s, metadata=self._metadata)
             if self._session is None:
-                self._session = _Session(self._stub, self._metadata, self.timeout_s)
+                self._session = _Session(self._target, self._metadata, self.timeout_s)
             return self._session.exchange(message)
         except grpc.RpcError as exc:
             self._drop()

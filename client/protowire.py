@@ -9,6 +9,7 @@ its shape and size get ``client.wire``'s checks, so a malformed one raises the s
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -38,6 +39,7 @@ TIMING_FIELDS = ("infer_ms", "queue_ms", "encode_ms", "retrieval_ms", "policy_ms
 # -- arrays -----------------------------------------------------------------------------------
 
 
+@functools.cache
 def _dtype_name(dtype: np.dtype) -> str:
     """numpy's name ('float32') where it names the dtype alone, else its string ('<U5')."""
     try:
@@ -52,8 +54,9 @@ def to_tensor(value: Any) -> pb.Tensor:
     return tensor
 
 
-def fill_tensor(tensor: pb.Tensor, value: Any) -> None:
-    """Write ``value`` into ``tensor`` in place (a message's field: no copy of a copy)."""
+def fill_tensor(tensor: pb.Tensor, value: Any) -> np.ndarray:
+    """Write ``value`` into ``tensor`` in place (a message's field: no copy of a copy);
+    returns the array written, equal to what ``from_tensor`` will read back."""
     array = np.asarray(value)
     if array.dtype.kind in "VOc":
         raise WireError(f"cannot send arrays of dtype {array.dtype} (object/void/complex)")
@@ -61,6 +64,7 @@ def fill_tensor(tensor: pb.Tensor, value: Any) -> None:
     tensor.dtype = _dtype_name(little.dtype)
     tensor.shape[:] = little.shape
     tensor.data = little.tobytes(order="C")
+    return little
 
 
 def from_tensor(tensor: pb.Tensor) -> np.ndarray:
@@ -90,7 +94,14 @@ def _named(key: str, tensor: pb.Tensor) -> np.ndarray:
 
 def to_observation(obs: Mapping[str, Any]) -> pb.Observation:
     """An observation dict (any key set the websocket takes) as an Observation message."""
+    return encoded_observation(obs)[0]
+
+
+def encoded_observation(obs: Mapping[str, Any]) -> tuple[pb.Observation, dict[str, Any]]:
+    """The Observation message and ``observation_dict`` of it, the latter from the arrays
+    as written rather than decoded again (a robot checks what it sends, every step)."""
     message = pb.Observation()
+    arrays: dict[str, Any] = {}
     for key, value in obs.items():
         if value is None:
             continue
@@ -99,14 +110,17 @@ def to_observation(obs: Mapping[str, Any]) -> pb.Observation:
         elif isinstance(value, str) and key == schema.TASK:
             message.task = value
         else:
-            fill_tensor(message.arrays[key], value)
-    return message
+            arrays[key] = fill_tensor(message.arrays[key], value)
+    return message, _with_prompt_and_task(arrays, message)
 
 
 def observation_dict(message: pb.Observation) -> dict[str, Any]:
     """What the websocket would have decoded from the same observation: arrays by key, the
     prompt under the key its key set reads (``prompt``, or ``query_prompt`` for RICL's)."""
-    obs: dict[str, Any] = arrays_from(message.arrays)
+    return _with_prompt_and_task(arrays_from(message.arrays), message)
+
+
+def _with_prompt_and_task(obs: dict[str, Any], message: pb.Observation) -> dict[str, Any]:
     if message.prompt:
         obs[_prompt_key(obs)] = message.prompt
     if message.task:

@@ -15,7 +15,7 @@ from grpc_live import Served, serving, worker_held
 from live_server import free_port
 
 from client import cli, schema
-from client.chunking import ChunkExecutor
+from client.chunking import AsyncChunkExecutor, ChunkExecutor
 from client.contract import DemoError, ObservationError, check_observation
 from client.errors import ServerUnreachable
 from client.grpc_policy import GrpcPolicy, GrpcServerError
@@ -56,6 +56,17 @@ def test_a_chunk_executor_drives_a_grpc_policy(served: Served, streaming: bool) 
     assert [q.executed for q in executor.queries] == [8, 8]  # its chunks end grasping
     timing = executor.queries[1].result["server_timing"]
     assert ("prev_total_ms" in timing) is streaming
+
+
+def test_an_async_executor_queries_from_its_worker_thread(served: Served) -> None:
+    """The stream's event loop is made on the worker's thread and closed from this one."""
+    policy = grpc_policy(served)
+    executor = AsyncChunkExecutor(policy, control_hz=15.0)
+    actions = [executor.act(observation(step % 10)) for step in range(20)]
+    executor.close()
+    policy.close()
+    assert len(actions) == 20 and len(executor.queries) >= 2
+    assert policy._session is None
 
 
 def test_replies_are_the_websockets(served: Served) -> None:

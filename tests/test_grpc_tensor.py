@@ -162,3 +162,32 @@ def test_dtype_strings_numpy_cannot_parse_are_a_wire_error_over_msgpack_too(dtyp
     )
     with pytest.raises(WireError, match=r"unknown array dtype|is not allowed"):
         wire.unpackb(message)
+
+
+@pytest.mark.parametrize(
+    "obs",
+    [
+        {"top_image": np.ones((8, 8, 3), np.uint8), "state": [0.5, 1.0], "prompt": "go"},
+        {
+            "query_top_image": np.ones((4, 4, 3), np.uint8),
+            "query_state": np.arange(8, dtype=">f4"),
+            "query_prompt": "go",
+            "task": "t",
+        },
+        {
+            "observation/exterior_image_1_left": np.ones((6, 6, 3), np.uint8)[:, ::2],
+            "observation/joint_position": np.arange(7, dtype=np.float64),
+            "prompt": "go",
+        },
+    ],
+)
+def test_the_dict_encoded_alongside_is_what_decoding_the_message_gives(obs: dict) -> None:
+    message, as_written = protowire.encoded_observation(obs)
+    decoded = protowire.observation_dict(message)
+    assert as_written.keys() == decoded.keys()
+    for key, value in decoded.items():
+        if isinstance(value, str):
+            assert as_written[key] == value
+        else:
+            assert as_written[key].dtype == value.dtype and as_written[key].shape == value.shape
+            np.testing.assert_array_equal(as_written[key], value)
