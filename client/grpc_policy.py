@@ -88,16 +88,15 @@ class _Session:
         self._channel, self._call = self._loop.run_until_complete(_open_stream(target, metadata))
 
     def exchange(self, message: bytes) -> pb.ActionChunk:
-        reply = self._loop.run_until_complete(
-            asyncio.wait_for(self._round(message), self._timeout_s)
-        )
+        reply = self._loop.run_until_complete(self._round(message))
         if reply is grpc.aio.EOF:
             raise EOFError("the server ended the stream")
         return reply
 
     async def _round(self, message: bytes) -> Any:
-        await self._call.write(message)
-        return await self._call.read()
+        async with asyncio.timeout(self._timeout_s):  # no task of its own, as wait_for makes
+            await self._call.write(message)
+            return await self._call.read()
 
     def close(self) -> None:
         if self._loop.is_closed():
