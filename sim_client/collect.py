@@ -29,7 +29,7 @@ from tqdm import tqdm
 from client.demos import aux_labels_path, demo_paths, save_demo, write_task_file
 from sim_client import tasks as task_lib
 from sim_client.env import HOME_NOISE
-from sim_client.episode import expert_episode
+from sim_client.episode import CLEAN, Perturbation, expert_episode
 
 MAX_ATTEMPTS_FACTOR = 2  # try at most this many episodes per wanted demo
 STAGING_PREFIX = ".episode_"
@@ -45,18 +45,11 @@ class EpisodeOutcome:
 
 
 def _collect_episode(
-    task_name: str,
-    seed: int,
-    episode: int,
-    out_dir: str,
-    noise: float = 0.0,
-    home_noise: float = HOME_NOISE,
-    miss_rate: float = 0.0,
+    task_name: str, seed: int, episode: int, out_dir: str, perturbation: Perturbation
 ) -> EpisodeOutcome:
     """Worker: run one expert episode and stage its demo file if it succeeded."""
     start = time.perf_counter()
-    result = expert_episode(task_name, seed, episode, noise=noise, home_noise=home_noise,
-                            miss_rate=miss_rate, render=True)  # fmt: skip
+    result = expert_episode(task_name, seed, episode, perturbation, render=True)
     path = None
     if result.success:
         staged = Path(out_dir) / f"{STAGING_PREFIX}{episode:05d}.npz"
@@ -91,16 +84,14 @@ def collect_task(
     out: Path,
     seed: int = 0,
     pool: ProcessPoolExecutor | None = None,
-    noise: float = 0.0,
-    home_noise: float = HOME_NOISE,
-    miss_rate: float = 0.0,
+    perturbation: Perturbation = CLEAN,
 ) -> list[Path]:
     """Collect `demos` successful expert demos of `task` into OUT/<task>/.
 
-    ``noise`` > 0: the arm executes the expert's joint velocities plus correlated noise
-    of that std (rad/s, DART-style) while the demo records the expert's own actions.
-    ``home_noise``: the spread (rad per joint) of the arm's start pose around home.
-    ``miss_rate``: the share of episodes that begin with a staged missed grasp
+    ``perturbation.action_noise`` > 0: the arm executes the expert's joint velocities plus
+    correlated noise of that std (rad/s, DART-style) while the demo records the expert's
+    own actions; ``home_noise``: the spread (rad per joint) of the arm's start pose around
+    home; ``miss_rate``: the share of episodes that begin with a staged missed grasp
     (episode.run_expert_episode)."""
     task_dir = out / task.name
     task_dir.mkdir(parents=True, exist_ok=True)
@@ -116,9 +107,7 @@ def collect_task(
                 raise RuntimeError(f"{task.name}: the expert failed too often ({outcomes})")
             batch = range(next_episode, next_episode + missing)
             next_episode += missing
-            args = [
-                (task.name, seed, i, str(task_dir), noise, home_noise, miss_rate) for i in batch
-            ]
+            args = [(task.name, seed, i, str(task_dir), perturbation) for i in batch]
             if pool is None:
                 results = (_collect_episode(*a) for a in args)
             else:
@@ -138,7 +127,7 @@ def collect_task(
     for extra in task_dir.glob(f"{STAGING_PREFIX}*.npz"):
         extra.unlink()
         aux_labels_path(extra).unlink(missing_ok=True)
-    _write_manifest(task_dir, task, seed, outcomes, kept, noise, home_noise, miss_rate)
+    _write_manifest(task_dir, task, seed, outcomes, kept, perturbation)
     return paths
 
 
@@ -148,17 +137,13 @@ def _write_manifest(
     seed: int,
     outcomes,
     kept,
-    noise: float,
-    home_noise: float,
-    miss_rate: float,
+    perturbation: Perturbation,
 ) -> None:
     """collect.json: how the demos were made (seed, episode indices, expert failures)."""
     manifest = {
         "task": task.name,
         "seed": seed,
-        "action_noise": noise,
-        "home_noise": home_noise,
-        "miss_rate": miss_rate,
+        **perturbation.to_json(),
         "demos": [
             {"file": f"demo_{k:04d}.npz", "episode": o.episode, "steps": o.steps}
             for k, o in enumerate(kept)
@@ -240,9 +225,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.out,
                 seed=args.seed,
                 pool=pool,
-                noise=args.noise,
-                home_noise=args.home_noise,
-                miss_rate=args.miss_rate,
+                perturbation=Perturbation(args.noise, args.home_noise, args.miss_rate),
             )
             total += len(paths)
             if args.upload:

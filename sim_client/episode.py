@@ -23,6 +23,28 @@ EXPERT_HOLD_STEPS = 3  # steps recorded after the expert's plan ends
 NOISE_CORRELATION = 0.8  # per control step: noise that persists ~5 steps moves the arm visibly
 
 
+@dataclass(frozen=True)
+class Perturbation:
+    """How an expert episode departs from a clean one: what collect.json records (under
+    these names) and sim_client.labels replays."""
+
+    action_noise: float = 0.0  # DART-style joint noise std (rad/s); the demo records the expert's
+    home_noise: float = HOME_NOISE  # the start pose's spread around home (rad per joint)
+    miss_rate: float = 0.0  # the share of episodes that begin with a staged missed grasp
+
+    def to_json(self) -> dict[str, float]:
+        return {"action_noise": self.action_noise, "home_noise": self.home_noise,
+                "miss_rate": self.miss_rate}  # fmt: skip
+
+    @classmethod
+    def from_json(cls, record: dict) -> Perturbation:
+        """From a collect.json; keys older collections lack take the defaults."""
+        return cls(**{k: float(record.get(k, v)) for k, v in CLEAN.to_json().items()})
+
+
+CLEAN = Perturbation()
+
+
 def episode_rng(task: str, seed: int, episode: int) -> np.random.Generator:
     key = zlib.crc32(task.encode())
     return np.random.default_rng(np.random.SeedSequence([seed, key, episode]))
@@ -39,20 +61,24 @@ def expert_episode(
     task_name: str,
     seed: int,
     episode: int,
+    perturbation: Perturbation,
     *,
-    noise: float,
-    home_noise: float,
-    miss_rate: float,
     render: bool,
+    on_step: Callable[[FrankaEnv], None] | None = None,
 ) -> EpisodeResult:
     """run_expert_episode in this process's env for (task, start spread, rendering), made
-    once: what collect's and labels' pool workers run per episode."""
+    once: what collect's, labels' and trace's workers run per episode. ``on_step(env)``
+    after every control step."""
     task = get_task(task_name)
-    key = (task_name, home_noise, render)
+    key = (task_name, perturbation.home_noise, render)
     env = _ENVS.get(key)
     if env is None:
-        env = _ENVS[key] = make_env(task, render=render, home_noise=home_noise)
-    return run_expert_episode(env, task, seed, episode, action_noise=noise, miss_rate=miss_rate)
+        env = _ENVS[key] = make_env(task, render=render, home_noise=perturbation.home_noise)
+    return run_expert_episode(
+        env, task, seed, episode,
+        on_step=None if on_step is None else lambda _: on_step(env),
+        action_noise=perturbation.action_noise, miss_rate=perturbation.miss_rate,
+    )  # fmt: skip
 
 
 def reset_episode(env: FrankaEnv, task: Task, seed: int, episode: int) -> tuple[dict, Progress]:

@@ -24,22 +24,14 @@ from tqdm import tqdm
 from client import schema
 from client.demos import aux_labels_path
 from sim_client.collect import make_pool, save_aux
-from sim_client.env import HOME_NOISE
-from sim_client.episode import expert_episode
+from sim_client.episode import Perturbation, expert_episode
 
 
 def label_demo(
-    task_name: str,
-    demo: str,
-    seed: int,
-    episode: int,
-    noise: float,
-    home_noise: float,
-    miss_rate: float = 0.0,
+    task_name: str, demo: str, seed: int, episode: int, perturbation: Perturbation
 ) -> str | None:
     """Replay one demo's episode; write its aux labels. Returns a problem, or None."""
-    result = expert_episode(task_name, seed, episode, noise=noise, home_noise=home_noise,
-                            miss_rate=miss_rate, render=False)  # fmt: skip
+    result = expert_episode(task_name, seed, episode, perturbation, render=False)
     with np.load(demo, allow_pickle=False) as npz:
         recorded = npz[schema.STATE]
     replayed = np.stack([o[schema.STATE] for o in result.observations])
@@ -49,28 +41,18 @@ def label_demo(
     return None
 
 
-def jobs(folders: list[Path]) -> list[tuple[str, str, int, int, float, float, float]]:
+def jobs(folders: list[Path]) -> list[tuple[str, str, int, int, Perturbation]]:
+    """label_demo's arguments for every demo under ``folders`` that has no labels yet."""
     found = []
     for folder in folders:
         for manifest in sorted(folder.glob("*/collect.json")):
             record = json.loads(manifest.read_text())
+            perturbation = Perturbation.from_json(record)
             for demo in record["demos"]:
                 path = manifest.parent / demo["file"]
                 if not aux_labels_path(path).is_file():
-                    noise = float(record.get("action_noise", 0.0))
-                    home = float(record.get("home_noise", HOME_NOISE))
-                    miss = float(record.get("miss_rate", 0.0))
-                    found.append(
-                        (
-                            record["task"],
-                            str(path),
-                            record["seed"],
-                            demo["episode"],
-                            noise,
-                            home,
-                            miss,
-                        )
-                    )
+                    job = (record["task"], str(path), record["seed"], demo["episode"], perturbation)
+                    found.append(job)
     return found
 
 

@@ -24,7 +24,7 @@ import numpy as np
 from client import schema
 from sim_client import tasks as task_lib
 from sim_client.env import HOME_NOISE
-from sim_client.episode import make_env, run_expert_episode
+from sim_client.episode import Perturbation, expert_episode
 from sim_client.goals import AUX_DIM
 
 REACH_M = 0.05  # "got to the object": the TCP within 5 cm of it
@@ -33,14 +33,11 @@ REACH_WINDOW = 30  # control steps (2 s) at the start of an episode: the reach
 
 def expert_trace(task: task_lib.Task, seed: int, episode: int, home_noise: float) -> dict:
     """The expert's per-step TCP position, aux target and action from (task, seed, episode)."""
-    env = make_env(task, render=False, home_noise=home_noise)
     tcp: list[list[float]] = []
-    try:
-        result = run_expert_episode(
-            env, task, seed, episode, on_step=lambda _: tcp.append(env.tcp_pos().tolist())
-        )
-    finally:
-        env.close()
+    result = expert_episode(
+        task.name, seed, episode, Perturbation(home_noise=home_noise), render=False,
+        on_step=lambda env: tcp.append(env.tcp_pos().tolist()),
+    )  # fmt: skip
     return {
         "tcp": tcp,
         "target": [a[:AUX_DIM].tolist() for a in result.aux],
