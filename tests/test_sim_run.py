@@ -23,6 +23,8 @@ from client.rest import RestClient
 from server.settings import Settings
 from sim_client import collect, evaluate, labels, run, trace
 from sim_client import tasks as task_lib
+from sim_client.env import HOME_NOISE
+from sim_client.episode import Perturbation
 from sim_client.scene import HOME_QPOS
 
 TASK = task_lib.get_task("put-red-block-in-bowl")
@@ -93,6 +95,13 @@ def test_wide_start_demos_record_their_spread_and_replay(tmp_path: Path) -> None
     aux_labels_path(demo).unlink()
     assert labels.main([str(out), "--workers", "1"]) == 0
     np.testing.assert_allclose(np.load(aux_labels_path(demo), allow_pickle=False), aux, atol=1e-6)
+
+
+def test_a_manifest_gives_back_its_perturbation_and_older_ones_the_defaults() -> None:
+    wide = Perturbation(action_noise=0.08, home_noise=0.3, miss_rate=1.0)
+    assert Perturbation.from_json({"task": TASK.name, **wide.to_json()}) == wide
+    older = Perturbation.from_json({"task": TASK.name, "action_noise": 0.08})  # before v3
+    assert older == Perturbation(action_noise=0.08, home_noise=HOME_NOISE, miss_rate=0.0)
 
 
 def test_collect_is_reproducible(demo_root: Path, tmp_path: Path) -> None:
