@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_async_loop.py --out data/async-loop \
         --checkpoint CKPT --policy base --head chunk --task put-red-block-in-bowl \
-        --episodes 10 --seed 1 --home-noise 0.3 [--demos DIR/<task>]
+        --episodes 10 --seed 1 --home-noise 0.3 [--demos DIR/<task> --demo-count 20]
 
 A `python -m server` child process serves the checkpoint (RICL_CHECKPOINT, RICL_POLICY,
 RICL_ACTION_HEAD; the shipped default when --checkpoint is left out) over a fresh data
@@ -44,10 +44,10 @@ def server_env(args: argparse.Namespace) -> dict[str, str]:
     return env
 
 
-def prepare_task(rest: RestClient, task: task_lib.Task, demos: Path | None) -> None:
+def prepare_task(rest: RestClient, task: task_lib.Task, demos: Path | None, count: int) -> None:
     rest.put_task(task.name, task.prompt)
-    for path in demo_paths(demos) if demos else []:
-        rest.upload_demo(task.name, path)
+    if demos:
+        rest.upload_demos(task.name, demo_paths(demos)[:count])
 
 
 def one_mode(url: str, task: task_lib.Task, asynchronous: bool, args: argparse.Namespace) -> dict:
@@ -82,6 +82,7 @@ def main() -> None:
     parser.add_argument("--policy", help="RICL_POLICY (ricl, base, retrieve-and-play)")
     parser.add_argument("--head", help="RICL_ACTION_HEAD (tokens, chunk)")
     parser.add_argument("--demos", type=Path, help="a task folder of demos to upload first")
+    parser.add_argument("--demo-count", type=int, default=20, help="the first N of --demos")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--home-noise", type=float, default=0.3)
@@ -93,7 +94,7 @@ def main() -> None:
     with server_process(server_env(args), log_path=log, entry_point=True) as (url, _):
         with RestClient(url, timeout_s=600) as rest:
             results["server_info"] = rest.info()
-            prepare_task(rest, task, args.demos)
+            prepare_task(rest, task, args.demos, args.demo_count)
         for name, asynchronous in MODES.items():
             results["modes"][name] = one_mode(url, task, asynchronous, args)
             print(json.dumps({"mode": name, **results["modes"][name]}), flush=True)
