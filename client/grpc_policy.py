@@ -78,9 +78,10 @@ def server_error(exc: grpc.RpcError, context: str) -> ServerError | ServerUnreac
 class _Session:
     """One InferStream, driven on a private event loop (grpc.aio) by the caller's thread:
     it writes the observation and reads the reply itself. The sync API would hand each
-    request to a thread that consumes the request iterator; without that hop the stream's
-    overhead fell by ~0.5 ms a round (docs/benchmarks/bench_transports.txt). A reply later
-    than ``timeout_s`` raises ``TimeoutError``."""
+    request to a thread that consumes the request iterator; without that hop (and with each
+    observation serialised once) the stream's overhead above the websocket's fell from 1.0
+    to 0.5 ms a round (docs/benchmarks/bench_transports.txt). A reply later than
+    ``timeout_s`` raises ``TimeoutError``."""
 
     def __init__(self, target: str, metadata: tuple, timeout_s: float) -> None:
         self._loop = asyncio.new_event_loop()
