@@ -75,18 +75,31 @@ def server_error(exc: grpc.RpcError, context: str) -> ServerError | ServerUnreac
     return GrpcServerError(detail, code, context=context)
 
 
+class _StreamChannel:
+    """The policy's grpc.aio side: a private event loop and one channel on it, kept for the
+    policy's life, so a new stream (after a refusal or a timeout) reuses the connection."""
+
+    def __init__(self, target: str) -> None:
+        self.loop = asyncio.new_event_loop()
+        self.channel = self.loop.run_until_complete(_open_channel(target))
+
+    def close(self) -> None:
+        self.loop.run_until_complete(self.channel.close())
+        self.loop.close()
+
+
 class _Session:
-    """One InferStream, driven on a private event loop (grpc.aio) by the caller's thread:
-    it writes the observation and reads the reply itself. The sync API would hand each
+    """One InferStream, driven on the stream channel's loop by the caller's thread: it
+    writes the observation and reads the reply itself. The sync API would hand each
     request to a thread that consumes the request iterator; without that hop (and with each
     observation serialised once) the stream's overhead above the websocket's fell from 1.0
     to 0.5 ms a round (docs/benchmarks/bench_transports.txt). A reply later than
     ``timeout_s`` raises ``TimeoutError``."""
 
-    def __init__(self, target: str, metadata: tuple, timeout_s: float) -> None:
-        self._loop = asyncio.new_event_loop()
+    def __init__(self, stream: _StreamChannel, metadata: tuple, timeout_s: float) -> None:
+        self._loop = stream.loop
         self._timeout_s = timeout_s
-        self._channel, self._call = self._loop.run_until_complete(_open_stream(target, metadata))
+        self._call = self._loop.run_until_complete(_open_stream(stream.channel, metadata))
 
     def exchange(self, message: bytes) -> pb.ActionChunk:
         reply = self._loop.run_until_complete(self._round(message))
@@ -100,20 +113,19 @@ class _Session:
             return await self._call.read()
 
     def close(self) -> None:
-        if self._loop.is_closed():
-            return
         self._call.cancel()
-        self._loop.run_until_complete(self._channel.close())
-        self._loop.close()
 
 
-async def _open_stream(target: str, metadata: tuple) -> tuple[grpc.aio.Channel, Any]:
-    """A channel and its InferStream call, made on the loop that will drive them."""
-    channel = grpc.aio.insecure_channel(target, options=channel_options())
+async def _open_channel(target: str) -> grpc.aio.Channel:
+    """Made on the loop that will drive it, as grpc.aio needs."""
+    return grpc.aio.insecure_channel(target, options=channel_options())
+
+
+async def _open_stream(channel: grpc.aio.Channel, metadata: tuple) -> Any:
     stream = channel.stream_stream(
         method_path("InferStream"), response_deserializer=pb.ActionChunk.FromString
     )  # takes serialized Observations
-    return channel, stream(metadata=metadata)
+    return stream(metadata=metadata)
 
 
 def method_path(method: str) -> str:
@@ -164,6 +176,7 @@ class GrpcPolicy(RemotePolicy):
         self._infer = self._channel.unary_unary(
             method_path("Infer"), response_deserializer=pb.ActionChunk.FromString
         )  # takes the serialized Observation
+        self._stream_channel: _StreamChannel | None = None  # made with the first stream
         self._session: _Session | None = None
         self.metadata: dict[str, Any] = {}
         self.reconnects = 0  # times the server was reached again after it went away
@@ -196,8 +209,11 @@ class GrpcPolicy(RemotePolicy):
         return protowire.reply_dict(reply, style=_style(obs))
 
     def close(self) -> None:
-        """End the stream and close the channel (idempotent)."""
+        """End the stream and close the channels (idempotent)."""
         self._drop()
+        if self._stream_channel is not None:
+            stream_channel, self._stream_channel = self._stream_channel, None
+            stream_channel.close()
         self._channel.close()
 
     # -- calls ----------------------------------------------------------------------------
@@ -214,7 +230,9 @@ class GrpcPolicy(RemotePolicy):
             if not self.streaming:
                 return self._infer(message, timeout=self.timeout_s, metadata=self._metadata)
             if self._session is None:
-                self._session = _Session(self._target, self._metadata, self.timeout_s)
+                if self._stream_channel is None:
+                    self._stream_channel = _StreamChannel(self._target)
+                self._session = _Session(self._stream_channel, self._metadata, self.timeout_s)
             return self._session.exchange(message)
         except grpc.RpcError as exc:
             self._drop()

@@ -113,7 +113,9 @@ def test_a_refusal_ends_the_stream_and_the_next_observation_opens_another(served
             policy.infer({**observation(), schema.TASK: "no-such-task"})
         assert refused.value.code == grpc.StatusCode.NOT_FOUND
         assert "unknown task 'no-such-task'" in refused.value.detail
+        channel = policy._stream_channel
         assert policy.infer(observation())["task"] == TASK
+        assert policy._stream_channel is channel  # a new stream, the same connection
 
 
 def test_a_late_reply_times_out_and_the_session_goes_on(served: Served) -> None:
