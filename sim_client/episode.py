@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -33,8 +33,7 @@ class Perturbation:
     miss_rate: float = 0.0  # the share of episodes that begin with a staged missed grasp
 
     def to_json(self) -> dict[str, float]:
-        return {"action_noise": self.action_noise, "home_noise": self.home_noise,
-                "miss_rate": self.miss_rate}  # fmt: skip
+        return asdict(self)
 
     @classmethod
     def from_json(cls, record: dict) -> Perturbation:
