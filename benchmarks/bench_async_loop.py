@@ -50,14 +50,13 @@ def prepare_task(rest: RestClient, task: task_lib.Task, demos: Path | None, coun
         rest.upload_demos(task.name, demo_paths(demos)[:count])
 
 
-def one_mode(url: str, task: task_lib.Task, asynchronous: bool, args: argparse.Namespace) -> dict:
-    name = "asynchronous" if asynchronous else "synchronous"
+def one_mode(url: str, task: task_lib.Task, name: str, args: argparse.Namespace) -> dict:
     policy = run.connect(url, task.name, api_key=None, timeout_s=120)
     start = time.perf_counter()
     try:
         records = run.run_episodes(
             policy, task, args.episodes, args.out / "runs" / name, seed=args.seed,
-            realtime=True, video="none", home_noise=args.home_noise, asynchronous=asynchronous,
+            realtime=True, video="none", home_noise=args.home_noise, asynchronous=MODES[name],
         )  # fmt: skip
     finally:
         policy.close()
@@ -95,8 +94,8 @@ def main() -> None:
         with RestClient(url, timeout_s=600) as rest:
             results["server_info"] = rest.info()
             prepare_task(rest, task, args.demos, args.demo_count)
-        for name, asynchronous in MODES.items():
-            results["modes"][name] = one_mode(url, task, asynchronous, args)
+        for name in MODES:
+            results["modes"][name] = one_mode(url, task, name, args)
             print(json.dumps({"mode": name, **results["modes"][name]}), flush=True)
             (args.out / "async-loop.json").write_text(json.dumps(results, indent=2) + "\n")
             if results["modes"][name]["errors"]:
