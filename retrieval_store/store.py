@@ -18,6 +18,7 @@ import time
 import uuid
 import zipfile
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -210,6 +211,27 @@ def _write_json_atomic(path: Path, payload: dict) -> None:
 def _save_npy(path: Path, array: np.ndarray) -> None:
     with open(path, "wb") as f:
         np.save(f, array, allow_pickle=False)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+# zlib level 1 instead of savez_compressed's 6: on sim frames measured ~2.6x faster to write
+# for ~30 % more disk (ratio 3.6 vs 4.8), and the write is on the upload's critical path.
+IMAGE_COMPRESS_LEVEL = 1
+
+
+def _write_demo_arrays(path: Path, images: dict[str, np.ndarray], demo: Demo) -> None:
+    """demo.npz (as np.load reads it): state, actions and each camera's frames, fsynced."""
+    arrays = {"state": demo.state, "actions": demo.actions} | {
+        f"{c}_image": images[c] for c in CAMERAS
+    }
+    with open(path, "wb") as f:
+        with zipfile.ZipFile(
+            f, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=IMAGE_COMPRESS_LEVEL
+        ) as archive:
+            for name, array in arrays.items():
+                with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
         f.flush()
         os.fsync(f.fileno())
 
@@ -539,15 +561,28 @@ class RetrievalStore:
     def _stage(
         self, staging: Path, demo: Demo, task_id: str, key: str | None, digest: str
     ) -> StoredDemo:
-        """Everything slow, outside the task's lock: resize, embed, write and fsync."""
+        """Everything slow, outside the task's lock: resize, embed, write and fsync.
+
+        The three slow parts (the policy's features of the full-size frames, the retrieval
+        embedding of the resized top camera, compressing the resized frames to disk) need
+        nothing from each other, and each releases the GIL (torch, ONNX Runtime, zlib), so
+        they run side by side; leaving the pool waits for all three, so nothing still writes
+        into ``staging`` when a failure removes it."""
         size = self.encoder.image_size
-        images = {c: resize_batch_with_pad(demo.images(c), size) for c in CAMERAS}
-        features = self._embed(images["top"], f"{task_id} (new demo)")
-        policy = self._policy_features([demo.images(c) for c in CAMERAS])
-        created = time.time()
         staging.mkdir()
+        with ThreadPoolExecutor(max_workers=3, thread_name_prefix="ricl-stage") as pool:
+            policy_job = pool.submit(self._policy_features, [demo.images(c) for c in CAMERAS])
+            top = resize_batch_with_pad(demo.images("top"), size)
+            features_job = pool.submit(self._embed, top, f"{task_id} (new demo)")
+            images = {"top": top} | {
+                c: resize_batch_with_pad(demo.images(c), size) for c in CAMERAS if c != "top"
+            }
+            images_job = pool.submit(_write_demo_arrays, staging / "demo.npz", images, demo)
+            features, policy = features_job.result(), policy_job.result()
+            images_job.result()
+        created = time.time()
         upload = {"idempotency_key": key, "body_digest": digest} if key else {}
-        self._write_demo(staging, images, demo, features, policy, {"created_at": created, **upload})
+        self._write_features(staging, demo, features, policy, {"created_at": created, **upload})
         return StoredDemo("", created, demo.state, demo.actions, features, policy, key, digest)
 
     def _commit(
@@ -613,24 +648,14 @@ class RetrievalStore:
             return None
         return np.asarray(self.policy_encoder.encode_steps(images), dtype=np.float16)
 
-    def _write_demo(
+    def _write_features(
         self,
         staging: Path,
-        images: dict[str, np.ndarray],
         demo: Demo,
         features: np.ndarray,
         policy: np.ndarray | None,
         extra_meta: dict,
     ) -> None:
-        with open(staging / "demo.npz", "wb") as f:
-            np.savez_compressed(
-                f,
-                state=demo.state,
-                actions=demo.actions,
-                **{f"{c}_image": images[c] for c in CAMERAS},
-            )
-            f.flush()
-            os.fsync(f.fileno())
         _save_npy(staging / "features.npy", features)
         meta = {"steps": demo.length, "encoder_id": self.encoder.encoder_id, **extra_meta}
         if policy is not None:

@@ -196,3 +196,43 @@ def test_an_idempotency_key_stores_a_demo_once(tmp_path: Path) -> None:
     restarted.load()
     assert restarted.find_upload("t", "k1", "d").demo_id == first.demo_id
     assert len(restarted.get("t").demos) == 1
+
+
+class BrokenStepEncoder:
+    """A policy encoder that fails after the other staging jobs have started."""
+
+    encoder_id = "broken-step-encoder"
+
+    def encode_steps(self, images: list[np.ndarray]) -> np.ndarray:
+        raise RuntimeError("the policy front end failed")
+
+
+def test_a_failing_staging_job_stores_nothing_and_leaves_no_staging(tmp_path: Path) -> None:
+    # The policy features, the retrieval embedding and the image write run side by side;
+    # one failing must not leave the others' files behind or a demo half stored.
+    store = RetrievalStore(tmp_path, CountingEncoder(), policy_encoder=BrokenStepEncoder())
+    store.load()
+    store.put_task("t", "do it")
+    with pytest.raises(RuntimeError, match="front end failed"):
+        store.add_demo("t", small_demo())
+    assert store.get("t").demos == ()
+    task_dir = tmp_path / "tasks" / "t"
+    assert not list(task_dir.glob(f"{store_module.STAGING_PREFIX}*"))
+    assert not list((task_dir / "demos").iterdir())
+    reloaded = RetrievalStore(tmp_path, CountingEncoder())
+    reloaded.load()
+    assert reloaded.get("t").demos == ()
+
+
+def test_a_stored_demo_reads_back_as_written(tmp_path: Path) -> None:
+    store = RetrievalStore(tmp_path, CountingEncoder())
+    store.load()
+    store.put_task("t", "do it")
+    demo = as_demo(make_demo(steps=4, size=40, seed=3))  # resized to the encoder's 32 px
+    stored = store.add_demo("t", demo)
+    with np.load(store.demo_file("t", stored.demo_id), allow_pickle=False) as npz:
+        assert sorted(npz.files) == ["actions", "side_image", "state", "top_image", "wrist_image"]
+        np.testing.assert_array_equal(npz["state"], demo.state)
+        np.testing.assert_array_equal(npz["actions"], demo.actions)
+        for camera in ("top", "side", "wrist"):
+            assert npz[f"{camera}_image"].shape[1:] == (*(2 * [store.encoder.image_size]), 3)
