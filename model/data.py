@@ -59,6 +59,7 @@ class DemoRecord:
     state: np.ndarray  # (T, 8) float32, raw
     actions: np.ndarray  # (T, 8) float32, raw
     aux: np.ndarray | None = None  # (T, aux_dim) privileged targets (client.demos.aux_labels_path)
+    digest: str = ""  # of the demo file (file_digest): names its cache folder
 
     @property
     def length(self) -> int:
@@ -131,7 +132,8 @@ def load_demo(
 ) -> DemoRecord:
     """One demo with its cached small images and, unless ``encoder`` is None (the base VLA
     retrieves nothing), its retrieval embeddings."""
-    folder = cache_dir / file_digest(path)
+    digest = file_digest(path)
+    folder = cache_dir / digest
     images_file = folder / f"images-{image_size}.npy"
     retrieval_file = folder / f"retrieval-{_safe(encoder.encoder_id)}.npy" if encoder else None
     missing = not images_file.is_file() or (retrieval_file and not retrieval_file.is_file())
@@ -165,6 +167,7 @@ def load_demo(
         np.asarray(state, np.float32),
         np.asarray(actions, np.float32),
         aux,
+        digest,
     )
 
 

@@ -10,7 +10,10 @@ current network without a gradient, the query with one.
 
 from __future__ import annotations
 
+import hashlib
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -120,15 +123,51 @@ class TrainingSet:
         self.features = encoded[:, 0]
 
     def cache_query_features(
-        self, model: RiclTransformer, views: int, seed: int, progress: bool = True
+        self,
+        model: RiclTransformer,
+        views: int,
+        seed: int,
+        progress: bool = True,
+        cache_dir: Path | None = None,
     ) -> None:
         """Encode every step's images ``views`` times with the model's (frozen) front end,
         view 0 unshifted and the others randomly shifted, so that batches carry features
-        instead of pixels: a step then costs the transformer alone."""
+        instead of pixels: a step then costs the transformer alone.
+
+        With ``cache_dir`` the result is kept there under a key of everything it depends
+        on (the front end's weights, the demo files in order, views, seed), so a resumed
+        run, or another network trained on the same frozen front end, reads it back
+        instead of spending most of an hour on it again."""
+        path = None
+        if cache_dir is not None:
+            key = self._query_feature_key(model, views, seed)
+            path = Path(cache_dir) / "query-features" / f"{key}.npy"
+            if path.is_file():
+                cached = np.load(path, allow_pickle=False)
+                if cached.shape == self._query_feature_shape(views):
+                    self.query_features = cached
+                    return
         generator = torch.Generator().manual_seed(seed)
         self.query_features = self._encode_steps(
             model, views, generator, "query features", progress
         )
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            partial = path.with_suffix(f".tmp{os.getpid()}.npy")
+            np.save(partial, self.query_features, allow_pickle=False)
+            os.replace(partial, path)
+
+    def _query_feature_shape(self, views: int) -> tuple[int, ...]:
+        return (len(self), views, self.config.cameras, self.config.feature_dim)
+
+    def _query_feature_key(self, model: RiclTransformer, views: int, seed: int) -> str:
+        key = hashlib.sha256(f"views={views} seed={seed} size={self.config.image_size}".encode())
+        for name, tensor in sorted(model.front_end.state_dict().items()):
+            key.update(name.encode())
+            key.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        for demo in self.demos:
+            key.update((demo.digest or str(demo.path)).encode())
+        return key.hexdigest()[:32]
 
     @torch.no_grad()
     def _encode_steps(

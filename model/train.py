@@ -223,15 +223,19 @@ def train(
     cfg: TrainConfig,
     resume: bool = False,
     progress: bool = True,
+    cache_dir: str | Path | None = None,
 ) -> Checkpoint:
-    """Optimise ``ckpt.model`` on ``data``; save to ``out`` periodically and at the end."""
+    """Optimise ``ckpt.model`` on ``data``; save to ``out`` periodically and at the end.
+    ``cache_dir``: where a frozen front end's query features are kept between runs."""
     model = ckpt.model
     torch.manual_seed(cfg.seed)
     if cfg.freeze_front_end:
         model.front_end.requires_grad_(False)
         model.slot_heads.requires_grad_(False)  # they read the front end's features alone
         views = cfg.feature_views if cfg.shift else 1  # unshifted only: no other is read
-        data.cache_query_features(model, views, cfg.seed, progress)
+        data.cache_query_features(
+            model, views, cfg.seed, progress, Path(cache_dir) if cache_dir else None
+        )
         if model.config.num_neighbours:  # a fixed front end: the neighbours' never change
             data.features = data.query_features[:, 0].copy()  # type: ignore[index]
     optimizer = torch.optim.AdamW(
@@ -359,7 +363,9 @@ def prime(
         save_checkpoint(out, ckpt)  # a resumed run starts the policy from here
     if not _has_stage(ckpt, "prime"):
         _record_data(ckpt, data, demos_dirs, "prime", init_from)
-    return train(ckpt, data, out, train_config, resume=resume, progress=progress)
+    return train(
+        ckpt, data, out, train_config, resume=resume, progress=progress, cache_dir=cache_dir
+    )
 
 
 def _has_stage(ckpt: Checkpoint, stage: str) -> bool:
@@ -534,7 +540,9 @@ def finetune(
     data = training_set(demos, ckpt, train_config)
     if source != out:
         _record_data(ckpt, data, Path(task_demos), "finetune")
-    return train(ckpt, data, out, train_config, resume=resume, progress=progress)
+    return train(
+        ckpt, data, out, train_config, resume=resume, progress=progress, cache_dir=cache_dir
+    )
 
 
 # --- calibrate ---------------------------------------------------------------------

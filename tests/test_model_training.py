@@ -495,6 +495,42 @@ def test_cached_query_features_give_the_losses_the_images_give(tmp_path: Path) -
     assert not torch.allclose(shifted.context.query_features, from_cache.context.query_features)
 
 
+def test_query_features_are_kept_on_disk_for_the_same_front_end_and_demos(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from model.dataset import TrainingSet
+
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
+    base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    features = tmp_path / "features"
+    first = training_set(demos, base, train_config())
+    first.cache_query_features(base.model, views=2, seed=0, progress=False, cache_dir=features)
+    assert len(list((features / "query-features").glob("*.npy"))) == 1
+    encoded = TrainingSet._encode_steps
+    calls: list[int] = []
+
+    def counted(self: TrainingSet, *args: object, **kwargs: object) -> np.ndarray:
+        calls.append(1)
+        return encoded(self, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(TrainingSet, "_encode_steps", counted)
+    again = training_set(demos, base, train_config())
+    again.cache_query_features(base.model, views=2, seed=0, progress=False, cache_dir=features)
+    assert calls == []  # read back, not encoded
+    np.testing.assert_array_equal(again.query_features, first.query_features)
+    for change in ("views", "weights", "demos"):  # each must miss the cache
+        views, subset = (3 if change == "views" else 2), demos[::-1] if change == "demos" else demos
+        if change == "weights":
+            with torch.no_grad():
+                next(base.model.front_end.parameters()).add_(0.1)
+        other = training_set(subset, base, train_config())
+        other.cache_query_features(base.model, views, seed=0, progress=False, cache_dir=features)
+        assert other.query_features.shape[:2] == (len(other), views)  # type: ignore[union-attr]
+    assert len(calls) == 3
+    assert len(list((features / "query-features").glob("*.npy"))) == 4
+
+
 def test_prime_can_train_the_front_end_first_and_then_freeze_it(tmp_path: Path) -> None:
     demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
     _label_scene_items(demos_dir, TINY.aux_dim + 3 * TINY.aux_slots)
