@@ -2,7 +2,7 @@
 
     RICL_WORK_DIR=DIR python -m experiments.mastery --name g --tasks put-red-block-in-bowl \
         [--demos 60] [--home-noise 0.3] [--epochs 8] [--threads 2] [--episodes 10] \
-        [--stages demos train evaluate]
+        [--stages demos train evaluate] [--unseen TASK ...] [--context-demos 20]
 
 The base gate (issue 11) asks for >= 70 % on all 23 priming tasks; on 2 CPU cores one
 attempt at it takes most of a day. This runs the same recipe on a few tasks, in well
@@ -19,21 +19,34 @@ suite is spent on it:
             --freeze-front-end then trains the policy on its cached features, ~10x faster a step
   evaluate  the base served (--head, default chunk), closed loop, seed 1 (initial conditions no demo
             used), the same start-pose spread; sim_client.evaluate's results.json/.md
+  ricl      model.train prime --init-from the base on the same demos: the RICL-VLA (4 retrieved
+            neighbours in context, the interpolation layer), with RICL's wrong-prompt and
+            unrelated-neighbour contexts; with --freeze-front-end it keeps the base's front end
+            and so reads the base's cached query features
+  in-context  --unseen tasks (priming tasks of the suite this network never trained on, or
+            held-out ones): --context-demos clean demos each (seed 0) uploaded over REST to
+            three servers, RICL (the ricl stage's checkpoint), retrieve-and-play (the same
+            retrieval encoder and buffer) and the base (no demos: what it does untaught), then
+            sim_client.evaluate on all three from the same seeded initial conditions (seed 1)
 
 Layout, under experiments.reproduce's work folder (RICL_WORK_DIR, default data/):
 demos/NAME-clean, demos/NAME-noisy (--demos-of OTHER: OTHER's), demos/NAME-miss (always
-NAME's own), checkpoints/base-NAME
-(+ .train/ while training: `--stages train` again resumes), eval/mastery-NAME, logs/.
+NAME's own), demos/NAME-unseen, checkpoints/base-NAME and ricl-NAME
+(+ .train/ while training: the stage again resumes), eval/mastery-NAME, eval/in-context-NAME,
+logs/.
 Each stage skips what is already done.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from client.demos import demo_paths
 from client.rest import RestClient
 from experiments.reproduce import (
     CACHE,
@@ -53,7 +66,10 @@ from sim_client import tasks as task_lib
 
 ENCODER = "efficientnet-lite0@160"
 NOISE = 0.08
-STAGES = ("demos", "train", "evaluate")
+STAGES = ("demos", "train", "evaluate", "ricl", "in-context")
+# RICL priming of the base, as experiments.reproduce does it (RICL_TRAINING there)
+RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
+IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
 
 
 @dataclass(frozen=True)
@@ -75,8 +91,8 @@ def sets(a: argparse.Namespace) -> list[DemoSet]:
     return chosen
 
 
-def checkpoint(name: str) -> Path:
-    return CKPTS / f"base-{name}"
+def checkpoint(name: str, kind: str = "base") -> Path:
+    return CKPTS / f"{kind}-{name}"
 
 
 def stage_demos(a: argparse.Namespace) -> None:
@@ -127,6 +143,67 @@ def stage_evaluate(a: argparse.Namespace) -> None:
     print((out / "results.md").read_text())
 
 
+def stage_ricl(a: argparse.Namespace) -> None:
+    base, out = checkpoint(a.name), checkpoint(a.name, "ricl")
+    if not trained(base):
+        raise SystemExit(f"{base} is not a finished training run; run the train stage")
+    if trained(out):
+        return
+    folders = [str(demo_set.folder) for demo_set in sets(a)]
+    run([PYTHON, "-m", "model.train", "prime", "--demos", *folders, "--init-from", str(base),
+         "--encoder", ENCODER, "--cache-dir", str(CACHE), "--out", str(out),
+         "--epochs", str(a.ricl_epochs), "--lr", "3e-4", "--warmup", "200", *RICL_AUGMENT,
+         "--checkpoint-every", "250", "--threads", str(a.threads), "--heads", a.heads,
+         *(["--freeze-front-end"] if a.freeze_front_end else []),
+         *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
+        f"train-ricl-{a.name}")  # fmt: skip
+
+
+def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
+    """Per method, the server's settings: RICL and the base as trained here, and
+    retrieve-and-play with the retrieval encoder RICL was trained with."""
+    common = {"action_head": a.head}
+    return {
+        "ricl": {"checkpoint": str(checkpoint(a.name, "ricl")), "policy": "ricl", **common},
+        "retrieve-and-play": {"policy": "retrieve-and-play", "encoder": ENCODER},
+        "base": {"checkpoint": str(checkpoint(a.name)), "policy": "base", **common},
+    }
+
+
+def stage_in_context(a: argparse.Namespace) -> None:
+    if not a.unseen:
+        raise SystemExit("the in-context stage needs --unseen TASK ...")
+    for ckpt in (checkpoint(a.name), checkpoint(a.name, "ricl")):
+        if not trained(ckpt):
+            raise SystemExit(f"{ckpt} is not a finished training run")
+    demos = DEMOS / f"{a.name}-unseen"
+    for task in a.unseen:
+        if not complete_demo_dir(demos / task, a.context_demos):
+            run([PYTHON, "-m", "sim_client.collect", "--task", task,
+                 "--demos", str(a.context_demos), "--seed", "0", "--noise", "0",
+                 "--home-noise", str(a.home_noise), "--workers", str(a.threads),
+                 "--out", str(demos)], f"collect-{a.name}-unseen")  # fmt: skip
+    out = EVAL / f"in-context-{a.name}"
+    methods: list[str] = []
+    with contextlib.ExitStack() as stack:
+        for method, settings in in_context_servers(a).items():
+            data = SERVERS / f"in-context-{a.name}-{method}"
+            shutil.rmtree(data, ignore_errors=True)  # every run uploads its buffers afresh
+            name = f"in-context-{a.name}-{method}"
+            url = stack.enter_context(server(name, data_dir=str(data), **settings))
+            with RestClient(url) as rest:
+                for task in a.unseen:
+                    rest.put_task(task, task_lib.get_task(task).prompt)
+                    if method != "base":  # the base is what the network does untaught
+                        paths = demo_paths(demos / task)[: a.context_demos]
+                        rest.upload_demos(task, paths, progress=False)
+            methods += ["--method", f"{method}={url}"]
+        run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
+             "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
+             "--trace", "--out", str(out)], f"evaluate-in-context-{a.name}")  # fmt: skip
+    print((out / "results.md").read_text())
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--name", required=True, help="this attempt's name")
@@ -151,13 +228,21 @@ def main(argv: list[str] | None = None) -> int:
                    help="the wrist camera locates items relative to the hand")  # fmt: skip
     p.add_argument("--freeze-front-end", action="store_true",
                    help="then keep it fixed: the policy trains on its cached features")  # fmt: skip
-    p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
+    p.add_argument("--ricl-epochs", type=float, default=3.0, help="of the ricl stage")
+    p.add_argument("--unseen", nargs="+", default=[],
+                   help="in-context stage: tasks the network never trained on")  # fmt: skip
+    p.add_argument("--context-demos", type=int, default=20,
+                   help="in-context stage: demos uploaded per unseen task")  # fmt: skip
+    p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES[:3]))
     a = p.parse_args(argv)
     for task in a.tasks:
         if task_lib.get_task(task).split != task_lib.PRIMING:
             raise SystemExit(f"{task} is not a priming task; the gate is about priming tasks")
+    if overlap := sorted(set(a.unseen) & set(a.tasks)):
+        raise SystemExit(f"{overlap}: trained on, so not unseen; pick tasks outside --tasks")
     os.environ.setdefault("MUJOCO_GL", "egl")
-    runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate}
+    runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate,
+               "ricl": stage_ricl, "in-context": stage_in_context}  # fmt: skip
     for stage in a.stages:
         runners[stage](a)
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 
@@ -194,3 +195,81 @@ def test_mastery_collects_wide_start_demos_and_trains_the_base_on_them(
     assert train[train.index("--init-from") + 1] == str(tmp_path / "checkpoints" / "base-x")
     with pytest.raises(SystemExit, match="not a priming task"):
         mastery.main(["--name", "x", "--tasks", reproduce.held_out()[0]])
+
+
+def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from experiments import mastery
+
+    commands: list[list[str]] = []
+    monkeypatch.setattr(mastery, "run", lambda args, log: commands.append(args))
+    for name in ("DEMOS", "CKPTS", "SERVERS", "EVAL"):
+        monkeypatch.setattr(mastery, name, tmp_path / name.lower())
+    finished: set[str] = set()
+    monkeypatch.setattr(mastery, "trained", lambda ckpt: ckpt.name in finished)
+    trained_on, unseen = reproduce.priming()[:2], reproduce.priming()[2:4]
+    args = ["--name", "x", "--tasks", *trained_on, "--demos", "6", "--freeze-front-end"]
+    with pytest.raises(SystemExit, match="not a finished training run"):
+        mastery.main([*args, "--stages", "ricl"])  # no base yet
+    finished.add("base-x")
+    mastery.main([*args, "--stages", "ricl", "--ricl-epochs", "2"])
+    (prime,) = commands
+    assert "--base" not in prime and "--freeze-front-end" in prime
+    assert prime[prime.index("--init-from") + 1] == str(tmp_path / "ckpts" / "base-x")
+    assert prime[prime.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x")
+    assert prime[prime.index("--epochs") + 1] == "2.0"
+    assert "--wrong-prompt" in prime and "--unrelated-neighbours" in prime
+    assert str(tmp_path / "demos" / "x-clean") in prime  # the base's own demos
+    with pytest.raises(SystemExit, match="not unseen"):
+        mastery.main([*args, "--stages", "in-context", "--unseen", trained_on[0]])
+
+    finished.add("ricl-x")
+    commands.clear()
+    started: list[tuple[str, dict[str, str]]] = []
+
+    @contextlib.contextmanager
+    def fake_server(name: str, **settings: str):
+        started.append((name, settings))
+        yield f"http://{name}"
+
+    uploads: dict[str, list[tuple[str, int]]] = {}
+
+    class FakeRest:
+        def __init__(self, url: str) -> None:
+            self.url = url
+
+        def __enter__(self) -> FakeRest:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            return None
+
+        def put_task(self, task: str, prompt: str) -> None:
+            uploads.setdefault(self.url, [])
+
+        def upload_demos(self, task: str, paths: list, progress: bool = True) -> None:
+            uploads[self.url].append((task, len(paths)))
+
+    monkeypatch.setattr(mastery, "server", fake_server)
+    monkeypatch.setattr(mastery, "RestClient", FakeRest)
+    for task in unseen:  # as if collected already: no collection runs for these
+        folder = tmp_path / "demos" / "x-unseen" / task
+        folder.mkdir(parents=True)
+        for i in range(5):
+            (folder / f"demo_{i:04d}.npz").write_bytes(b"")
+    (tmp_path / "eval" / "in-context-x").mkdir(parents=True)
+    (tmp_path / "eval" / "in-context-x" / "results.md").write_text("table")
+    mastery.main([*args, "--stages", "in-context", "--unseen", *unseen, "--context-demos", "4"])
+    (evaluate,) = commands
+    methods = [evaluate[i + 1] for i, a in enumerate(evaluate) if a == "--method"]
+    assert [m.split("=")[0] for m in methods] == list(mastery.IN_CONTEXT_METHODS)
+    assert evaluate[evaluate.index("--tasks") + 1 : evaluate.index("--tasks") + 3] == unseen
+    assert evaluate[evaluate.index("--seed") + 1] == "1"
+    settings = dict(started)
+    assert settings["in-context-x-ricl"]["checkpoint"] == str(tmp_path / "ckpts" / "ricl-x")
+    assert settings["in-context-x-retrieve-and-play"]["encoder"] == mastery.ENCODER
+    assert settings["in-context-x-base"]["policy"] == "base"
+    assert uploads["http://in-context-x-ricl"] == [(t, 4) for t in unseen]
+    assert uploads["http://in-context-x-retrieve-and-play"] == [(t, 4) for t in unseen]
+    assert uploads["http://in-context-x-base"] == []  # the base is shown no demos
