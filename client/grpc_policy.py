@@ -24,7 +24,7 @@ from typing import Any
 
 import grpc
 
-from client import protowire, schema
+from client import protowire
 from client.contract import ObservationError, detect_style
 from client.errors import ServerError, ServerUnreachable
 from client.precheck import ObservationRefused, observation_refusal, reported_limit
@@ -191,10 +191,8 @@ class GrpcPolicy(RemotePolicy):
         Raises ``ObservationRefused`` (nothing sent) for one ricl-serve would refuse,
         ``GrpcServerError`` for a refusal by the server.
         """
-        message, sent = protowire.encoded_observation(obs)  # encoding errors are the caller's
-        if self.task and not message.task:
-            message.task = sent[schema.TASK] = self.task
-        message = message.SerializeToString()  # once: its size is checked, then it is sent
+        # serialised once (encoding errors are the caller's): its size is checked, then it is sent
+        message, sent = protowire.serialized_observation(obs, default_task=self.task or "")
         refusal = self._refusal(message, sent)
         if refusal is not None:
             raise ObservationRefused(refusal, self.url)

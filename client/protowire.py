@@ -54,13 +54,18 @@ def to_tensor(value: Any) -> pb.Tensor:
     return tensor
 
 
-def fill_tensor(tensor: pb.Tensor, value: Any) -> np.ndarray:
-    """Write ``value`` into ``tensor`` in place (a message's field: no copy of a copy);
-    returns the array written, equal to what ``from_tensor`` will read back."""
+def _little_endian(value: Any) -> np.ndarray:
+    """``value`` as the C-order little-endian array a Tensor carries."""
     array = np.asarray(value)
     if array.dtype.kind in "VOc":
         raise WireError(f"cannot send arrays of dtype {array.dtype} (object/void/complex)")
-    little = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+    return np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+
+
+def fill_tensor(tensor: pb.Tensor, value: Any) -> np.ndarray:
+    """Write ``value`` into ``tensor`` in place (a message's field: no copy of a copy);
+    returns the array written, equal to what ``from_tensor`` will read back."""
+    little = _little_endian(value)
     tensor.dtype = _dtype_name(little.dtype)
     tensor.shape[:] = little.shape
     tensor.data = little.tobytes(order="C")
@@ -111,20 +116,90 @@ def encoded_observation(obs: Mapping[str, Any]) -> tuple[pb.Observation, dict[st
             message.task = value
         else:
             arrays[key] = fill_tensor(message.arrays[key], value)
-    return message, _with_prompt_and_task(arrays, message)
+    return message, _with_prompt_and_task(arrays, message.prompt, message.task)
+
+
+def serialized_observation(
+    obs: Mapping[str, Any], default_task: str = ""
+) -> tuple[bytes, dict[str, Any]]:
+    """``encoded_observation``'s message already serialised (``default_task`` where the
+    observation names none), written straight into the wire format: each array's bytes
+    are copied once, into the message, where building an Observation and serialising it
+    copies them three times. A DROID-sized observation (three 224x224 images) measured
+    ~0.2 ms this way against ~1 ms through the protobuf runtime (and ~0.9 ms for
+    msgpack): most of it is allocating and touching fresh buffers of that size."""
+    parts: list[bytes | memoryview] = []
+    arrays: dict[str, Any] = {}
+    prompt, task = "", default_task
+    for key, value in obs.items():
+        if value is None:
+            continue
+        if isinstance(value, str) and key in PROMPT_KEYS:
+            prompt = value
+        elif isinstance(value, str) and key == schema.TASK:
+            task = value or task  # an empty task names none
+        else:
+            arrays[key] = _little_endian(value)
+            _map_entry(parts, key, arrays[key])
+    for number, text in ((2, prompt), (3, task)):
+        _string_field(parts, number, text)
+    return b"".join(parts), _with_prompt_and_task(arrays, prompt, task)
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append(n & 0x7F | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _delimited(number: int, length: int) -> bytes:
+    """The tag and length of a length-delimited field (every field here numbers < 16)."""
+    return bytes((number << 3 | 2,)) + _varint(length)
+
+
+def _string_field(parts: list, number: int, text: str) -> None:
+    if text:  # proto3 leaves empty strings out
+        data = text.encode()
+        parts += [_delimited(number, len(data)), data]
+
+
+def _tensor_parts(array: np.ndarray) -> list[bytes | memoryview]:
+    """Tensor {dtype = 1; repeated int64 shape = 2 (packed); bytes data = 3}."""
+    parts: list[bytes | memoryview] = []
+    _string_field(parts, 1, _dtype_name(array.dtype))
+    if array.ndim:
+        packed = b"".join(_varint(n) for n in array.shape)
+        parts += [_delimited(2, len(packed)), packed]
+    if array.nbytes:
+        parts += [_delimited(3, array.nbytes), memoryview(array.reshape(-1).view(np.uint8))]
+    return parts
+
+
+def _map_entry(parts: list, key: str, array: np.ndarray) -> None:
+    """One ``arrays`` entry of Observation (field 1): {string key = 1; Tensor value = 2}."""
+    tensor = _tensor_parts(array)
+    tensor_size = sum(len(p) for p in tensor)
+    entry: list[bytes | memoryview] = []
+    _string_field(entry, 1, key)
+    entry.append(_delimited(2, tensor_size))
+    entry_size = sum(len(p) for p in entry) + tensor_size
+    parts += [_delimited(1, entry_size), *entry, *tensor]
 
 
 def observation_dict(message: pb.Observation) -> dict[str, Any]:
     """What the websocket would have decoded from the same observation: arrays by key, the
     prompt under the key its key set reads (``prompt``, or ``query_prompt`` for RICL's)."""
-    return _with_prompt_and_task(arrays_from(message.arrays), message)
+    return _with_prompt_and_task(arrays_from(message.arrays), message.prompt, message.task)
 
 
-def _with_prompt_and_task(obs: dict[str, Any], message: pb.Observation) -> dict[str, Any]:
-    if message.prompt:
-        obs[_prompt_key(obs)] = message.prompt
-    if message.task:
-        obs[schema.TASK] = message.task
+def _with_prompt_and_task(obs: dict[str, Any], prompt: str, task: str) -> dict[str, Any]:
+    if prompt:
+        obs[_prompt_key(obs)] = prompt
+    if task:
+        obs[schema.TASK] = task
     return obs
 
 

@@ -191,3 +191,78 @@ def test_the_dict_encoded_alongside_is_what_decoding_the_message_gives(obs: dict
         else:
             assert as_written[key].dtype == value.dtype and as_written[key].shape == value.shape
             np.testing.assert_array_equal(as_written[key], value)
+
+
+SERIALISED_CASES = [
+    {"top_image": np.ones((8, 8, 3), np.uint8), "state": [0.5, 1.0], "prompt": "go"},
+    {  # RICL's keys, a big-endian state, its own task
+        "query_top_image": np.arange(48, dtype=np.uint8).reshape(4, 4, 3),
+        "query_state": np.arange(8, dtype=">f4"),
+        "query_prompt": "go",
+        "task": "t",
+    },
+    {  # openpi's DROID keys, a non-contiguous image, no task (the policy's default fills it)
+        "observation/exterior_image_1_left": np.ones((6, 6, 3), np.uint8)[:, ::2],
+        "observation/joint_position": np.arange(7, dtype=np.float64),
+        "prompt": "ünïcode prompt",
+    },
+    {  # a scalar, an empty array, a 200-dim shape varint, an empty task naming none
+        "scalar": np.float32(3.5),
+        "empty": np.zeros((0, 3), np.int64),
+        "long": np.zeros(300, np.int16),
+        "task": "",
+        "skipped": None,
+    },
+]
+
+
+@pytest.mark.parametrize("obs", SERIALISED_CASES)
+@pytest.mark.parametrize("default_task", ["", "default-task"])
+def test_an_observation_serialised_directly_is_the_message_protobuf_builds(
+    obs: dict, default_task: str
+) -> None:
+    message, as_written = protowire.encoded_observation(obs)
+    if default_task and not message.task:
+        message.task = as_written[schema.TASK] = default_task
+    data, written = protowire.serialized_observation(obs, default_task=default_task)
+    assert pb.Observation.FromString(data) == message  # maps compare regardless of order
+    assert len(data) == len(message.SerializeToString())
+    assert written.keys() == as_written.keys()
+    for key, value in as_written.items():
+        if isinstance(value, str):
+            assert written[key] == value
+        else:
+            assert written[key].dtype == value.dtype and written[key].shape == value.shape
+            np.testing.assert_array_equal(written[key], value)
+
+
+@given(
+    st.dictionaries(
+        st.text(min_size=1, max_size=12),
+        st.tuples(
+            st.sampled_from(["u1", "<f4", ">f8", "<i8", ">u2", "?"]),
+            st.lists(st.integers(0, 300), max_size=3),
+        ),
+        max_size=4,
+    ),
+    st.text(max_size=20),
+)
+@fuzz_settings(max_examples=60)
+def test_serialising_directly_agrees_with_protobuf_on_any_arrays(
+    shapes: dict[str, tuple[str, list[int]]], prompt: str
+) -> None:
+    rng = np.random.default_rng(0)
+    obs: dict = {}
+    for key, (dtype, shape) in shapes.items():
+        if np.prod(shape) > 2000:
+            shape = shape[:1]
+        obs[key] = rng.integers(0, 2, shape).astype(dtype)
+    if prompt:
+        obs["prompt"] = prompt
+    data, _ = protowire.serialized_observation(obs)
+    assert pb.Observation.FromString(data) == protowire.encoded_observation(obs)[0]
+
+
+def test_serialising_directly_refuses_what_protobuf_encoding_refuses() -> None:
+    with pytest.raises(WireError, match="object"):
+        protowire.serialized_observation({"state": np.array([object()])})
