@@ -25,6 +25,9 @@ from model.train import (
     set_serving,
 )
 
+# The retrieval encoder's runtime when caching demos' embeddings: ONNX Runtime where it applies
+# gives the torch module's features (to ~1e-5, tests/test_onnx_encoder.py) ~2.3x faster here.
+RUNTIME = "auto"
 # The command line's defaults: TrainConfig's, with each subcommand's schedule.
 PRIME_DEFAULTS = TrainConfig(epochs=10.0, lr=3e-4, warmup_steps=300)
 FINETUNE_DEFAULTS = TrainConfig(epochs=20.0, lr=1e-4, warmup_steps=50)
@@ -211,7 +214,7 @@ def main(argv: list[str] | None = None) -> None:
         ckpt = calibrate(
             args.checkpoint,
             args.demos,
-            make_encoder(spec),
+            make_encoder(spec, RUNTIME),
             queries=args.queries,
             lambdas=tuple(args.lambdas),
             cache_dir=args.cache_dir,
@@ -219,7 +222,7 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(ckpt.meta.training["calibrations"][-1], indent=2))
         return
     if args.command == "features":
-        encoder = None if args.encoder == "none" else make_encoder(args.encoder)
+        encoder = None if args.encoder == "none" else make_encoder(args.encoder, RUNTIME)
         demos = load_demos(args.demos, encoder, args.image_size, args.cache_dir, args.shard)
         print(json.dumps({"demos": len(demos), "steps": sum(d.length for d in demos)}))
         return
@@ -236,7 +239,7 @@ def main(argv: list[str] | None = None) -> None:
         ckpt = prime(
             args.demos,
             args.out,
-            make_encoder(args.encoder),
+            make_encoder(args.encoder, RUNTIME),
             args.encoder,
             config,
             _train_config(args),
@@ -252,7 +255,7 @@ def main(argv: list[str] | None = None) -> None:
             args.task_demos,
             args.from_checkpoint,
             args.out,
-            make_encoder(spec),
+            make_encoder(spec, RUNTIME),
             _train_config(args),
             cache_dir=args.cache_dir,
             resume=args.resume,
