@@ -48,6 +48,7 @@ from pathlib import Path
 
 from client.demos import demo_paths
 from client.rest import RestClient
+from experiments import figures
 from experiments.reproduce import (
     CACHE,
     CKPTS,
@@ -201,7 +202,10 @@ def stage_in_context(a: argparse.Namespace) -> None:
         run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
              "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
              "--trace", "--out", str(out)], f"evaluate-in-context-{a.name}")  # fmt: skip
-    print((out / "results.md").read_text())
+    # how far each method leaned on the neighbour: interpolation weights, network vs copy
+    diagnostics = figures.diagnostics_table(out, list(IN_CONTEXT_METHODS), a.unseen)
+    (out / "diagnostics.md").write_text(diagnostics)
+    print((out / "results.md").read_text() + "\n" + diagnostics)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -273,3 +273,5 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert uploads["http://in-context-x-ricl"] == [(t, 4) for t in unseen]
     assert uploads["http://in-context-x-retrieve-and-play"] == [(t, 4) for t in unseen]
     assert uploads["http://in-context-x-base"] == []  # the base is shown no demos
+    diagnostics = (tmp_path / "eval" / "in-context-x" / "diagnostics.md").read_text()
+    assert "interpolation weight" in diagnostics
