@@ -39,7 +39,6 @@ from model.vision import prepare_images
 from retrieval_store.demo import action_chunk, validate_demo
 from retrieval_store.encoder import ImageEncoder, retrieval_embedding
 from retrieval_store.images import resize_batch_with_pad
-from retrieval_store.index import StepIndex
 
 IMAGE_KEYS = schema.IMAGE_KEYS
 STATE_KEY = schema.STATE
@@ -218,6 +217,51 @@ def _pools(members: list[int], pool_size: int | None, seed: int) -> list[list[in
     return [sorted(order[i::count]) for i in range(count)]
 
 
+class _PoolRows:
+    """One retrieval pool's embeddings as a matrix, for exact k-NN of each demo's steps among
+    the other demos' (what StepIndex.search with exclude_demo gives, but batched: a demo's
+    queries against the whole pool are one matrix product, where per-query re-ranking over
+    StepIndex's candidates took ~8 min per pass over v3m's 60,750 steps)."""
+
+    CANDIDATES = 8  # extra rows picked by the expanded-form distance, then ranked exactly
+
+    def __init__(self, embeddings: list[np.ndarray]) -> None:
+        self.matrix = np.concatenate(embeddings).astype(np.float32)
+        self.owner = np.repeat(np.arange(len(embeddings)), [len(e) for e in embeddings])
+        self.step = np.concatenate([np.arange(len(e)) for e in embeddings])
+        self.squared = np.einsum("ij,ij->i", self.matrix, self.matrix)
+
+    def nearest_outside(self, demo: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(T, k) pool rows nearest to each step of ``demo`` among the other demos' rows,
+        nearest first, and their L2 distances; a pool with fewer than k other rows repeats
+        its last."""
+        mine = self.owner == demo
+        queries = self.matrix[mine]
+        others = np.flatnonzero(~mine)
+        approx = (
+            self.squared[others][None, :]
+            - 2.0 * queries @ self.matrix[others].T
+            + self.squared[mine][:, None]
+        )
+        m = min(k + self.CANDIDATES, len(others))
+        picked = (
+            np.argpartition(approx, m - 1, axis=1)[:, :m]
+            if m < len(others)
+            else (np.broadcast_to(np.arange(len(others)), (len(queries), len(others))))
+        )
+        rows = others[picked]  # (T, m)
+        diff = self.matrix[rows] - queries[:, None, :]
+        exact = np.sqrt(np.einsum("tme,tme->tm", diff, diff))
+        order = np.lexsort((rows, exact))[:, :k]  # by distance, then row: deterministic
+        near = np.take_along_axis(rows, order, axis=1)
+        dist = np.take_along_axis(exact, order, axis=1)
+        if near.shape[1] < k:  # tiny tasks: repeat the last
+            pad = k - near.shape[1]
+            near = np.concatenate([near, np.repeat(near[:, -1:], pad, axis=1)], axis=1)
+            dist = np.concatenate([dist, np.repeat(dist[:, -1:], pad, axis=1)], axis=1)
+        return near, dist
+
+
 def training_neighbours(
     demos: list[DemoRecord], k: int, pool_size: int | None = None, seed: int = 0
 ) -> Neighbours:
@@ -237,16 +281,11 @@ def training_neighbours(
                 "neighbours from the other demos of the same task, so give it >= 2"
             )
         for pool in _pools(members, pool_size, seed):
-            embeddings = [_retrieval(demos[i]) for i in pool]
-            index = StepIndex(embeddings)
+            pool_rows = _PoolRows([_retrieval(demos[i]) for i in pool])
             for local, i in enumerate(pool):
-                hits = index.search(
-                    embeddings[local], k, exclude_demo=np.full(demos[i].length, local)
-                )
-                start = offsets[i]
-                for t, found in enumerate(hits):
-                    found = found + [found[-1]] * (k - len(found))  # tiny tasks: repeat the last
-                    demo_idx[start + t] = [pool[h.demo] for h in found]
-                    step_idx[start + t] = [h.step for h in found]
-                    distance[start + t] = [h.distance for h in found]
+                near, dist = pool_rows.nearest_outside(local, k)
+                rows = slice(offsets[i], offsets[i] + demos[i].length)
+                demo_idx[rows] = np.asarray(pool)[pool_rows.owner[near]]
+                step_idx[rows] = pool_rows.step[near]
+                distance[rows] = dist
     return Neighbours(demo_idx, step_idx, distance)

@@ -131,6 +131,34 @@ def test_neighbours_come_from_other_demos_of_the_same_task(demos_dir: Path, tmp_
     assert (np.diff(found.distance, axis=1) >= 0).all()  # nearest first
 
 
+def test_training_neighbours_are_the_exact_nearest_steps_of_other_demos() -> None:
+    from model.data import DemoRecord
+
+    rng = np.random.default_rng(0)
+
+    def demo(task: str, steps: int) -> DemoRecord:
+        walk = np.cumsum(rng.normal(size=(steps, 64)), axis=0).astype(np.float16)
+        zeros = np.zeros((steps, 8), np.float32)
+        return DemoRecord(task, task, Path(task), np.zeros((steps, 3, 1, 1, 3)), walk, zeros, zeros)
+
+    demos = [demo("a", n) for n in (30, 17, 25, 40)] + [demo("b", 1), demo("b", 2)]
+    found = training_neighbours(demos, 4)
+    rows = np.concatenate([d.retrieval.astype(np.float32) for d in demos])  # type: ignore[union-attr]
+    own = np.repeat(np.arange(len(demos)), [d.length for d in demos])
+    step = np.concatenate([np.arange(d.length) for d in demos])
+    for query in range(len(rows)):
+        same_task = np.array([demos[j].task_id == demos[own[query]].task_id for j in own])
+        eligible = np.flatnonzero(same_task & (own != own[query]))
+        exact = np.linalg.norm(rows[eligible] - rows[query], axis=1)
+        best = eligible[np.argsort(exact, kind="stable")][:4]
+        best = np.concatenate([best, np.repeat(best[-1:], 4 - len(best))])  # tiny: repeat
+        np.testing.assert_array_equal(found.demo[query], own[best])
+        np.testing.assert_array_equal(found.step[query], step[best])
+        np.testing.assert_allclose(
+            found.distance[query], np.linalg.norm(rows[best] - rows[query], axis=1), rtol=1e-5
+        )
+
+
 def test_retrieval_pools_split_a_task_with_many_demos(tmp_path: Path) -> None:
     demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=6, steps=8)
     demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
