@@ -28,6 +28,9 @@ suite is spent on it:
             three servers, RICL (the ricl stage's checkpoint), retrieve-and-play (the same
             retrieval encoder and buffer) and the base (no demos: what it does untaught), then
             sim_client.evaluate on all three from the same seeded initial conditions (seed 1)
+  no-loss   RICL on the priming tasks with unrelated demos in each buffer (--context-demos clean
+            demos of the next trained task in --tasks, under this task's id and prompt), seed 1:
+            does RICL keep the base's success when its context says nothing (the paper's check)?
 
 Layout, under experiments.reproduce's work folder (RICL_WORK_DIR, default data/):
 demos/NAME-clean, demos/NAME-noisy (--demos-of OTHER: OTHER's), demos/NAME-miss (always
@@ -67,7 +70,7 @@ from sim_client import tasks as task_lib
 
 ENCODER = "efficientnet-lite0@160"
 NOISE = 0.08
-STAGES = ("demos", "train", "evaluate", "ricl", "in-context")
+STAGES = ("demos", "train", "evaluate", "ricl", "in-context", "no-loss")
 # RICL priming of the base, as experiments.reproduce does it (RICL_TRAINING there)
 RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
 IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
@@ -208,6 +211,32 @@ def stage_in_context(a: argparse.Namespace) -> None:
     print((out / "results.md").read_text() + "\n" + diagnostics)
 
 
+def unrelated_buffers(tasks: list[str]) -> dict[str, str]:
+    """Each trained task's buffer comes from the next one's demos (cyclic): unrelated."""
+    return {task: tasks[(i + 1) % len(tasks)] for i, task in enumerate(tasks)}
+
+
+def stage_no_loss(a: argparse.Namespace) -> None:
+    ricl = checkpoint(a.name, "ricl")
+    if len(a.tasks) < 2 or not trained(ricl):
+        raise SystemExit(f"the no-loss stage needs >= 2 --tasks and a finished {ricl}")
+    out = EVAL / f"no-loss-{a.name}"
+    data = SERVERS / f"no-loss-{a.name}"
+    shutil.rmtree(data, ignore_errors=True)
+    settings = in_context_servers(a)["ricl"]
+    with server(f"no-loss-{a.name}", data_dir=str(data), **settings) as url:
+        with RestClient(url) as rest:
+            for task, other in unrelated_buffers(a.tasks).items():
+                rest.put_task(task, task_lib.get_task(task).prompt)
+                paths = demo_paths(sets(a)[0].folder / other)[: a.context_demos]
+                rest.upload_demos(task, paths, progress=False)
+        run([PYTHON, "-m", "sim_client.evaluate", "--method", f"ricl-unrelated={url}",
+             "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", "1",
+             "--home-noise", str(a.home_noise), "--trace", "--out", str(out)],
+            f"evaluate-no-loss-{a.name}")  # fmt: skip
+    print((out / "results.md").read_text())
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--name", required=True, help="this attempt's name")
@@ -246,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{overlap}: trained on, so not unseen; pick tasks outside --tasks")
     os.environ.setdefault("MUJOCO_GL", "egl")
     runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate,
-               "ricl": stage_ricl, "in-context": stage_in_context}  # fmt: skip
+               "ricl": stage_ricl, "in-context": stage_in_context,
+               "no-loss": stage_no_loss}  # fmt: skip
     for stage in a.stages:
         runners[stage](a)
     return 0

@@ -275,3 +275,51 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert uploads["http://in-context-x-base"] == []  # the base is shown no demos
     diagnostics = (tmp_path / "eval" / "in-context-x" / "diagnostics.md").read_text()
     assert "interpolation weight" in diagnostics
+
+
+def test_mastery_no_loss_fills_each_buffer_with_another_trained_tasks_demos(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from experiments import mastery
+
+    tasks = reproduce.priming()[:3]
+    assert mastery.unrelated_buffers(tasks) == {tasks[0]: tasks[1], tasks[1]: tasks[2],
+                                                tasks[2]: tasks[0]}  # fmt: skip
+    commands: list[list[str]] = []
+    monkeypatch.setattr(mastery, "run", lambda args, log: commands.append(args))
+    for name in ("DEMOS", "CKPTS", "SERVERS", "EVAL"):
+        monkeypatch.setattr(mastery, name, tmp_path / name.lower())
+    monkeypatch.setattr(mastery, "trained", lambda ckpt: True)
+    uploaded: dict[str, list[str]] = {}
+
+    @contextlib.contextmanager
+    def fake_server(name: str, **settings: str):
+        assert settings["policy"] == "ricl"
+        yield "http://no-loss"
+
+    class FakeRest:
+        def __init__(self, url: str) -> None: ...
+
+        def __enter__(self) -> FakeRest:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            return None
+
+        def put_task(self, task: str, prompt: str) -> None: ...
+
+        def upload_demos(self, task: str, paths: list, progress: bool = True) -> None:
+            uploaded[task] = sorted({Path(p).parent.name for p in paths})
+
+    monkeypatch.setattr(mastery, "server", fake_server)
+    monkeypatch.setattr(mastery, "RestClient", FakeRest)
+    for task in tasks:
+        folder = tmp_path / "demos" / "x-clean" / task
+        folder.mkdir(parents=True)
+        (folder / "demo_0000.npz").write_bytes(b"")
+    (tmp_path / "eval" / "no-loss-x").mkdir(parents=True)
+    (tmp_path / "eval" / "no-loss-x" / "results.md").write_text("table")
+    mastery.main(["--name", "x", "--tasks", *tasks, "--stages", "no-loss"])
+    assert uploaded == {t: [mastery.unrelated_buffers(tasks)[t]] for t in tasks}
+    (evaluate,) = commands
+    assert evaluate[evaluate.index("--tasks") + 1 : evaluate.index("--tasks") + 4] == tasks
