@@ -46,6 +46,7 @@ import argparse
 import contextlib
 import os
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -174,6 +175,23 @@ def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
     }
 
 
+@contextlib.contextmanager
+def taught_server(
+    name: str, settings: dict[str, str], buffers: dict[str, Path | None], count: int
+) -> Iterator[str]:
+    """A server on a fresh data dir (SERVERS/NAME) holding each task of ``buffers``, with
+    the first ``count`` demos of its folder uploaded over REST (none for None); its URL."""
+    data = SERVERS / name
+    shutil.rmtree(data, ignore_errors=True)  # every run uploads its buffers afresh
+    with server(name, data_dir=str(data), **settings) as url:
+        with RestClient(url) as rest:
+            for task, folder in buffers.items():
+                rest.put_task(task, task_lib.get_task(task).prompt)
+                if folder is not None:
+                    rest.upload_demos(task, demo_paths(folder)[:count], progress=False)
+        yield url
+
+
 def stage_in_context(a: argparse.Namespace) -> None:
     if not a.unseen:
         raise SystemExit("the in-context stage needs --unseen TASK ...")
@@ -191,16 +209,10 @@ def stage_in_context(a: argparse.Namespace) -> None:
     methods: list[str] = []
     with contextlib.ExitStack() as stack:
         for method, settings in in_context_servers(a).items():
-            data = SERVERS / f"in-context-{a.name}-{method}"
-            shutil.rmtree(data, ignore_errors=True)  # every run uploads its buffers afresh
+            # the base is shown no demos: what the network does untaught
+            buffers = {t: None if method == "base" else demos / t for t in a.unseen}
             name = f"in-context-{a.name}-{method}"
-            url = stack.enter_context(server(name, data_dir=str(data), **settings))
-            with RestClient(url) as rest:
-                for task in a.unseen:
-                    rest.put_task(task, task_lib.get_task(task).prompt)
-                    if method != "base":  # the base is what the network does untaught
-                        paths = demo_paths(demos / task)[: a.context_demos]
-                        rest.upload_demos(task, paths, progress=False)
+            url = stack.enter_context(taught_server(name, settings, buffers, a.context_demos))
             methods += ["--method", f"{method}={url}"]
         run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
              "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
@@ -221,15 +233,10 @@ def stage_no_loss(a: argparse.Namespace) -> None:
     if len(a.tasks) < 2 or not trained(ricl):
         raise SystemExit(f"the no-loss stage needs >= 2 --tasks and a finished {ricl}")
     out = EVAL / f"no-loss-{a.name}"
-    data = SERVERS / f"no-loss-{a.name}"
-    shutil.rmtree(data, ignore_errors=True)
+    clean = sets(a)[0].folder
+    buffers = {task: clean / other for task, other in unrelated_buffers(a.tasks).items()}
     settings = in_context_servers(a)["ricl"]
-    with server(f"no-loss-{a.name}", data_dir=str(data), **settings) as url:
-        with RestClient(url) as rest:
-            for task, other in unrelated_buffers(a.tasks).items():
-                rest.put_task(task, task_lib.get_task(task).prompt)
-                paths = demo_paths(sets(a)[0].folder / other)[: a.context_demos]
-                rest.upload_demos(task, paths, progress=False)
+    with taught_server(f"no-loss-{a.name}", settings, buffers, a.context_demos) as url:
         run([PYTHON, "-m", "sim_client.evaluate", "--method", f"ricl-unrelated={url}",
              "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", "1",
              "--home-noise", str(a.home_noise), "--trace", "--out", str(out)],
