@@ -102,21 +102,29 @@ def to_observation(obs: Mapping[str, Any]) -> pb.Observation:
     return encoded_observation(obs)[0]
 
 
-def encoded_observation(obs: Mapping[str, Any]) -> tuple[pb.Observation, dict[str, Any]]:
-    """The Observation message and ``observation_dict`` of it, the latter from the arrays
-    as written rather than decoded again (a robot checks what it sends, every step)."""
-    message = pb.Observation()
-    arrays: dict[str, Any] = {}
+def _observation_fields(obs: Mapping[str, Any]) -> tuple[str, str, dict[str, Any]]:
+    """An observation dict's prompt, task and arrays (as given), the way Observation holds
+    them: a string under a prompt key is the prompt, under ``task`` the task; None is left out."""
+    prompt, task, arrays = "", "", {}
     for key, value in obs.items():
         if value is None:
             continue
         if isinstance(value, str) and key in PROMPT_KEYS:
-            message.prompt = value
+            prompt = value
         elif isinstance(value, str) and key == schema.TASK:
-            message.task = value
+            task = value
         else:
-            arrays[key] = fill_tensor(message.arrays[key], value)
-    return message, _with_prompt_and_task(arrays, message.prompt, message.task)
+            arrays[key] = value
+    return prompt, task, arrays
+
+
+def encoded_observation(obs: Mapping[str, Any]) -> tuple[pb.Observation, dict[str, Any]]:
+    """The Observation message and ``observation_dict`` of it, the latter from the arrays
+    as written rather than decoded again (a robot checks what it sends, every step)."""
+    prompt, task, values = _observation_fields(obs)
+    message = pb.Observation(prompt=prompt, task=task)
+    arrays = {key: fill_tensor(message.arrays[key], value) for key, value in values.items()}
+    return message, _with_prompt_and_task(arrays, prompt, task)
 
 
 def serialized_observation(
@@ -128,19 +136,12 @@ def serialized_observation(
     copies them three times. A DROID-sized observation (three 224x224 images) measured
     ~0.2 ms this way against ~1 ms through the protobuf runtime (and ~0.9 ms for
     msgpack): most of it is allocating and touching fresh buffers of that size."""
+    prompt, task, values = _observation_fields(obs)
+    task = task or default_task  # an empty task names none
     parts: list[bytes | memoryview] = []
-    arrays: dict[str, Any] = {}
-    prompt, task = "", default_task
-    for key, value in obs.items():
-        if value is None:
-            continue
-        if isinstance(value, str) and key in PROMPT_KEYS:
-            prompt = value
-        elif isinstance(value, str) and key == schema.TASK:
-            task = value or task  # an empty task names none
-        else:
-            arrays[key] = _little_endian(value)
-            _map_entry(parts, key, arrays[key])
+    arrays = {key: _little_endian(value) for key, value in values.items()}
+    for key, array in arrays.items():
+        _map_entry(parts, key, array)
     for number, text in ((2, prompt), (3, task)):
         _string_field(parts, number, text)
     return b"".join(parts), _with_prompt_and_task(arrays, prompt, task)

@@ -183,14 +183,18 @@ def test_dtype_strings_numpy_cannot_parse_are_a_wire_error_over_msgpack_too(dtyp
 )
 def test_the_dict_encoded_alongside_is_what_decoding_the_message_gives(obs: dict) -> None:
     message, as_written = protowire.encoded_observation(obs)
-    decoded = protowire.observation_dict(message)
-    assert as_written.keys() == decoded.keys()
-    for key, value in decoded.items():
+    assert_same_observation(as_written, protowire.observation_dict(message))
+
+
+def assert_same_observation(got: dict, expected: dict) -> None:
+    """The same keys, strings equal, arrays equal in dtype, shape and values."""
+    assert got.keys() == expected.keys()
+    for key, value in expected.items():
         if isinstance(value, str):
-            assert as_written[key] == value
+            assert got[key] == value
         else:
-            assert as_written[key].dtype == value.dtype and as_written[key].shape == value.shape
-            np.testing.assert_array_equal(as_written[key], value)
+            assert got[key].dtype == value.dtype and got[key].shape == value.shape
+            np.testing.assert_array_equal(got[key], value)
 
 
 SERIALISED_CASES = [
@@ -227,13 +231,7 @@ def test_an_observation_serialised_directly_is_the_message_protobuf_builds(
     data, written = protowire.serialized_observation(obs, default_task=default_task)
     assert pb.Observation.FromString(data) == message  # maps compare regardless of order
     assert len(data) == len(message.SerializeToString())
-    assert written.keys() == as_written.keys()
-    for key, value in as_written.items():
-        if isinstance(value, str):
-            assert written[key] == value
-        else:
-            assert written[key].dtype == value.dtype and written[key].shape == value.shape
-            np.testing.assert_array_equal(written[key], value)
+    assert_same_observation(written, as_written)
 
 
 @given(
