@@ -237,19 +237,10 @@ class _PoolRows:
         its last."""
         mine = self.owner == demo
         queries = self.matrix[mine]
-        others = np.flatnonzero(~mine)
-        approx = (
-            self.squared[others][None, :]
-            - 2.0 * queries @ self.matrix[others].T
-            + self.squared[mine][:, None]
-        )
-        m = min(k + self.CANDIDATES, len(others))
-        picked = (
-            np.argpartition(approx, m - 1, axis=1)[:, :m]
-            if m < len(others)
-            else (np.broadcast_to(np.arange(len(others)), (len(queries), len(others))))
-        )
-        rows = others[picked]  # (T, m)
+        approx = self.squared[None, :] - 2.0 * queries @ self.matrix.T + self.squared[mine][:, None]
+        approx[:, mine] = np.inf  # never its own steps
+        m = min(k + self.CANDIDATES, int((~mine).sum()))  # every pick is another demo's row
+        rows = np.argpartition(approx, m - 1, axis=1)[:, :m]  # (T, m)
         diff = self.matrix[rows] - queries[:, None, :]
         exact = np.sqrt(np.einsum("tme,tme->tm", diff, diff))
         order = np.lexsort((rows, exact))[:, :k]  # by distance, then row: deterministic

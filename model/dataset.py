@@ -128,7 +128,7 @@ class TrainingSet:
         views: int,
         seed: int,
         progress: bool = True,
-        cache_dir: Path | None = None,
+        cache_dir: str | Path | None = None,
     ) -> None:
         """Encode every step's images ``views`` times with the model's (frozen) front end,
         view 0 unshifted and the others randomly shifted, so that batches carry features

@@ -233,9 +233,7 @@ def train(
         model.front_end.requires_grad_(False)
         model.slot_heads.requires_grad_(False)  # they read the front end's features alone
         views = cfg.feature_views if cfg.shift else 1  # unshifted only: no other is read
-        data.cache_query_features(
-            model, views, cfg.seed, progress, Path(cache_dir) if cache_dir else None
-        )
+        data.cache_query_features(model, views, cfg.seed, progress, cache_dir)
         if model.config.num_neighbours:  # a fixed front end: the neighbours' never change
             data.features = data.query_features[:, 0].copy()  # type: ignore[index]
     optimizer = torch.optim.AdamW(
