@@ -75,6 +75,7 @@ STAGES = ("demos", "train", "evaluate", "ricl", "in-context", "no-loss")
 # RICL priming of the base, as experiments.reproduce does it (RICL_TRAINING there)
 RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
 IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
+RICL_LAMBDA = 10.0  # the paper's
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,11 @@ def sets(a: argparse.Namespace) -> list[DemoSet]:
 
 def checkpoint(name: str, kind: str = "base") -> Path:
     return CKPTS / f"{kind}-{name}"
+
+
+def ricl_name(a: argparse.Namespace) -> str:
+    """NAME for RICL's lambda (10), NAME-lamL for another: its checkpoint and evaluations."""
+    return a.name if a.ricl_lambda == RICL_LAMBDA else f"{a.name}-lam{a.ricl_lambda:g}"
 
 
 def stage_demos(a: argparse.Namespace) -> None:
@@ -149,7 +155,7 @@ def stage_evaluate(a: argparse.Namespace) -> None:
 
 
 def stage_ricl(a: argparse.Namespace) -> None:
-    base, out = checkpoint(a.name), checkpoint(a.name, "ricl")
+    base, out = checkpoint(a.name), checkpoint(ricl_name(a), "ricl")
     if not trained(base):
         raise SystemExit(f"{base} is not a finished training run; run the train stage")
     if trained(out):
@@ -158,10 +164,11 @@ def stage_ricl(a: argparse.Namespace) -> None:
     run([PYTHON, "-m", "model.train", "prime", "--demos", *folders, "--init-from", str(base),
          "--encoder", ENCODER, "--cache-dir", str(CACHE), "--out", str(out),
          "--epochs", str(a.ricl_epochs), "--lr", "3e-4", "--warmup", "200", *RICL_AUGMENT,
+         "--interpolation-lambda", str(a.ricl_lambda),
          "--checkpoint-every", "250", "--threads", str(a.threads), "--heads", a.heads,
          *(["--freeze-front-end"] if a.freeze_front_end else []),
          *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
-        f"train-ricl-{a.name}")  # fmt: skip
+        f"train-ricl-{ricl_name(a)}")  # fmt: skip
 
 
 def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
@@ -169,7 +176,7 @@ def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
     retrieve-and-play with the retrieval encoder RICL was trained with."""
     common = {"action_head": a.head}
     return {
-        "ricl": {"checkpoint": str(checkpoint(a.name, "ricl")), "policy": "ricl", **common},
+        "ricl": {"checkpoint": str(checkpoint(ricl_name(a), "ricl")), "policy": "ricl", **common},
         "retrieve-and-play": {"policy": "retrieve-and-play", "encoder": ENCODER},
         "base": {"checkpoint": str(checkpoint(a.name)), "policy": "base", **common},
     }
@@ -195,7 +202,7 @@ def taught_server(
 def stage_in_context(a: argparse.Namespace) -> None:
     if not a.unseen:
         raise SystemExit("the in-context stage needs --unseen TASK ...")
-    for ckpt in (checkpoint(a.name), checkpoint(a.name, "ricl")):
+    for ckpt in (checkpoint(a.name), checkpoint(ricl_name(a), "ricl")):
         if not trained(ckpt):
             raise SystemExit(f"{ckpt} is not a finished training run")
     demos = DEMOS / f"{a.name}-unseen"
@@ -205,20 +212,21 @@ def stage_in_context(a: argparse.Namespace) -> None:
                  "--demos", str(a.context_demos), "--seed", "0", "--noise", "0",
                  "--home-noise", str(a.home_noise), "--workers", str(a.threads),
                  "--out", str(demos)], f"collect-{a.name}-unseen")  # fmt: skip
-    out = EVAL / f"in-context-{a.name}"
+    out = EVAL / f"in-context-{ricl_name(a)}"
     methods: list[str] = []
     with contextlib.ExitStack() as stack:
-        for method, settings in in_context_servers(a).items():
+        for method in a.methods:
+            settings = in_context_servers(a)[method]
             # the base is shown no demos: what the network does untaught
             buffers = {t: None if method == "base" else demos / t for t in a.unseen}
-            name = f"in-context-{a.name}-{method}"
+            name = f"in-context-{ricl_name(a)}-{method}"
             url = stack.enter_context(taught_server(name, settings, buffers, a.context_demos))
             methods += ["--method", f"{method}={url}"]
         run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
              "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
-             "--trace", "--out", str(out)], f"evaluate-in-context-{a.name}")  # fmt: skip
+             "--trace", "--out", str(out)], f"evaluate-in-context-{ricl_name(a)}")  # fmt: skip
     # how far each method leaned on the neighbour: interpolation weights, network vs copy
-    diagnostics = figures.diagnostics_table(out, list(IN_CONTEXT_METHODS), a.unseen)
+    diagnostics = figures.diagnostics_table(out, a.methods, a.unseen)
     (out / "diagnostics.md").write_text(diagnostics)
     print((out / "results.md").read_text() + "\n" + diagnostics)
 
@@ -229,18 +237,18 @@ def unrelated_buffers(tasks: list[str]) -> dict[str, str]:
 
 
 def stage_no_loss(a: argparse.Namespace) -> None:
-    ricl = checkpoint(a.name, "ricl")
+    ricl = checkpoint(ricl_name(a), "ricl")
     if len(a.tasks) < 2 or not trained(ricl):
         raise SystemExit(f"the no-loss stage needs >= 2 --tasks and a finished {ricl}")
-    out = EVAL / f"no-loss-{a.name}"
+    out = EVAL / f"no-loss-{ricl_name(a)}"
     clean = sets(a)[0].folder
     buffers = {task: clean / other for task, other in unrelated_buffers(a.tasks).items()}
     settings = in_context_servers(a)["ricl"]
-    with taught_server(f"no-loss-{a.name}", settings, buffers, a.context_demos) as url:
+    with taught_server(f"no-loss-{ricl_name(a)}", settings, buffers, a.context_demos) as url:
         run([PYTHON, "-m", "sim_client.evaluate", "--method", f"ricl-unrelated={url}",
              "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", "1",
              "--home-noise", str(a.home_noise), "--trace", "--out", str(out)],
-            f"evaluate-no-loss-{a.name}")  # fmt: skip
+            f"evaluate-no-loss-{ricl_name(a)}")  # fmt: skip
     print((out / "results.md").read_text())
 
 
@@ -269,10 +277,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--freeze-front-end", action="store_true",
                    help="then keep it fixed: the policy trains on its cached features")  # fmt: skip
     p.add_argument("--ricl-epochs", type=float, default=3.0, help="of the ricl stage")
+    p.add_argument("--ricl-lambda", type=float, default=RICL_LAMBDA,
+                   help="the interpolation layer's lambda, trained and served (not 10: "
+                        "checkpoint ricl-NAME-lamL, evaluations *-NAME-lamL)")  # fmt: skip
     p.add_argument("--unseen", nargs="+", default=[],
                    help="in-context stage: tasks the network never trained on")  # fmt: skip
     p.add_argument("--context-demos", type=int, default=20,
                    help="in-context stage: demos uploaded per unseen task")  # fmt: skip
+    p.add_argument("--methods", nargs="+", choices=IN_CONTEXT_METHODS,
+                   default=list(IN_CONTEXT_METHODS),
+                   help="in-context stage: the methods evaluated")  # fmt: skip
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES[:3]))
     a = p.parse_args(argv)
     for task in a.tasks:

@@ -136,6 +136,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--base", action="store_true", help="the base VLA: no retrieved groups")
     p.add_argument("--init-from", type=Path, help="start from this checkpoint's weights")
     p.add_argument("--no-interpolation", action="store_true", help="ablate the layer")
+    p.add_argument("--interpolation-lambda", type=float, default=10.0,
+                   help="w = exp(-lambda d / d_max) in training; serving uses it too")  # fmt: skip
     p.add_argument("--encoder", default="efficientnet-lite0@160", help="retrieval encoder spec")
     p.add_argument("--prompt-encoder", choices=["minilm", "learned"], default="minilm")
     p.add_argument("--num-neighbours", type=int, default=4)
@@ -230,6 +232,7 @@ def main(argv: list[str] | None = None) -> None:
         config = RiclConfig(
             num_neighbours=0 if args.base else args.num_neighbours,
             interpolation=not (args.base or args.no_interpolation),
+            interpolation_lambda=args.interpolation_lambda,
             prompt_encoder=args.prompt_encoder,
             image_size=args.image_size,
             d_model=args.d_model,

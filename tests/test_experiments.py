@@ -215,12 +215,19 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     finished.add("base-x")
     mastery.main([*args, "--stages", "ricl", "--ricl-epochs", "2"])
     (prime,) = commands
+    commands.clear()
     assert "--base" not in prime and "--freeze-front-end" in prime
     assert prime[prime.index("--init-from") + 1] == str(tmp_path / "ckpts" / "base-x")
     assert prime[prime.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x")
     assert prime[prime.index("--epochs") + 1] == "2.0"
     assert "--wrong-prompt" in prime and "--unrelated-neighbours" in prime
     assert str(tmp_path / "demos" / "x-clean") in prime  # the base's own demos
+    assert prime[prime.index("--interpolation-lambda") + 1] == str(mastery.RICL_LAMBDA)
+    commands.clear()
+    mastery.main([*args, "--stages", "ricl", "--ricl-lambda", "1"])
+    assert commands[0][commands[0].index("--interpolation-lambda") + 1] == "1.0"
+    assert commands[0][commands[0].index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
+    commands.clear()
     with pytest.raises(SystemExit, match="not unseen"):
         mastery.main([*args, "--stages", "in-context", "--unseen", trained_on[0]])
 
@@ -275,6 +282,22 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert uploads["http://in-context-x-base"] == []  # the base is shown no demos
     diagnostics = (tmp_path / "eval" / "in-context-x" / "diagnostics.md").read_text()
     assert "interpolation weight" in diagnostics
+
+    finished.add("ricl-x-lam1")  # another lambda: its own checkpoint, servers and results
+    commands.clear()
+    started.clear()
+    (tmp_path / "eval" / "in-context-x-lam1").mkdir(parents=True)
+    (tmp_path / "eval" / "in-context-x-lam1" / "results.md").write_text("table")
+    mastery.main([*args, "--stages", "in-context", "--unseen", *unseen, "--context-demos", "4",
+                  "--ricl-lambda", "1", "--methods", "ricl"])  # fmt: skip
+    (evaluate,) = commands
+    assert [evaluate[i + 1] for i, a in enumerate(evaluate) if a == "--method"] == [
+        "ricl=http://in-context-x-lam1-ricl"
+    ]
+    assert evaluate[evaluate.index("--out") + 1] == str(tmp_path / "eval" / "in-context-x-lam1")
+    assert dict(started)["in-context-x-lam1-ricl"]["checkpoint"] == str(
+        tmp_path / "ckpts" / "ricl-x-lam1"
+    )
 
 
 def test_mastery_no_loss_fills_each_buffer_with_another_trained_tasks_demos(

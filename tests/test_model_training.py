@@ -325,10 +325,14 @@ def test_cli_prime_with_the_real_encoder(demos_dir: Path, tmp_path: Path, capsys
             str(tmp_path / "cache"),
             "--prompt-encoder",
             "learned",
+            "--interpolation-lambda",
+            "1.5",
             "--fp32",
         ]
     )
     ckpt = load_checkpoint(tmp_path / "cli")
+    assert ckpt.config.interpolation_lambda == 1.5  # trained with it, so served with it
+    assert Predictor(ckpt).interpolation_lambda == 1.5
     assert ckpt.meta.encoder_id == "efficientnet-lite0@32/pool2x2"
     assert ckpt.meta.encoder_spec == "efficientnet-lite0@32"
     assert ckpt.config.image_size == SIDE
