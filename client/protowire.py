@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 from google.protobuf import json_format
+from google.protobuf.message import DecodeError
 
 from client import schema
 from client.contract import OBSERVATION_MARKERS, OBSERVATION_PROMPT_KEYS, RICL_STYLE
@@ -194,6 +195,18 @@ def observation_dict(message: pb.Observation) -> dict[str, Any]:
     """What the websocket would have decoded from the same observation: arrays by key, the
     prompt under the key its key set reads (``prompt``, or ``query_prompt`` for RICL's)."""
     return _with_prompt_and_task(arrays_from(message.arrays), message.prompt, message.task)
+
+
+def parsed_observation(raw: bytes) -> dict[str, Any]:
+    """``observation_dict`` of the serialised Observation ``raw``; bytes that are none get
+    a WireError (the client's mistake, INVALID_ARGUMENT), not the runtime's DecodeError.
+    (Reading the arrays in place with a wire-format reader of our own was tried: no faster
+    end to end, docs/benchmarks/bench_transports.txt.)"""
+    try:
+        message = pb.Observation.FromString(raw)
+    except DecodeError as exc:
+        raise WireError(f"not a serialised ricl.v1.Observation: {exc}") from exc
+    return observation_dict(message)
 
 
 def _with_prompt_and_task(obs: dict[str, Any], prompt: str, task: str) -> dict[str, Any]:

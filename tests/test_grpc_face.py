@@ -179,6 +179,21 @@ def test_a_malformed_tensor_gets_invalid_argument(served: Served) -> None:
     assert refused.details().startswith(f"{schema.STATE}: array data is 32 bytes but shape [9]")
 
 
+def test_bytes_that_are_no_observation_get_invalid_argument_on_both_calls(
+    served: Served,
+) -> None:
+    """The server reads the Observation itself (in place): what protobuf cannot parse is
+    the client's mistake, said as such, not an internal error."""
+    garbage = b"\x0a\x80"  # an arrays entry whose length is cut short
+    for call in (
+        served.channel.unary_unary("/ricl.v1.Policy/Infer"),
+        lambda raw: list(served.channel.stream_stream("/ricl.v1.Policy/InferStream")(iter([raw]))),
+    ):
+        refused = refusal(call, garbage)
+        assert refused.code() == Code.INVALID_ARGUMENT
+        assert refused.details().startswith("not a serialised ricl.v1.Observation")
+
+
 def test_unknown_or_unselected_tasks_get_not_found(served: Served) -> None:
     unknown = observation(task="no-such-task")
     refused = refusal(served.policy.Infer, protowire.to_observation(unknown))

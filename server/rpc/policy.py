@@ -53,12 +53,12 @@ class PolicyService(ricl_pb2_grpc.PolicyServicer):
     async def Info(self, request: pb.InfoRequest, context: grpc.aio.ServicerContext) -> Any:
         return info_message(self.state.info())
 
-    async def Infer(self, request: pb.Observation, context: grpc.aio.ServicerContext) -> Any:
+    async def Infer(self, request: bytes, context: grpc.aio.ServicerContext) -> Any:
         reply = await answered(context, self.state.metrics, "Infer", self._infer(request))
         return protowire.to_action_chunk(reply)
 
     async def InferStream(
-        self, request_iterator: AsyncIterator[pb.Observation], context: grpc.aio.ServicerContext
+        self, request_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.ActionChunk]:
         """In order, one at a time; the first refusal ends the stream with its status."""
         prev_total_ms: float | None = None
@@ -74,6 +74,22 @@ class PolicyService(ricl_pb2_grpc.PolicyServicer):
             self.state.metrics.requests.labels("grpc InferStream", "OK").inc()
             prev_total_ms = 1e3 * (time.perf_counter() - started)
 
-    async def _infer(self, observation: pb.Observation) -> dict[str, Any]:
-        payload = protowire.observation_dict(observation)
+    async def _infer(self, observation: bytes) -> dict[str, Any]:
+        payload = protowire.parsed_observation(observation)  # a bad message: WireError
         return await infer_payload(self.state, payload, None, TRANSPORT)
+
+
+def add_policy_service(service: PolicyService, server: grpc.aio.Server) -> None:
+    """The generated registration, but Infer and InferStream take the serialised
+    Observation as it came (protowire.parsed_observation reads the arrays in place)."""
+    serialize = pb.ActionChunk.SerializeToString
+    handlers = {
+        "Info": grpc.unary_unary_rpc_method_handler(
+            service.Info, pb.InfoRequest.FromString, pb.ServerInfo.SerializeToString
+        ),
+        "Infer": grpc.unary_unary_rpc_method_handler(service.Infer, None, serialize),
+        "InferStream": grpc.stream_stream_rpc_method_handler(service.InferStream, None, serialize),
+    }
+    name = pb.DESCRIPTOR.services_by_name["Policy"].full_name
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(name, handlers),))
+    server.add_registered_method_handlers(name, handlers)

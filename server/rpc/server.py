@@ -10,7 +10,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from client.rpc import ricl_pb2, ricl_pb2_grpc
-from server.rpc.policy import PolicyService
+from server.rpc.policy import PolicyService, add_policy_service
 from server.rpc.status import ApiKeyInterceptor
 from server.rpc.tasks import TasksService
 from server.state import ServerState
@@ -40,7 +40,7 @@ class GrpcFace:
                 ("grpc.so_reuseport", 0),
             ],
         )
-        ricl_pb2_grpc.add_PolicyServicer_to_server(PolicyService(state), self.server)
+        add_policy_service(PolicyService(state), self.server)
         ricl_pb2_grpc.add_TasksServicer_to_server(TasksService(state), self.server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         names = (*SERVICES, health.SERVICE_NAME, reflection.SERVICE_NAME)
