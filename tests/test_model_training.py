@@ -685,3 +685,41 @@ def test_perception_scores_each_cameras_read_out_of_the_primary_object(
     )
     assert relative["top"]["rms_cm"] == pytest.approx(expected, rel=1e-4)
     assert "wrist relative to the hand" in capsys.readouterr().out
+
+
+def test_the_neighbour_probe_scores_informative_features_below_uninformative_ones() -> None:
+    """experiments.neighbours: a feature that says which chunk a step has finds a neighbour
+    with that chunk (error 0); one that says nothing finds an arbitrary one."""
+    from experiments.neighbours import nearest_chunk_error, same_step_error
+
+    rng = np.random.default_rng(0)
+    kinds = [rng.integers(0, 4, 12) for _ in range(3)]  # each step is one of 4 situations
+    chunk_of = rng.normal(size=(4, 5, 8)).astype(np.float32)
+    chunks = [chunk_of[k] for k in kinds]
+    telling = [np.eye(4, dtype=np.float32)[k] * 10 for k in kinds]
+    blind = [rng.normal(size=(12, 4)).astype(np.float32) for _ in kinds]
+    assert np.all(nearest_chunk_error(telling, chunks) == 0)
+    assert nearest_chunk_error(blind, chunks).mean() > 0.5
+    same = [np.ones((3, 5, 8), np.float32), 3 * np.ones((4, 5, 8), np.float32)]
+    # demo 0 against demo 1's mean (3): 2 at every step; demo 1 against demo 0 held at its end
+    np.testing.assert_allclose(same_step_error(same), [2.0] * 7)
+
+
+def test_the_neighbour_probe_runs_on_a_checkpoint_and_demos(
+    demos_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from experiments import neighbours
+
+    quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
+    out = tmp_path / "neighbours.json"
+    argv = [str(tmp_path / "base"), str(demos_dir), "--encoder", "efficientnet-lite0@32",
+            "--cache-dir", str(tmp_path / "cache"), "--out", str(out)]  # fmt: skip
+    assert neighbours.main(argv) == 0
+    results = json.loads(out.read_text())
+    assert sorted(results) == ["task-0", "task-1"]
+    for task, figures in results.items():
+        assert set(figures) == {"retrieval encoder", "front end, top", "front end, all",
+                                neighbours.SAME_STEP}  # fmt: skip
+        steps = sum(len(np.load(p)["actions"]) for p in (demos_dir / task).glob("demo_*.npz"))
+        assert all(f["steps"] == steps and f["median"] >= 0 for f in figures.values())
+    assert "| task-0 |" in capsys.readouterr().out
