@@ -67,6 +67,7 @@ from experiments.reproduce import (
     server,
     trained,
 )
+from retrieval_store.encoder import RETRIEVAL_CAMERA
 from sim_client import tasks as task_lib
 
 ENCODER = "efficientnet-lite0@160"
@@ -102,8 +103,19 @@ def checkpoint(name: str, kind: str = "base") -> Path:
 
 
 def ricl_name(a: argparse.Namespace) -> str:
-    """NAME for RICL's lambda (10), NAME-lamL for another: its checkpoint and evaluations."""
-    return a.name if a.ricl_lambda == RICL_LAMBDA else f"{a.name}-lam{a.ricl_lambda:g}"
+    """NAME for RICL's lambda (10) and retrieval camera (top); NAME-lamL, NAME-wrist,
+    NAME-lamL-wrist otherwise: the RICL checkpoint's and the evaluations' name."""
+    parts = [a.name]
+    if a.ricl_lambda != RICL_LAMBDA:
+        parts.append(f"lam{a.ricl_lambda:g}")
+    if a.retrieval_camera != RETRIEVAL_CAMERA:
+        parts.append(a.retrieval_camera)
+    return "-".join(parts)
+
+
+def retrieval_encoder(a: argparse.Namespace) -> str:
+    """The retrieval encoder's spec: ENCODER on the top camera, or on --retrieval-camera."""
+    return ENCODER if a.retrieval_camera == RETRIEVAL_CAMERA else f"{ENCODER}/{a.retrieval_camera}"
 
 
 def stage_demos(a: argparse.Namespace) -> None:
@@ -162,7 +174,7 @@ def stage_ricl(a: argparse.Namespace) -> None:
         return
     folders = [str(demo_set.folder) for demo_set in sets(a)]
     run([PYTHON, "-m", "model.train", "prime", "--demos", *folders, "--init-from", str(base),
-         "--encoder", ENCODER, "--cache-dir", str(CACHE), "--out", str(out),
+         "--encoder", retrieval_encoder(a), "--cache-dir", str(CACHE), "--out", str(out),
          "--epochs", str(a.ricl_epochs), "--lr", "3e-4", "--warmup", "200", *RICL_AUGMENT,
          "--interpolation-lambda", str(a.ricl_lambda),
          "--checkpoint-every", "250", "--threads", str(a.threads), "--heads", a.heads,
@@ -177,7 +189,7 @@ def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
     common = {"action_head": a.head}
     return {
         "ricl": {"checkpoint": str(checkpoint(ricl_name(a), "ricl")), "policy": "ricl", **common},
-        "retrieve-and-play": {"policy": "retrieve-and-play", "encoder": ENCODER},
+        "retrieve-and-play": {"policy": "retrieve-and-play", "encoder": retrieval_encoder(a)},
         "base": {"checkpoint": str(checkpoint(a.name)), "policy": "base", **common},
     }
 
@@ -202,7 +214,8 @@ def taught_server(
 def stage_in_context(a: argparse.Namespace) -> None:
     if not a.unseen:
         raise SystemExit("the in-context stage needs --unseen TASK ...")
-    for ckpt in (checkpoint(a.name), checkpoint(ricl_name(a), "ricl")):
+    needed = {"base": checkpoint(a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
+    for ckpt in (needed[m] for m in a.methods if m in needed):  # retrieve-and-play needs none
         if not trained(ckpt):
             raise SystemExit(f"{ckpt} is not a finished training run")
     demos = DEMOS / f"{a.name}-unseen"
@@ -280,6 +293,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ricl-lambda", type=float, default=RICL_LAMBDA,
                    help="the interpolation layer's lambda, trained and served (not 10: "
                         "checkpoint ricl-NAME-lamL, evaluations *-NAME-lamL)")  # fmt: skip
+    p.add_argument("--retrieval-camera", choices=("top", "wrist"), default=RETRIEVAL_CAMERA,
+                   help="the camera RICL and retrieve-and-play retrieve by (RICL's: top; "
+                        "another: ricl-NAME-CAMERA and evaluations *-NAME-CAMERA)")  # fmt: skip
     p.add_argument("--unseen", nargs="+", default=[],
                    help="in-context stage: tasks the network never trained on")  # fmt: skip
     p.add_argument("--context-demos", type=int, default=20,

@@ -7,6 +7,8 @@ For every step of every demo in DEMOS_DIR, its nearest step (L2) among the other
 its task (leave one demo out), by each feature set:
 
   retrieval encoder   the frozen top-camera embedding the server retrieves by (--encoder)
+  ... wrist           the same frozen encoder on the wrist camera's frames
+  ... top + wrist     both embeddings side by side
   front end, top      the checkpoint's own learned front end, top camera only
   front end, all      the same front end, every camera's features side by side
 
@@ -27,11 +29,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from client.schema import IMAGE_KEYS
 from model.checkpoint import load_checkpoint
-from model.data import DemoRecord, load_demos, step_chunks
+from model.data import DemoRecord, encode_retrieval, load_demos, step_chunks
 from model.encoders import make_encoder
 from model.inference import Predictor
-from model.train import DEFAULT_CACHE_DIR
+from model.train import DEFAULT_CACHE_DIR, WRIST_CAMERA
+from retrieval_store.encoder import ImageEncoder
 
 SAME_STEP = "same step, mean of the other demos"
 
@@ -62,24 +66,36 @@ def same_step_error(chunks: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(errors)
 
 
-def feature_sets(predictor: Predictor, demos: list[DemoRecord]) -> dict[str, list[np.ndarray]]:
+def feature_sets(
+    predictor: Predictor, encoder: ImageEncoder, demos: list[DemoRecord]
+) -> dict[str, list[np.ndarray]]:
     front_end = [
         predictor.encode_steps([d.images[:, c] for c in range(d.images.shape[1])]) for d in demos
     ]
-    sets = {
+    top = [d.retrieval for d in demos]
+    wrist = [encode_retrieval(_frames(d.path, IMAGE_KEYS[WRIST_CAMERA]), encoder) for d in demos]
+    return {
+        "retrieval encoder": top,
+        "retrieval encoder, wrist": wrist,
+        "retrieval encoder, top + wrist": [
+            np.hstack(pair) for pair in zip(top, wrist, strict=True)
+        ],
         "front end, top": [f[:, 0] for f in front_end],
         "front end, all": [f.reshape(len(f), -1) for f in front_end],
     }
-    if all(d.retrieval is not None for d in demos):
-        sets = {"retrieval encoder": [d.retrieval for d in demos], **sets}
-    return sets
+
+
+def _frames(path: Path, key: str) -> np.ndarray:
+    with np.load(path, allow_pickle=False) as npz:
+        return npz[key]
 
 
 def score(ckpt_path: Path, demos_dir: Path, encoder: str, cache_dir: Path) -> dict:
     """Per task, per feature set (and SAME_STEP): median, mean and steps."""
     ckpt = load_checkpoint(ckpt_path)
     predictor = Predictor(ckpt)
-    demos = load_demos(demos_dir, make_encoder(encoder, "auto"), ckpt.config.image_size, cache_dir)
+    retrieval = make_encoder(encoder, "auto")
+    demos = load_demos(demos_dir, retrieval, ckpt.config.image_size, cache_dir)
     by_task: dict[str, list[DemoRecord]] = defaultdict(list)
     for demo in demos:
         by_task[demo.task_id].append(demo)
@@ -92,7 +108,7 @@ def score(ckpt_path: Path, demos_dir: Path, encoder: str, cache_dir: Path) -> di
         ]
         errors = {
             name: nearest_chunk_error(features, chunks)
-            for name, features in feature_sets(predictor, task_demos).items()
+            for name, features in feature_sets(predictor, retrieval, task_demos).items()
         }
         errors[SAME_STEP] = same_step_error(chunks)
         results[task] = {

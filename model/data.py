@@ -37,7 +37,7 @@ from client import schema
 from client.demos import aux_labels_path
 from model.vision import prepare_images
 from retrieval_store.demo import action_chunk, validate_demo
-from retrieval_store.encoder import ImageEncoder, retrieval_embedding
+from retrieval_store.encoder import ImageEncoder, retrieval_embedding, retrieval_frames
 from retrieval_store.images import resize_batch_with_pad
 
 IMAGE_KEYS = schema.IMAGE_KEYS
@@ -54,7 +54,7 @@ class DemoRecord:
     prompt: str
     path: Path
     images: np.ndarray  # (T, 3, S, S, 3) uint8, the front end's input (memory-mapped)
-    retrieval: np.ndarray | None  # (T, E) float16, frozen top-camera embedding
+    retrieval: np.ndarray | None  # (T, E) float16, frozen retrieval-camera embedding
     state: np.ndarray  # (T, 8) float32, raw
     actions: np.ndarray  # (T, 8) float32, raw
     aux: np.ndarray | None = None  # (T, aux_dim) privileged targets (client.demos.aux_labels_path)
@@ -112,11 +112,12 @@ def _save_atomic(path: Path, array: np.ndarray) -> None:
     os.replace(temporary, path)
 
 
-def encode_retrieval(top_images: np.ndarray, encoder: ImageEncoder) -> np.ndarray:
-    """(T, H, W, 3) top-camera frames -> (T, E) float16 retrieval embeddings (as the store)."""
+def encode_retrieval(frames: np.ndarray, encoder: ImageEncoder) -> np.ndarray:
+    """(T, H, W, 3) frames of one camera -> (T, E) float16 retrieval embeddings (as the
+    store computes them)."""
     chunks = [
-        encoder.encode(resize_batch_with_pad(top_images[i : i + ENCODE_BATCH], encoder.image_size))
-        for i in range(0, len(top_images), ENCODE_BATCH)
+        encoder.encode(resize_batch_with_pad(frames[i : i + ENCODE_BATCH], encoder.image_size))
+        for i in range(0, len(frames), ENCODE_BATCH)
     ]
     return retrieval_embedding(np.concatenate(chunks)).astype(np.float16)
 
@@ -145,7 +146,8 @@ def load_demo(
                 _save_atomic(images_file, prepare_images(frames, image_size))
             if retrieval_file and not retrieval_file.is_file():
                 assert encoder is not None
-                _save_atomic(retrieval_file, encode_retrieval(frames[0], encoder))
+                embedded = retrieval_frames(encoder, frames)  # the top camera's, as RICL's
+                _save_atomic(retrieval_file, encode_retrieval(embedded, encoder))
     images = np.load(images_file, mmap_mode="r", allow_pickle=False)
     retrieval = np.load(retrieval_file, allow_pickle=False) if retrieval_file else None
     if len(images) != len(actions) or (retrieval is not None and len(retrieval) != len(actions)):

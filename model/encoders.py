@@ -14,6 +14,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from client.schema import CAMERAS
+from retrieval_store.encoder import RETRIEVAL_CAMERA
+
 DEFAULT_ENCODER = "efficientnet-lite0"
 
 
@@ -112,16 +115,50 @@ def check_batch(images: np.ndarray, size: int) -> None:
 
 
 def parse_encoder_spec(spec: str) -> tuple[str, str | None, int, int]:
-    """'NAME[:PATH][@SIZE][/poolGxG]' -> (name, path, image size, grid)."""
-    head, _, tail = spec.partition("@")
+    """'NAME[:PATH][@SIZE][/poolGxG][/CAMERA]' -> (name, path, image size, grid); the
+    camera is ``split_camera``'s."""
+    head, _, tail = split_camera(spec)[0].partition("@")
     size_text, _, pool_text = tail.partition("/") if tail else ("", "", "")
     name, _, path = head.partition(":")
+    expected = f"bad encoder spec {spec!r}; expected NAME[:PATH][@SIZE][/poolGxG][/CAMERA]"
+    if "/" in pool_text:  # something after the pooling that names no camera
+        raise ValueError(f"{expected}, CAMERA one of {CAMERAS[1:]} (the top is the default)")
     try:
         size = int(size_text) if size_text else 224
         grid = int(pool_text.removeprefix("pool").split("x")[0]) if pool_text else 2
     except ValueError as exc:
-        raise ValueError(f"bad encoder spec {spec!r}; expected NAME[:PATH][@SIZE][/poolG]") from exc
+        raise ValueError(expected) from exc
     return name, path or None, size, grid
+
+
+def split_camera(spec: str) -> tuple[str, str]:
+    """'SPEC/CAMERA' -> (SPEC, CAMERA) for a camera other than the top one (whose frames
+    retrieval embeds by default, as RICL's): 'efficientnet-lite0@160/pool2x2/wrist'."""
+    rest, _, last = spec.rpartition("/")
+    if rest and last in CAMERAS and last != RETRIEVAL_CAMERA:
+        return rest, last
+    return spec, RETRIEVAL_CAMERA
+
+
+class OnCamera:
+    """An encoder whose retrieval embeddings come from another camera than the top one:
+    the same features of another camera's frames (``retrieval_camera`` reads ``camera``).
+    Its id is the inner encoder's with '/CAMERA', so embeddings of one camera are never
+    mistaken for another's (caches and stored demos are keyed by it)."""
+
+    def __init__(self, inner: Encoder, camera: str) -> None:
+        if camera not in CAMERAS:
+            raise ValueError(f"unknown camera {camera!r}; one of {CAMERAS}")
+        self.inner = inner
+        self.camera = camera
+        self.encoder_id = f"{inner.encoder_id}/{camera}"
+        self.image_size = inner.image_size
+        self.tokens_per_image = inner.tokens_per_image
+        self.token_dim = inner.token_dim
+        self.runtime = getattr(inner, "runtime", "torch")
+
+    def encode(self, images: np.ndarray) -> np.ndarray:
+        return self.inner.encode(images)
 
 
 Encoder = EfficientNetLite0Encoder | Dinov2Encoder  # or model.onnx_encoder's, same interface
@@ -134,12 +171,20 @@ def make_encoder(spec: str = DEFAULT_ENCODER, runtime: str = "torch") -> Encoder
     """Build an encoder from its spec; every encoder_id is itself a valid spec.
 
     ``efficientnet-lite0``, ``efficientnet-lite0@160/pool2x2``,
-    ``dinov2:/models/dinov2-base@224/pool8x8``. ``runtime``: ``torch`` (training, and
-    the fallback), ``onnxruntime`` (EfficientNet-Lite0 only: the same features, faster;
-    model/onnx_encoder.py) or ``auto`` (onnxruntime where it is installed and applies).
+    ``dinov2:/models/dinov2-base@224/pool8x8``; a trailing ``/wrist`` (or ``/side``)
+    embeds that camera's frames for retrieval instead of the top one's. ``runtime``:
+    ``torch`` (training, and the fallback), ``onnxruntime`` (EfficientNet-Lite0 only: the
+    same features, faster; model/onnx_encoder.py) or ``auto`` (onnxruntime where it is
+    installed and applies).
     """
     if runtime not in RUNTIMES:
         raise ValueError(f"unknown encoder runtime {runtime!r}; choose one of {RUNTIMES}")
+    inner_spec, camera = split_camera(spec)
+    encoder = _make_encoder(inner_spec, runtime)
+    return encoder if camera == RETRIEVAL_CAMERA else OnCamera(encoder, camera)  # type: ignore[return-value]
+
+
+def _make_encoder(spec: str, runtime: str) -> Encoder:
     name, path, size, grid = parse_encoder_spec(spec)
     if name == "efficientnet-lite0" and path is None:
         return _efficientnet(size, grid, runtime)

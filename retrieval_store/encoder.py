@@ -6,14 +6,18 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from client.schema import CAMERAS
+
 
 @runtime_checkable
 class ImageEncoder(Protocol):
     """A frozen image encoder giving a few feature tokens per image.
 
     ``encode`` takes (N, image_size, image_size, 3) uint8 images and returns
-    (N, tokens_per_image, token_dim) float32 features. The retrieval embedding
-    of a step is its top-camera features flattened (see ``retrieval_embedding``).
+    (N, tokens_per_image, token_dim) float32 features. The retrieval embedding of a
+    step is its features of one camera flattened (see ``retrieval_embedding``): the top
+    camera's, as RICL's, unless the encoder names another in a ``camera`` attribute
+    (``retrieval_camera``).
     """
 
     encoder_id: str
@@ -38,6 +42,19 @@ class StepEncoder(Protocol):
     def encode_steps(self, images: list[np.ndarray]) -> np.ndarray: ...
 
 
-def retrieval_embedding(top_features: np.ndarray) -> np.ndarray:
-    """(N, tokens, dim) top-camera features -> (N, tokens*dim) float32 for the L2 index."""
-    return np.ascontiguousarray(top_features.reshape(len(top_features), -1), dtype=np.float32)
+RETRIEVAL_CAMERA = "top"  # RICL's: DINOv2 on the exterior camera
+
+
+def retrieval_camera(encoder: ImageEncoder) -> str:
+    """The camera whose frames ``encoder`` embeds for retrieval."""
+    return getattr(encoder, "camera", RETRIEVAL_CAMERA)
+
+
+def retrieval_frames(encoder: ImageEncoder, frames: list[np.ndarray] | tuple) -> np.ndarray:
+    """Of a step's (or demo's) frames in CAMERAS order, the ones ``encoder`` embeds."""
+    return frames[CAMERAS.index(retrieval_camera(encoder))]
+
+
+def retrieval_embedding(features: np.ndarray) -> np.ndarray:
+    """(N, tokens, dim) retrieval-camera features -> (N, tokens*dim) float32 for the index."""
+    return np.ascontiguousarray(features.reshape(len(features), -1), dtype=np.float32)

@@ -28,7 +28,7 @@ import numpy as np
 from client.contract import task_id_problem
 from client.schema import CAMERAS, DEMO_ID_RE, HORIZON, is_demo_id, is_task_id
 from retrieval_store.demo import Demo, action_chunk
-from retrieval_store.encoder import ImageEncoder, StepEncoder
+from retrieval_store.encoder import ImageEncoder, StepEncoder, retrieval_camera
 from retrieval_store.images import resize_batch_with_pad
 from retrieval_store.index import StepIndex
 
@@ -364,8 +364,9 @@ class RetrievalStore:
             state, actions = npz["state"], npz["actions"]
             if meta.get("encoder_id") != self.encoder.encoder_id:
                 log.info("re-embedding %s for encoder %s", demo_dir, self.encoder.encoder_id)
-                top = resize_batch_with_pad(npz["top_image"], self.encoder.image_size)
-                features = self._embed(top, demo_dir.name)
+                camera = retrieval_camera(self.encoder)
+                frames = resize_batch_with_pad(npz[f"{camera}_image"], self.encoder.image_size)
+                features = self._embed(frames, demo_dir.name)
                 meta = self._replace(demo_dir, "features", features, meta, "encoder_id")
             policy_id = self.policy_encoder.encoder_id if self.policy_encoder else None
             if policy_id and meta.get("policy_encoder_id") != policy_id:
@@ -564,7 +565,7 @@ class RetrievalStore:
         """Everything slow, outside the task's lock: resize, embed, write and fsync.
 
         The three slow parts (the policy's features of the full-size frames, the retrieval
-        embedding of the resized top camera, compressing the resized frames to disk) need
+        embedding of the resized retrieval camera, compressing the resized frames) need
         nothing from each other, and each releases the GIL (torch, ONNX Runtime, zlib), so
         they run side by side; leaving the pool waits for all three, so nothing still writes
         into ``staging`` when a failure removes it."""
@@ -572,10 +573,11 @@ class RetrievalStore:
         staging.mkdir()
         with ThreadPoolExecutor(max_workers=3, thread_name_prefix="ricl-stage") as pool:
             policy_job = pool.submit(self._policy_features, [demo.images(c) for c in CAMERAS])
-            top = resize_batch_with_pad(demo.images("top"), size)
-            features_job = pool.submit(self._embed, top, f"{task_id} (new demo)")
-            images = {"top": top} | {
-                c: resize_batch_with_pad(demo.images(c), size) for c in CAMERAS if c != "top"
+            camera = retrieval_camera(self.encoder)
+            embedded = resize_batch_with_pad(demo.images(camera), size)
+            features_job = pool.submit(self._embed, embedded, f"{task_id} (new demo)")
+            images = {camera: embedded} | {
+                c: resize_batch_with_pad(demo.images(c), size) for c in CAMERAS if c != camera
             }
             images_job = pool.submit(_write_demo_arrays, staging / "demo.npz", images, demo)
             features, policy = features_job.result(), policy_job.result()
@@ -627,15 +629,16 @@ class RetrievalStore:
 
     # ---- helpers -------------------------------------------------------------------------
 
-    def _embed(self, top_images: np.ndarray, label: str) -> np.ndarray:
-        """(T, tokens, dim) float16 retrieval features of the top camera, batched, logged."""
-        steps = len(top_images)
+    def _embed(self, images: np.ndarray, label: str) -> np.ndarray:
+        """(T, tokens, dim) float16 retrieval features of the retrieval camera's resized
+        frames, batched, logged."""
+        steps = len(images)
         out = np.empty(
             (steps, self.encoder.tokens_per_image, self.encoder.token_dim), dtype=np.float16
         )
         last_log = time.monotonic()
         for start in range(0, steps, self.encode_batch):
-            batch = top_images[start : start + self.encode_batch]
+            batch = images[start : start + self.encode_batch]
             out[start : start + len(batch)] = self.encoder.encode(batch)
             done = start + len(batch)
             if time.monotonic() - last_log > 2.0 or done == steps:

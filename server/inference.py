@@ -10,7 +10,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from retrieval_store.encoder import ImageEncoder, retrieval_embedding
+from retrieval_store.encoder import ImageEncoder, retrieval_embedding, retrieval_frames
 from retrieval_store.images import resize_with_pad
 from retrieval_store.store import RetrievalStore, TaskBuffer
 from server.adapters import RICL_STYLE, Observation
@@ -161,14 +161,16 @@ class InferenceEngine:
         )
 
     def _resized_top(self, job: Job) -> np.ndarray | None:
-        """The top image at the encoder's size; none for a policy that retrieves nothing (the
-        base VLA reads pixels through its own front end)."""
+        """The retrieval camera's image (the top one's unless the encoder names another) at
+        the encoder's size; none for a policy that retrieves nothing (the base VLA reads
+        pixels through its own front end)."""
         if self.policy.num_neighbours <= 0:
             return None
-        return resize_with_pad(job.obs.top_image, self.encoder.image_size)
+        image = retrieval_frames(self.encoder, job.obs.images())
+        return resize_with_pad(image, self.encoder.image_size)
 
     def _retrieval_features(self, tops: list[np.ndarray | None]) -> np.ndarray:
-        """(jobs, tokens, dim) frozen features of the resized top images."""
+        """(jobs, tokens, dim) frozen features of the resized retrieval-camera images."""
         if self.policy.num_neighbours <= 0:
             return np.zeros((len(tops), 0, 0), dtype=np.float32)
         return self.encoder.encode(np.stack(tops))

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.encoders import Dinov2Encoder, make_encoder, parse_encoder_spec
-from retrieval_store.encoder import ImageEncoder
+from model.encoders import Dinov2Encoder, make_encoder, parse_encoder_spec, split_camera
+from retrieval_store.encoder import ImageEncoder, retrieval_camera, retrieval_frames
 
 
 def test_efficientnet_tokens_and_spec_round_trip() -> None:
@@ -29,6 +29,29 @@ def test_specs() -> None:
     assert parse_encoder_spec("dinov2:/m/d@112/pool8x8") == ("dinov2", "/m/d", 112, 8)
     with pytest.raises(ValueError, match="unknown image encoder"):
         make_encoder("clip")
+    assert split_camera("efficientnet-lite0@160/pool2x2/wrist") == (
+        "efficientnet-lite0@160/pool2x2",
+        "wrist",
+    )
+    assert split_camera("efficientnet-lite0@160/top") == ("efficientnet-lite0@160/top", "top")
+    assert split_camera("dinov2:/models/wrist@224") == ("dinov2:/models/wrist@224", "top")
+    with pytest.raises(ValueError, match="CAMERA one of"):
+        parse_encoder_spec("efficientnet-lite0@160/pool2x2/left")
+
+
+def test_an_encoder_on_another_camera_is_the_same_features_under_its_own_id() -> None:
+    """Retrieval embeds the wrist camera's frames with a spec ending in /wrist: the same
+    network, an id of its own (caches and stored demos are keyed by it), the camera named."""
+    top, wrist = make_encoder("efficientnet-lite0@64"), make_encoder("efficientnet-lite0@64/wrist")
+    assert retrieval_camera(top) == "top" and retrieval_camera(wrist) == "wrist"
+    assert isinstance(wrist, ImageEncoder)
+    assert wrist.encoder_id == f"{top.encoder_id}/wrist" != top.encoder_id
+    assert make_encoder(wrist.encoder_id).encoder_id == wrist.encoder_id  # ids are specs
+    images = np.random.default_rng(2).integers(0, 255, (2, 64, 64, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(wrist.encode(images), top.encode(images))
+    frames = ("top frames", "side frames", "wrist frames")
+    assert retrieval_frames(wrist, frames) == "wrist frames"
+    assert retrieval_frames(top, frames) == "top frames"
 
 
 def test_dinov2_from_a_local_directory(tmp_path: Path) -> None:

@@ -299,6 +299,25 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
         tmp_path / "ckpts" / "ricl-x-lam1"
     )
 
+    commands.clear()  # retrieval by the wrist camera: the same, for both methods that retrieve
+    started.clear()
+    (tmp_path / "eval" / "in-context-x-wrist").mkdir(parents=True)
+    (tmp_path / "eval" / "in-context-x-wrist" / "results.md").write_text("table")
+    finished.add("ricl-x-wrist")
+    mastery.main([*args, "--stages", "ricl", "in-context", "--unseen", *unseen,
+                  "--context-demos", "4", "--retrieval-camera", "wrist"])  # fmt: skip
+    assert commands == [commands[0]]  # ricl-x-wrist is finished: only the evaluation runs
+    settings = dict(started)
+    wrist = f"{mastery.ENCODER}/wrist"
+    assert settings["in-context-x-wrist-retrieve-and-play"]["encoder"] == wrist
+    assert settings["in-context-x-wrist-ricl"]["checkpoint"] == str(
+        tmp_path / "ckpts" / "ricl-x-wrist"
+    )
+    finished.discard("ricl-x-wrist")
+    commands.clear()
+    mastery.main([*args, "--stages", "ricl", "--retrieval-camera", "wrist"])
+    assert commands[0][commands[0].index("--encoder") + 1] == wrist
+
 
 def test_mastery_no_loss_fills_each_buffer_with_another_trained_tasks_demos(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch

@@ -12,6 +12,7 @@ import torch
 from doubles import TinyEncoder, write_synthetic_demos
 from safetensors.torch import load_file
 
+from client import schema
 from client.demos import aux_labels_path
 from model.batch import STATE_HIDDEN
 from model.checkpoint import load_checkpoint
@@ -718,8 +719,27 @@ def test_the_neighbour_probe_runs_on_a_checkpoint_and_demos(
     results = json.loads(out.read_text())
     assert sorted(results) == ["task-0", "task-1"]
     for task, figures in results.items():
-        assert set(figures) == {"retrieval encoder", "front end, top", "front end, all",
-                                neighbours.SAME_STEP}  # fmt: skip
+        assert set(figures) == {"retrieval encoder", "retrieval encoder, wrist",
+                                "retrieval encoder, top + wrist", "front end, top",
+                                "front end, all", neighbours.SAME_STEP}  # fmt: skip
         steps = sum(len(np.load(p)["actions"]) for p in (demos_dir / task).glob("demo_*.npz"))
         assert all(f["steps"] == steps and f["median"] >= 0 for f in figures.values())
     assert "| task-0 |" in capsys.readouterr().out
+
+
+def test_training_embeds_the_camera_the_retrieval_encoder_names(
+    demos_dir: Path, tmp_path: Path
+) -> None:
+    """The training neighbours are found as the server finds them: by the wrist camera's
+    frames for an encoder on the wrist (cached under its own id), the top's otherwise."""
+    from model.data import encode_retrieval, load_demos
+    from model.encoders import OnCamera
+
+    top, wrist = TinyEncoder(), OnCamera(TinyEncoder(), "wrist")  # type: ignore[arg-type]
+    by_top = load_demos(demos_dir, top, SIDE, tmp_path / "cache")
+    by_wrist = load_demos(demos_dir, wrist, SIDE, tmp_path / "cache")
+    with np.load(by_wrist[0].path, allow_pickle=False) as npz:
+        frames = [npz[key] for key in schema.IMAGE_KEYS]
+    np.testing.assert_array_equal(by_wrist[0].retrieval, encode_retrieval(frames[2], top))
+    np.testing.assert_array_equal(by_top[0].retrieval, encode_retrieval(frames[0], top))
+    assert not np.array_equal(by_top[0].retrieval, by_wrist[0].retrieval)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
-from conftest import make_demo, observation_from
+from conftest import TEST_ENCODER, make_demo, observation_from
 from fastapi.testclient import TestClient
 
 from client import schema
@@ -191,3 +193,24 @@ def test_task_changes_while_a_robot_is_connected(taught: TestClient, demos: list
         assert taught.delete("/v1/tasks/pick-cube").status_code == 200
         ws.send_bytes(packb(observation_from(demos[0], 0)))
         assert "unknown task 'pick-cube'" in ws.receive_text()
+
+
+def test_a_server_retrieving_by_the_wrist_camera_finds_the_step_whose_wrist_view_matches(
+    tmp_path: Path,
+) -> None:
+    """RICL_ENCODER=...@SIZE/wrist: uploads embed the wrist frames and a query is matched by
+    its wrist image, whatever its top image shows (and the reply says which encoder)."""
+    demos = [make_demo(steps=6, seed=seed) for seed in range(3)]
+    settings = Settings(
+        data_dir=tmp_path / "data", policy="retrieve-and-play", encoder=f"{TEST_ENCODER}/wrist"
+    )
+    with TestClient(create_app(settings)) as client:
+        assert client.get("/v1/info").json()["encoder"].endswith("/wrist")
+        assert client.put("/v1/tasks/pick-cube", json={"prompt": PROMPT}).status_code == 200
+        for demo in demos:
+            upload(client, "pick-cube", demo)
+        query = observation_from(demos[2], 3)
+        query[schema.TOP_IMAGE] = observation_from(demos[0], 0)[schema.TOP_IMAGE]
+        nearest = infer_http(client, "pick-cube", query)["neighbours"][0]
+    assert (nearest["demo_id"], nearest["step"]) == ("demo-000003", 3)
+    assert nearest["distance"] == pytest.approx(0.0, abs=0.05)

@@ -296,3 +296,34 @@ def _wait_for(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
     while not condition():
         assert time.monotonic() < deadline, "condition never became true"
         time.sleep(0.001)
+
+
+class WristEncoder(CountingEncoder):
+    """The counting encoder, embedding the wrist camera for retrieval (as model.encoders'
+    OnCamera does for a spec ending in /wrist)."""
+
+    camera = "wrist"
+
+
+def test_an_encoder_on_the_wrist_camera_is_given_the_wrist_frames(tmp_path: Path) -> None:
+    raws = [make_demo(steps=6, size=32, seed=s) for s in range(2)]
+    store = RetrievalStore(tmp_path, WristEncoder("wrist-encoder"))
+    store.load()
+    store.put_task("t", "p")
+    for raw in raws:
+        store.add_demo("t", as_demo(raw))
+    encoder = store.encoder
+    by_wrist = encoder.encode(raws[1][schema.WRIST_IMAGE][4:5]).reshape(1, -1)
+    found = store.get("t").query(by_wrist, k=1)[0][0]
+    assert (found.demo_id, found.step) == ("demo-000002", 4)
+    assert found.distance == pytest.approx(0.0, abs=0.01)
+    by_top = encoder.encode(raws[1][schema.TOP_IMAGE][4:5]).reshape(1, -1)
+    assert store.get("t").query(by_top, k=1)[0][0].distance > 0.05  # not what was embedded
+    # Reloaded under the top camera's encoder (another id), every demo is embedded anew from
+    # its stored top frames; back on the wrist one, from the wrist frames again.
+    for other, query in ((CountingEncoder("top-encoder"), by_top), (encoder, by_wrist)):
+        reloaded = RetrievalStore(tmp_path, other)
+        reloaded.load()
+        nearest = reloaded.get("t").query(query, k=1)[0][0]
+        assert (nearest.demo_id, nearest.step) == ("demo-000002", 4)
+        assert nearest.distance == pytest.approx(0.0, abs=0.01)
