@@ -7,7 +7,7 @@ For every step of every demo in DEMOS_DIR, its nearest step (L2) among the other
 its task (leave one demo out), by each feature set:
 
   retrieval encoder   the frozen top-camera embedding the server retrieves by (--encoder)
-  ... wrist           the same frozen encoder on the wrist camera's frames
+  ... wrist           the same frozen encoder on the wrist camera's frames (--encoder/wrist)
   ... top + wrist     both embeddings side by side
   front end, top      the checkpoint's own learned front end, top camera only
   front end, all      the same front end, every camera's features side by side
@@ -29,13 +29,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from client.schema import IMAGE_KEYS
 from model.checkpoint import load_checkpoint
-from model.data import DemoRecord, encode_retrieval, load_demos, step_chunks
+from model.data import DemoRecord, load_demos, step_chunks
 from model.encoders import make_encoder
 from model.inference import Predictor
-from model.train import DEFAULT_CACHE_DIR, WRIST_CAMERA
-from retrieval_store.encoder import ImageEncoder
+from model.train import DEFAULT_CACHE_DIR
 
 SAME_STEP = "same step, mean of the other demos"
 
@@ -67,38 +65,38 @@ def same_step_error(chunks: list[np.ndarray]) -> np.ndarray:
 
 
 def feature_sets(
-    predictor: Predictor, encoder: ImageEncoder, demos: list[DemoRecord]
+    predictor: Predictor, demos: list[DemoRecord], wrist: list[DemoRecord]
 ) -> dict[str, list[np.ndarray]]:
+    """``demos`` loaded with the top-camera retrieval encoder, ``wrist`` the same demos
+    with it on the wrist camera."""
     front_end = [
         predictor.encode_steps([d.images[:, c] for c in range(d.images.shape[1])]) for d in demos
     ]
     top = [d.retrieval for d in demos]
-    wrist = [encode_retrieval(_frames(d.path, IMAGE_KEYS[WRIST_CAMERA]), encoder) for d in demos]
+    by_wrist = [d.retrieval for d in wrist]
     return {
         "retrieval encoder": top,
-        "retrieval encoder, wrist": wrist,
+        "retrieval encoder, wrist": by_wrist,
         "retrieval encoder, top + wrist": [
-            np.hstack(pair) for pair in zip(top, wrist, strict=True)
+            np.hstack(pair) for pair in zip(top, by_wrist, strict=True)
         ],
         "front end, top": [f[:, 0] for f in front_end],
         "front end, all": [f.reshape(len(f), -1) for f in front_end],
     }
 
 
-def _frames(path: Path, key: str) -> np.ndarray:
-    with np.load(path, allow_pickle=False) as npz:
-        return npz[key]
-
-
 def score(ckpt_path: Path, demos_dir: Path, encoder: str, cache_dir: Path) -> dict:
     """Per task, per feature set (and SAME_STEP): median, mean and steps."""
     ckpt = load_checkpoint(ckpt_path)
     predictor = Predictor(ckpt)
-    retrieval = make_encoder(encoder, "auto")
-    demos = load_demos(demos_dir, retrieval, ckpt.config.image_size, cache_dir)
+    size = ckpt.config.image_size
+    demos = load_demos(demos_dir, make_encoder(encoder, "auto"), size, cache_dir)
+    wrist = load_demos(demos_dir, make_encoder(f"{encoder}/wrist", "auto"), size, cache_dir)
     by_task: dict[str, list[DemoRecord]] = defaultdict(list)
-    for demo in demos:
+    wrist_by_task: dict[str, list[DemoRecord]] = defaultdict(list)
+    for demo, on_wrist in zip(demos, wrist, strict=True):
         by_task[demo.task_id].append(demo)
+        wrist_by_task[demo.task_id].append(on_wrist)
     results = {}
     for task, task_demos in sorted(by_task.items()):
         if len(task_demos) < 2:
@@ -108,7 +106,7 @@ def score(ckpt_path: Path, demos_dir: Path, encoder: str, cache_dir: Path) -> di
         ]
         errors = {
             name: nearest_chunk_error(features, chunks)
-            for name, features in feature_sets(predictor, retrieval, task_demos).items()
+            for name, features in feature_sets(predictor, task_demos, wrist_by_task[task]).items()
         }
         errors[SAME_STEP] = same_step_error(chunks)
         results[task] = {
