@@ -11,8 +11,9 @@ Per demo file two things are computed once and cached under
 
 * ``images-S.npy``: the three cameras resized with padding to the front end's side S,
   (T, 3, S, S, 3) uint8, memory-mapped when training;
-* ``retrieval-<encoder id>.npy``: the frozen encoder's top-camera embedding,
-  (T, E) float16, exactly as the server's store computes it.
+* ``retrieval-<encoder id>.npy``: the frozen encoder's embedding of its camera (the top
+  one unless its spec names another), (T, E) float16, exactly as the server's store
+  computes it.
 
 Each step of each demo is a query; its neighbours are the nearest steps (L2 over the
 retrieval embeddings) of the *other* demos of the same task, as RICL. A task with
@@ -146,7 +147,7 @@ def load_demo(
                 _save_atomic(images_file, prepare_images(frames, image_size))
             if retrieval_file and not retrieval_file.is_file():
                 assert encoder is not None
-                embedded = retrieval_frames(encoder, frames)  # the top camera's, as RICL's
+                embedded = retrieval_frames(encoder, frames)  # the top's, unless it names another
                 _save_atomic(retrieval_file, encode_retrieval(embedded, encoder))
     images = np.load(images_file, mmap_mode="r", allow_pickle=False)
     retrieval = np.load(retrieval_file, allow_pickle=False) if retrieval_file else None

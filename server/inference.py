@@ -104,7 +104,7 @@ class InferenceEngine:
         return reply
 
     def run_batch(self, jobs: list[Job]) -> list[dict[str, Any] | BaseException]:
-        """One encoder call for the batch's top images, one policy call for every query.
+        """One encoder call for the batch's retrieval images, one policy call for every query.
 
         Outcomes are per job, in order: a job that fails (an image its resize or the encoder
         cannot take, a policy error on its query) gets its own exception, and its batchmates
@@ -112,8 +112,8 @@ class InferenceEngine:
         which job it was."""
         start = time.perf_counter()
         errors: list[BaseException | None] = [None] * len(jobs)
-        tops = _each(errors, lambda i: self._resized_top(jobs[i]))
-        features = _together(errors, lambda live: self._retrieval_features([tops[i] for i in live]))
+        views = _each(errors, lambda i: self._resized_for_retrieval(jobs[i]))
+        features = _together(errors, lambda live: self._retrieval_features([views[i] for i in live]))
         encoded = time.perf_counter()
         retrieval_ms = [0.0] * len(jobs)
 
@@ -160,7 +160,7 @@ class InferenceEngine:
             images=job.obs.images(),
         )
 
-    def _resized_top(self, job: Job) -> np.ndarray | None:
+    def _resized_for_retrieval(self, job: Job) -> np.ndarray | None:
         """The retrieval camera's image (the top one's unless the encoder names another) at
         the encoder's size; none for a policy that retrieves nothing (the base VLA reads
         pixels through its own front end)."""
@@ -169,11 +169,11 @@ class InferenceEngine:
         image = retrieval_frames(self.encoder, job.obs.images())
         return resize_with_pad(image, self.encoder.image_size)
 
-    def _retrieval_features(self, tops: list[np.ndarray | None]) -> np.ndarray:
+    def _retrieval_features(self, images: list[np.ndarray | None]) -> np.ndarray:
         """(jobs, tokens, dim) frozen features of the resized retrieval-camera images."""
         if self.policy.num_neighbours <= 0:
-            return np.zeros((len(tops), 0, 0), dtype=np.float32)
-        return self.encoder.encode(np.stack(tops))
+            return np.zeros((len(images), 0, 0), dtype=np.float32)
+        return self.encoder.encode(np.stack(images))
 
     def _retrieve(self, buffer: TaskBuffer, features: np.ndarray) -> list[Neighbour]:
         if self.policy.num_neighbours <= 0:
