@@ -113,7 +113,9 @@ class InferenceEngine:
         start = time.perf_counter()
         errors: list[BaseException | None] = [None] * len(jobs)
         views = _each(errors, lambda i: self._resized_for_retrieval(jobs[i]))
-        features = _together(errors, lambda live: self._retrieval_features([views[i] for i in live]))
+        features = _together(
+            errors, lambda live: self._retrieval_features([views[i] for i in live])
+        )
         encoded = time.perf_counter()
         retrieval_ms = [0.0] * len(jobs)
 
