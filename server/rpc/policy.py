@@ -81,7 +81,8 @@ class PolicyService(ricl_pb2_grpc.PolicyServicer):
 
 def add_policy_service(service: PolicyService, server: grpc.aio.Server) -> None:
     """The generated registration, but Infer and InferStream take the serialised
-    Observation as it came (protowire.parsed_observation reads the arrays in place)."""
+    Observation as it came and parse it in the handler (protowire.parsed_observation), so
+    bytes that are no Observation get INVALID_ARGUMENT like any other bad input."""
     serialize = pb.ActionChunk.SerializeToString
     handlers = {
         "Info": grpc.unary_unary_rpc_method_handler(
