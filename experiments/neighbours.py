@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from model.checkpoint import load_checkpoint
-from model.data import DemoRecord, load_demos, step_chunks
+from model.data import DemoRecord, PoolRows, load_demos, step_chunks
 from model.encoders import make_encoder
 from model.inference import Predictor
 from model.train import DEFAULT_CACHE_DIR
@@ -40,16 +40,14 @@ SAME_STEP = "same step, mean of the other demos"
 
 def nearest_chunk_error(features: list[np.ndarray], chunks: list[np.ndarray]) -> np.ndarray:
     """Per step of every demo (in order), the mean |chunk - nearest other demo's step's
-    chunk|; ``features[i]`` (T_i, D) and ``chunks[i]`` (T_i, H, A) of demo i."""
+    chunk|; ``features[i]`` (T_i, D) and ``chunks[i]`` (T_i, H, A) of demo i. The nearest
+    step is found as training finds its neighbours (model.data.PoolRows)."""
+    pool = PoolRows(features)
+    pool_chunks = np.concatenate(chunks)
     errors = []
-    for i, (query, own) in enumerate(zip(features, chunks, strict=True)):
-        others = [j for j in range(len(features)) if j != i]
-        pool = np.concatenate([features[j] for j in others]).astype(np.float32)
-        pool_chunks = np.concatenate([chunks[j] for j in others])
-        q = query.astype(np.float32)
-        # |q - p|^2 = |q|^2 - 2 q.p + |p|^2; the |q|^2 term does not change the argmin
-        scores = (pool**2).sum(1)[None, :] - 2.0 * q @ pool.T
-        errors.append(np.abs(own - pool_chunks[scores.argmin(1)]).mean(axis=(1, 2)))
+    for i, own in enumerate(chunks):
+        near, _ = pool.nearest_outside(i, 1)
+        errors.append(np.abs(own - pool_chunks[near[:, 0]]).mean(axis=(1, 2)))
     return np.concatenate(errors)
 
 

@@ -220,7 +220,7 @@ def _pools(members: list[int], pool_size: int | None, seed: int) -> list[list[in
     return [sorted(order[i::count]) for i in range(count)]
 
 
-class _PoolRows:
+class PoolRows:
     """One retrieval pool's embeddings as a matrix, for exact k-NN of each demo's steps among
     the other demos' (what StepIndex.search with exclude_demo gives, but batched: a demo's
     queries against the whole pool are one matrix product, where per-query re-ranking over
@@ -275,7 +275,7 @@ def training_neighbours(
                 "neighbours from the other demos of the same task, so give it >= 2"
             )
         for pool in _pools(members, pool_size, seed):
-            pool_rows = _PoolRows([_retrieval(demos[i]) for i in pool])
+            pool_rows = PoolRows([_retrieval(demos[i]) for i in pool])
             for local, i in enumerate(pool):
                 near, dist = pool_rows.nearest_outside(local, k)
                 rows = slice(offsets[i], offsets[i] + demos[i].length)
