@@ -246,8 +246,11 @@ def trained(ckpt: Path) -> bool:
 
 
 def resume_flag(out: Path) -> list[str]:
-    """--resume when an interrupted run left its state (model.train's OUT.train/)."""
-    return ["--resume"] if out.with_name(out.name + ".train").exists() else []
+    """--resume when an interrupted run left something to go on from: its optimiser state
+    (model.train's OUT.train/) or a checkpoint in OUT, such as the one saved once the front
+    end is trained and before the policy's first periodic checkpoint."""
+    left = out.with_name(out.name + ".train").exists() or (out / "config.json").is_file()
+    return ["--resume"] if left else []
 
 
 def prime_command(out: Path, *extra: str) -> list[str]:

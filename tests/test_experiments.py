@@ -47,6 +47,19 @@ def test_done_needs_every_task_at_the_asked_episode_count(tmp_path: Path) -> Non
     assert not reproduce.done(run, 20)
 
 
+def test_a_run_stopped_after_its_front_end_stage_is_resumed_not_restarted(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "base-x"
+    assert reproduce.resume_flag(out) == []  # nothing yet: a fresh run
+    out.mkdir()
+    (out / "config.json").write_text("{}")  # saved once the front end was trained
+    assert reproduce.resume_flag(out) == ["--resume"]
+    (out / "config.json").unlink()
+    (tmp_path / "base-x.train").mkdir()  # optimiser state of a periodic checkpoint
+    assert reproduce.resume_flag(out) == ["--resume"]
+
+
 def test_unrelated_demos_never_come_from_the_task_itself(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
