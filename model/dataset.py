@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from model.normalize import NormStats
 from model.vision import random_shift
 
 FEATURE_BATCH = 256
+FEATURE_SAVE_S = 60.0  # a resumable feature pass records its progress this often
 HAND_COLUMNS = 4  # aux labels after the slots: TCP x, y, z and the hand's yaw (sim_client)
 
 
@@ -148,14 +150,16 @@ class TrainingSet:
                     self.query_features = cached
                     return
         generator = torch.Generator().manual_seed(seed)
-        self.query_features = self._encode_steps(
-            model, views, generator, "query features", progress
-        )
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            partial = path.with_suffix(f".tmp{os.getpid()}.npy")
-            np.save(partial, self.query_features, allow_pickle=False)
-            os.replace(partial, path)
+        if path is None:
+            self.query_features = self._encode_steps(
+                model, views, generator, "query features", progress
+            )
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._encode_steps(model, views, generator, "query features", progress, partial=path)
+        os.replace(_partial_paths(path)[0], path)  # complete: what the next run reads
+        _partial_paths(path)[1].unlink(missing_ok=True)
+        self.query_features = np.load(path, allow_pickle=False)
 
     def _query_feature_shape(self, views: int) -> tuple[int, ...]:
         return (len(self), views, self.config.cameras, self.config.feature_dim)
@@ -178,21 +182,36 @@ class TrainingSet:
         desc: str,
         progress: bool,
         bf16: bool = False,
+        partial: Path | None = None,
     ) -> np.ndarray:
         """(N, views, cameras, feature_dim) float16: every step's images through the front end
-        in eval mode, view 0 as they are and the others randomly shifted by ``generator``."""
+        in eval mode, view 0 as they are and the others randomly shifted by ``generator``.
+
+        With ``partial`` (the finished array's path) the rows are written into a file beside
+        it and, every FEATURE_SAVE_S, how far it got with the generator's state, so an
+        interrupted pass goes on where it stopped and gives the uninterrupted one's array."""
         was_training = model.training
         model.eval()
-        cfg = self.config
-        out = np.empty((len(self), views, cfg.cameras, cfg.feature_dim), np.float16)
-        for start in tqdm(range(0, len(self), FEATURE_BATCH), desc=desc, disable=not progress):
+        shape = (len(self), views, self.config.cameras, self.config.feature_dim)
+        out, begin = _feature_array(shape, partial, generator)
+        saved = time.monotonic()
+        bar = tqdm(range(0, len(self), FEATURE_BATCH), desc=desc, disable=not progress,
+                   initial=begin // FEATURE_BATCH)  # fmt: skip
+        for start in range(begin, len(self), FEATURE_BATCH):
+            if partial is not None and time.monotonic() - saved > FEATURE_SAVE_S:
+                _save_progress(out, start, generator, partial)
+                saved = time.monotonic()
             rows = np.arange(start, min(start + FEATURE_BATCH, len(self)))
             images = torch.from_numpy(self.images(rows))
             for view in range(views):
                 shown = random_shift(images, generator) if view else images
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     out[rows, view] = model.encode_images(shown).float().numpy()
+            bar.update()
+        bar.close()
         model.train(was_training)
+        if isinstance(out, np.memmap):
+            out.flush()
         return out
 
     def _query_inputs(
@@ -343,3 +362,37 @@ def _aux_targets(demos: list[DemoRecord], dim: int) -> tuple[np.ndarray, np.ndar
         rows.append(row)
     has = [np.full(d.length, d.aux is not None) for d in demos]
     return np.concatenate(rows), np.concatenate(has)
+
+
+def _partial_paths(path: Path) -> tuple[Path, Path]:
+    """An unfinished feature pass: its array, and how far it got (rows, generator state)."""
+    return path.with_suffix(".partial.npy"), path.with_suffix(".progress.npz")
+
+
+def _feature_array(
+    shape: tuple[int, ...], partial: Path | None, generator: torch.Generator
+) -> tuple[np.ndarray, int]:
+    """The array to fill and the first row still to encode: in memory without ``partial``;
+    else the file an interrupted pass left (its generator restored), or a new one."""
+    if partial is None:
+        return np.empty(shape, np.float16), 0
+    array_path, progress_path = _partial_paths(partial)
+    if array_path.is_file() and progress_path.is_file():
+        out = np.lib.format.open_memmap(array_path, mode="r+")
+        if out.shape == shape and out.dtype == np.float16:
+            with np.load(progress_path, allow_pickle=False) as progress:
+                generator.set_state(torch.from_numpy(progress["rng"].copy()))
+                return out, int(progress["rows"])
+        del out
+    progress_path.unlink(missing_ok=True)
+    return np.lib.format.open_memmap(array_path, "w+", np.float16, shape), 0
+
+
+def _save_progress(out: np.ndarray, rows: int, generator: torch.Generator, partial: Path) -> None:
+    """Rows [0, rows) are on disk: flush them, then record it in one atomic replace."""
+    if isinstance(out, np.memmap):
+        out.flush()
+    progress_path = _partial_paths(partial)[1]
+    tmp = progress_path.with_suffix(f".tmp{os.getpid()}.npz")
+    np.savez(tmp, rows=np.int64(rows), rng=generator.get_state().numpy())
+    os.replace(tmp, progress_path)

@@ -564,6 +564,45 @@ def test_query_features_are_kept_on_disk_for_the_same_front_end_and_demos(
     assert len(list((features / "query-features").glob("*.npy"))) == 4
 
 
+def test_an_interrupted_query_feature_pass_goes_on_where_it_stopped(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import model.dataset as dataset
+
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
+    base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    monkeypatch.setattr(dataset, "FEATURE_BATCH", 4)
+    monkeypatch.setattr(dataset, "FEATURE_SAVE_S", -1.0)  # progress saved before every batch
+    whole = training_set(demos, base, train_config())
+    whole.cache_query_features(base.model, 2, seed=0, progress=False, cache_dir=tmp_path / "a")
+    encode = base.model.encode_images
+    calls: list[int] = []
+
+    def failing_on_the_fifth(images: torch.Tensor) -> torch.Tensor:
+        calls.append(len(images))
+        if len(calls) == 5:  # the third batch's first view
+            raise KeyboardInterrupt
+        return encode(images)
+
+    monkeypatch.setattr(base.model, "encode_images", failing_on_the_fifth)
+    cut = training_set(demos, base, train_config())
+    with pytest.raises(KeyboardInterrupt):
+        cut.cache_query_features(base.model, 2, seed=0, progress=False, cache_dir=tmp_path / "b")
+    assert not list((tmp_path / "b" / "query-features").glob("*[0-9a-f].npy"))  # unfinished
+    calls.clear()
+    monkeypatch.setattr(
+        base.model, "encode_images", lambda images: (calls.append(1), encode(images))[1]
+    )
+    resumed = training_set(demos, base, train_config())
+    resumed.cache_query_features(base.model, 2, seed=0, progress=False, cache_dir=tmp_path / "b")
+    batches = -(-len(resumed) // 4)
+    assert len(calls) == 2 * (batches - 2)  # two views of each batch but the first two
+    np.testing.assert_array_equal(resumed.query_features, whole.query_features)
+    left = sorted(p.name for p in (tmp_path / "b" / "query-features").iterdir())
+    assert len(left) == 1 and left[0].endswith(".npy")  # the partial files are gone
+
+
 def test_prime_can_train_the_front_end_first_and_then_freeze_it(tmp_path: Path) -> None:
     demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
     _label_scene_items(demos_dir, TINY.aux_dim + 3 * TINY.aux_slots)
