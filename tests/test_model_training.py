@@ -15,8 +15,8 @@ from safetensors.torch import load_file
 from client import schema
 from client.demos import aux_labels_path
 from model.batch import STATE_HIDDEN
-from model.checkpoint import load_checkpoint
-from model.data import load_demos, training_neighbours
+from model.checkpoint import Checkpoint, load_checkpoint
+from model.data import DemoRecord, load_demos, training_neighbours
 from model.dataset import HAND_COLUMNS, Augment
 from model.inference import Predictor
 from model.model import RiclConfig
@@ -133,8 +133,6 @@ def test_neighbours_come_from_other_demos_of_the_same_task(demos_dir: Path, tmp_
 
 
 def test_training_neighbours_are_the_exact_nearest_steps_of_other_demos() -> None:
-    from model.data import DemoRecord
-
     rng = np.random.default_rng(0)
 
     def demo(task: str, steps: int) -> DemoRecord:
@@ -528,14 +526,19 @@ def test_cached_query_features_give_the_losses_the_images_give(tmp_path: Path) -
     assert not torch.allclose(shifted.context.query_features, from_cache.context.query_features)
 
 
+def _base_and_its_demos(tmp_path: Path) -> tuple[Checkpoint, list[DemoRecord]]:
+    """A one-step base on two synthetic 8-step demos, and those demos loaded."""
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
+    base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
+    return base, load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+
+
 def test_query_features_are_kept_on_disk_for_the_same_front_end_and_demos(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from model.dataset import TrainingSet
 
-    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
-    base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
-    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    base, demos = _base_and_its_demos(tmp_path)
     features = tmp_path / "features"
     first = training_set(demos, base, train_config())
     first.cache_query_features(base.model, views=2, seed=0, progress=False, cache_dir=features)
@@ -569,9 +572,7 @@ def test_an_interrupted_query_feature_pass_goes_on_where_it_stopped(
 ) -> None:
     import model.dataset as dataset
 
-    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
-    base = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
-    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    base, demos = _base_and_its_demos(tmp_path)
     monkeypatch.setattr(dataset, "FEATURE_BATCH", 4)
     monkeypatch.setattr(dataset, "FEATURE_SAVE_S", -1.0)  # progress saved before every batch
     whole = training_set(demos, base, train_config())
