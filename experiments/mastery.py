@@ -28,6 +28,10 @@ suite is spent on it:
             three servers, RICL (the ricl stage's checkpoint), retrieve-and-play (the same
             retrieval encoder and buffer) and the base (no demos: what it does untaught), then
             sim_client.evaluate on all three from the same seeded initial conditions (seed 1)
+  finetune  the base and the RICL-VLA each finetuned on every unseen task's context demos
+            (model.train finetune, experiments.reproduce's schedule), evaluated on it as the
+            in-context stage evaluates (RICL-finetuned retrieving from the same demos), the
+            cells added to its results: base-finetuned, ricl-finetuned
   no-loss   RICL on the priming tasks with unrelated demos in each buffer (--context-demos clean
             demos of the next trained task in --tasks, under this task's id and prompt), seed 1:
             does RICL keep the base's success when its context says nothing (the paper's check)?
@@ -35,7 +39,8 @@ suite is spent on it:
 Layout, under experiments.reproduce's work folder (RICL_WORK_DIR, default data/):
 demos/NAME-clean, demos/NAME-noisy (--demos-of OTHER: OTHER's), demos/NAME-miss (always
 NAME's own), demos/NAME-unseen, checkpoints/base-NAME and ricl-NAME
-(+ .train/ while training: the stage again resumes), eval/mastery-NAME, eval/in-context-NAME,
+(+ .train/ while training: the stage again resumes), their finetuned copies
+checkpoints/base-NAME-ft/TASK and ricl-NAME-ft/TASK, eval/mastery-NAME, eval/in-context-NAME,
 logs/.
 Each stage skips what is already done.
 """
@@ -58,6 +63,7 @@ from experiments.reproduce import (
     CKPTS,
     DEMOS,
     EVAL,
+    FINETUNE_TRAINING,
     HEADS,
     PYTHON,
     SERVERS,
@@ -72,7 +78,7 @@ from sim_client import tasks as task_lib
 
 ENCODER = "efficientnet-lite0@160"
 NOISE = 0.08
-STAGES = ("demos", "train", "evaluate", "ricl", "in-context", "no-loss")
+STAGES = ("demos", "train", "evaluate", "ricl", "in-context", "finetune", "no-loss")
 # RICL priming of the base, as experiments.reproduce does it (RICL_TRAINING there)
 RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
 IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
@@ -212,19 +218,11 @@ def taught_server(
 
 
 def stage_in_context(a: argparse.Namespace) -> None:
-    if not a.unseen:
-        raise SystemExit("the in-context stage needs --unseen TASK ...")
     needed = {"base": checkpoint(a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
     for ckpt in (needed[m] for m in a.methods if m in needed):  # retrieve-and-play needs none
         if not trained(ckpt):
             raise SystemExit(f"{ckpt} is not a finished training run")
-    demos = DEMOS / f"{a.name}-unseen"
-    for task in a.unseen:
-        if not complete_demo_dir(demos / task, a.context_demos):
-            run([PYTHON, "-m", "sim_client.collect", "--task", task,
-                 "--demos", str(a.context_demos), "--seed", "0", "--noise", "0",
-                 "--home-noise", str(a.home_noise), "--workers", str(a.threads),
-                 "--out", str(demos)], f"collect-{a.name}-unseen")  # fmt: skip
+    demos = unseen_demos(a)
     out = EVAL / f"in-context-{ricl_name(a)}"
     methods: list[str] = []
     with contextlib.ExitStack() as stack:
@@ -242,6 +240,65 @@ def stage_in_context(a: argparse.Namespace) -> None:
     diagnostics = figures.diagnostics_table(out, a.methods, a.unseen)
     (out / "diagnostics.md").write_text(diagnostics)
     print((out / "results.md").read_text() + "\n" + diagnostics)
+
+
+def unseen_demos(a: argparse.Namespace) -> Path:
+    """demos/NAME-unseen, with --context-demos clean demos (seed 0) of each --unseen task."""
+    if not a.unseen:
+        raise SystemExit("the in-context and finetune stages need --unseen TASK ...")
+    demos = DEMOS / f"{a.name}-unseen"
+    for task in a.unseen:
+        if not complete_demo_dir(demos / task, a.context_demos):
+            run([PYTHON, "-m", "sim_client.collect", "--task", task,
+                 "--demos", str(a.context_demos), "--seed", "0", "--noise", "0",
+                 "--home-noise", str(a.home_noise), "--workers", str(a.threads),
+                 "--out", str(demos)], f"collect-{a.name}-unseen")  # fmt: skip
+    return demos
+
+
+def finetuned(a: argparse.Namespace, kind: str, task: str) -> Path:
+    """The base's or the RICL-VLA's checkpoint finetuned on ``task``'s context demos."""
+    source = checkpoint(a.name) if kind == "base" else checkpoint(ricl_name(a), "ricl")
+    return source.with_name(f"{source.name}-ft") / task
+
+
+def stage_finetune(a: argparse.Namespace) -> None:
+    """Both networks finetuned on each unseen task's --context-demos demos (the paper's
+    RICL-finetuned and base-finetuned), then evaluated on it from the in-context stage's
+    initial conditions, into its results (RICL-finetuned retrieves from the same demos)."""
+    demos = unseen_demos(a)
+    kinds = {"base": checkpoint(a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
+    for source in kinds.values():
+        if not trained(source):
+            raise SystemExit(f"{source} is not a finished training run")
+    for task in a.unseen:
+        for kind, source in kinds.items():
+            out = finetuned(a, kind, task)
+            if not trained(out):
+                run([PYTHON, "-m", "model.train", "finetune", "--task-demos", str(demos / task),
+                     "--from", str(source), "--out", str(out), "--cache-dir", str(CACHE),
+                     "--threads", str(a.threads), "--heads", a.heads, *FINETUNE_TRAINING,
+                     *(["--freeze-front-end"] if a.freeze_front_end else []),
+                     *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
+                    f"finetune-{kind}-{ricl_name(a)}-{task}")  # fmt: skip
+    out = EVAL / f"in-context-{ricl_name(a)}"
+    for task in a.unseen:
+        with contextlib.ExitStack() as stack:
+            methods: list[str] = []
+            for kind in kinds:
+                settings = {
+                    **in_context_servers(a)[kind],
+                    "checkpoint": str(finetuned(a, kind, task)),
+                }
+                buffers = {task: None if kind == "base" else demos / task}
+                name = f"finetuned-{ricl_name(a)}-{kind}-{task}"
+                url = stack.enter_context(taught_server(name, settings, buffers, a.context_demos))
+                methods += ["--method", f"{kind}-finetuned={url}"]
+            run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", task,
+                 "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
+                 "--trace", "--merge", "--out", str(out)],
+                f"evaluate-finetuned-{ricl_name(a)}")  # fmt: skip
+    print((out / "results.md").read_text())
 
 
 def unrelated_buffers(tasks: list[str]) -> dict[str, str]:
@@ -313,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate,
                "ricl": stage_ricl, "in-context": stage_in_context,
-               "no-loss": stage_no_loss}  # fmt: skip
+               "finetune": stage_finetune, "no-loss": stage_no_loss}  # fmt: skip
     for stage in a.stages:
         runners[stage](a)
     return 0

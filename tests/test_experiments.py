@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
+from types import ModuleType
+from typing import ClassVar
 
 import imageio.v3 as iio
 import numpy as np
@@ -210,17 +212,61 @@ def test_mastery_collects_wide_start_demos_and_trains_the_base_on_them(
         mastery.main(["--name", "x", "--tasks", reproduce.held_out()[0]])
 
 
-def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def mastery_without_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, finished: set[str]
+) -> tuple[ModuleType, list[list[str]]]:
+    """experiments.mastery with its folders under tmp_path, the commands it would run
+    recorded (not run), and a checkpoint trained when its folder's name is in ``finished``."""
     from experiments import mastery
 
     commands: list[list[str]] = []
     monkeypatch.setattr(mastery, "run", lambda args, log: commands.append(args))
     for name in ("DEMOS", "CKPTS", "SERVERS", "EVAL"):
         monkeypatch.setattr(mastery, name, tmp_path / name.lower())
-    finished: set[str] = set()
     monkeypatch.setattr(mastery, "trained", lambda ckpt: ckpt.name in finished)
+    return mastery, commands
+
+
+def collected(folder: Path, tasks: list[str], demos: int) -> None:
+    """As if ``demos`` demos of each task had been collected into folder/<task>/."""
+    for task in tasks:
+        (folder / task).mkdir(parents=True)
+        for i in range(demos):
+            (folder / task / f"demo_{i:04d}.npz").write_bytes(b"")
+
+
+def evaluated(out: Path) -> None:
+    """As if sim_client.evaluate had written its table into ``out``."""
+    out.mkdir(parents=True)
+    (out / "results.md").write_text("table")
+
+
+class RecordingRest:
+    """mastery's RestClient, recording each server's uploads: (task, demo folder, count)."""
+
+    uploads: ClassVar[dict[str, list[tuple[str, str, int]]]] = {}
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+
+    def __enter__(self) -> RecordingRest:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def put_task(self, task: str, prompt: str) -> None:
+        self.uploads.setdefault(self.url, [])
+
+    def upload_demos(self, task: str, paths: list, progress: bool = True) -> None:
+        self.uploads[self.url].append((task, Path(paths[0]).parent.name, len(paths)))
+
+
+def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    finished: set[str] = set()
+    mastery, commands = mastery_without_runs(tmp_path, monkeypatch, finished)
     trained_on, unseen = reproduce.priming()[:2], reproduce.priming()[2:4]
     args = ["--name", "x", "--tasks", *trained_on, "--demos", "6", "--freeze-front-end"]
     with pytest.raises(SystemExit, match="not a finished training run"):
@@ -253,33 +299,12 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
         started.append((name, settings))
         yield f"http://{name}"
 
-    uploads: dict[str, list[tuple[str, int]]] = {}
-
-    class FakeRest:
-        def __init__(self, url: str) -> None:
-            self.url = url
-
-        def __enter__(self) -> FakeRest:
-            return self
-
-        def __exit__(self, *exc: object) -> None:
-            return None
-
-        def put_task(self, task: str, prompt: str) -> None:
-            uploads.setdefault(self.url, [])
-
-        def upload_demos(self, task: str, paths: list, progress: bool = True) -> None:
-            uploads[self.url].append((task, len(paths)))
-
     monkeypatch.setattr(mastery, "server", fake_server)
-    monkeypatch.setattr(mastery, "RestClient", FakeRest)
-    for task in unseen:  # as if collected already: no collection runs for these
-        folder = tmp_path / "demos" / "x-unseen" / task
-        folder.mkdir(parents=True)
-        for i in range(5):
-            (folder / f"demo_{i:04d}.npz").write_bytes(b"")
-    (tmp_path / "eval" / "in-context-x").mkdir(parents=True)
-    (tmp_path / "eval" / "in-context-x" / "results.md").write_text("table")
+    monkeypatch.setattr(RecordingRest, "uploads", {})
+    monkeypatch.setattr(mastery, "RestClient", RecordingRest)
+    uploads = RecordingRest.uploads
+    collected(tmp_path / "demos" / "x-unseen", unseen, 5)  # no collection runs for these
+    evaluated(tmp_path / "eval" / "in-context-x")
     mastery.main([*args, "--stages", "in-context", "--unseen", *unseen, "--context-demos", "4"])
     (evaluate,) = commands
     methods = [evaluate[i + 1] for i, a in enumerate(evaluate) if a == "--method"]
@@ -290,8 +315,8 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert settings["in-context-x-ricl"]["checkpoint"] == str(tmp_path / "ckpts" / "ricl-x")
     assert settings["in-context-x-retrieve-and-play"]["encoder"] == mastery.ENCODER
     assert settings["in-context-x-base"]["policy"] == "base"
-    assert uploads["http://in-context-x-ricl"] == [(t, 4) for t in unseen]
-    assert uploads["http://in-context-x-retrieve-and-play"] == [(t, 4) for t in unseen]
+    assert uploads["http://in-context-x-ricl"] == [(t, t, 4) for t in unseen]
+    assert uploads["http://in-context-x-retrieve-and-play"] == [(t, t, 4) for t in unseen]
     assert uploads["http://in-context-x-base"] == []  # the base is shown no demos
     diagnostics = (tmp_path / "eval" / "in-context-x" / "diagnostics.md").read_text()
     assert "interpolation weight" in diagnostics
@@ -378,3 +403,60 @@ def test_mastery_no_loss_fills_each_buffer_with_another_trained_tasks_demos(
     assert uploaded == {t: [mastery.unrelated_buffers(tasks)[t]] for t in tasks}
     (evaluate,) = commands
     assert evaluate[evaluate.index("--tasks") + 1 : evaluate.index("--tasks") + 4] == tasks
+
+
+def test_mastery_finetunes_both_networks_on_each_unseen_task_and_adds_their_cells(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    finished = {"base-x", "ricl-x-lam1"}
+    mastery, commands = mastery_without_runs(tmp_path, monkeypatch, finished)
+    started: dict[str, dict[str, str]] = {}
+
+    @contextlib.contextmanager
+    def fake_server(name: str, **settings: str):
+        started[name] = settings
+        yield f"http://{name}"
+
+    monkeypatch.setattr(mastery, "server", fake_server)
+    monkeypatch.setattr(RecordingRest, "uploads", {})
+    monkeypatch.setattr(mastery, "RestClient", RecordingRest)
+    trained_on, unseen = reproduce.priming()[:2], reproduce.priming()[2:4]
+    collected(tmp_path / "demos" / "x-unseen", unseen, 4)
+    evaluated(tmp_path / "eval" / "in-context-x-lam1")
+    args = ["--name", "x", "--tasks", *trained_on, "--unseen", *unseen, "--context-demos", "4",
+            "--ricl-lambda", "1", "--heads", "chunk", "--freeze-front-end",
+            "--stages", "finetune"]  # fmt: skip
+    mastery.main(args)
+    tunes, evaluations = commands[:4], commands[4:]
+    assert [c[2:4] for c in tunes] == [["model.train", "finetune"]] * 4
+    sources = [(c[c.index("--task-demos") + 1], c[c.index("--from") + 1]) for c in tunes]
+    ckpts, demos = tmp_path / "ckpts", tmp_path / "demos" / "x-unseen"
+    assert sources == [(str(demos / t), str(ckpts / k)) for t in unseen
+                       for k in ("base-x", "ricl-x-lam1")]  # fmt: skip
+    outs = [c[c.index("--out") + 1] for c in tunes]
+    assert outs == [str(ckpts / f"{k}-ft" / t) for t in unseen for k in ("base-x", "ricl-x-lam1")]
+    assert all("--freeze-front-end" in c and c[c.index("--heads") + 1] == "chunk" for c in tunes)
+    assert len(evaluations) == 2  # one per task, both finetuned networks side by side
+    for task, evaluate in zip(unseen, evaluations, strict=True):
+        assert "--merge" in evaluate  # into the in-context results, beside RICL and the rest
+        assert evaluate[evaluate.index("--out") + 1] == str(tmp_path / "eval" / "in-context-x-lam1")
+        assert evaluate[evaluate.index("--tasks") + 1] == task
+        methods = [evaluate[i + 1].split("=")[0] for i, a in enumerate(evaluate) if a == "--method"]
+        assert methods == ["base-finetuned", "ricl-finetuned"]
+        ricl, base = (
+            started[f"finetuned-x-lam1-ricl-{task}"],
+            started[f"finetuned-x-lam1-base-{task}"],
+        )
+        assert (
+            ricl["checkpoint"] == str(ckpts / "ricl-x-lam1-ft" / task) and ricl["policy"] == "ricl"
+        )
+        assert base["checkpoint"] == str(ckpts / "base-x-ft" / task) and base["policy"] == "base"
+        assert RecordingRest.uploads[f"http://finetuned-x-lam1-ricl-{task}"] == [(task, task, 4)]
+        assert RecordingRest.uploads[f"http://finetuned-x-lam1-base-{task}"] == []
+    finished.update(unseen)  # every finetuned checkpoint (named by its task) is done
+    commands.clear()
+    mastery.main(args)
+    assert [c[2] for c in commands] == ["sim_client.evaluate"] * 2  # no finetune runs again
+    finished.discard("ricl-x-lam1")
+    with pytest.raises(SystemExit, match="not a finished training run"):
+        mastery.main(args)
