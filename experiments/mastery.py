@@ -32,6 +32,8 @@ suite is spent on it:
             (model.train finetune, experiments.reproduce's schedule), evaluated on it as the
             in-context stage evaluates (RICL-finetuned retrieving from the same demos), the
             cells added to its results: base-finetuned, ricl-finetuned
+  ablation  RICL with only the first 5 and 10 of those context demos in its buffer, same
+            initial conditions, cells added to the in-context results: ricl-5demos, ricl-10demos
   no-loss   RICL on the priming tasks with unrelated demos in each buffer (--context-demos clean
             demos of the next trained task in --tasks, under this task's id and prompt), seed 1:
             does RICL keep the base's success when its context says nothing (the paper's check)?
@@ -59,6 +61,7 @@ from client.demos import demo_paths
 from client.rest import RestClient
 from experiments import figures
 from experiments.reproduce import (
+    ABLATION_DEMOS,
     CACHE,
     CKPTS,
     DEMOS,
@@ -78,7 +81,7 @@ from sim_client import tasks as task_lib
 
 ENCODER = "efficientnet-lite0@160"
 NOISE = 0.08
-STAGES = ("demos", "train", "evaluate", "ricl", "in-context", "finetune", "no-loss")
+STAGES = ("demos", "train", "evaluate", "ricl", "in-context", "finetune", "ablation", "no-loss")
 # RICL priming of the base, as experiments.reproduce does it (RICL_TRAINING there)
 RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
 IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
@@ -301,6 +304,30 @@ def stage_finetune(a: argparse.Namespace) -> None:
     print((out / "results.md").read_text())
 
 
+def stage_ablation(a: argparse.Namespace) -> None:
+    """RICL with only the first 5 and 10 of each unseen task's context demos in its buffer
+    (ricl-5demos, ricl-10demos; the in-context stage's RICL is the 20), same initial
+    conditions, merged into the in-context stage's results: does success rise with demos?"""
+    demos = unseen_demos(a)
+    ricl = checkpoint(ricl_name(a), "ricl")
+    if not trained(ricl):
+        raise SystemExit(f"{ricl} is not a finished training run")
+    settings = in_context_servers(a)["ricl"]
+    with contextlib.ExitStack() as stack:
+        methods: list[str] = []
+        for count in ABLATION_DEMOS:
+            name = f"ablation-{ricl_name(a)}-{count}demos"
+            buffers = {task: demos / task for task in a.unseen}
+            url = stack.enter_context(taught_server(name, settings, buffers, count))
+            methods += ["--method", f"ricl-{count}demos={url}"]
+        out = EVAL / f"in-context-{ricl_name(a)}"
+        run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
+             "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
+             "--trace", "--merge", "--out", str(out)],
+            f"evaluate-ablation-{ricl_name(a)}")  # fmt: skip
+    print((out / "results.md").read_text())
+
+
 def unrelated_buffers(tasks: list[str]) -> dict[str, str]:
     """Each trained task's buffer comes from the next one's demos (cyclic): unrelated."""
     return {task: tasks[(i + 1) % len(tasks)] for i, task in enumerate(tasks)}
@@ -370,7 +397,8 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate,
                "ricl": stage_ricl, "in-context": stage_in_context,
-               "finetune": stage_finetune, "no-loss": stage_no_loss}  # fmt: skip
+               "finetune": stage_finetune, "ablation": stage_ablation,
+               "no-loss": stage_no_loss}  # fmt: skip
     for stage in a.stages:
         runners[stage](a)
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import ClassVar
@@ -227,6 +228,22 @@ def mastery_without_runs(
     return mastery, commands
 
 
+def fake_servers(mastery: ModuleType, monkeypatch: pytest.MonkeyPatch) -> dict[str, dict]:
+    """mastery's servers started in name only (their settings recorded by name, the URL
+    http://NAME) and taught through RecordingRest; the record of settings."""
+    started: dict[str, dict] = {}
+
+    @contextlib.contextmanager
+    def fake_server(name: str, **settings: str) -> Iterator[str]:
+        started[name] = settings
+        yield f"http://{name}"
+
+    monkeypatch.setattr(mastery, "server", fake_server)
+    monkeypatch.setattr(RecordingRest, "uploads", {})
+    monkeypatch.setattr(mastery, "RestClient", RecordingRest)
+    return started
+
+
 def collected(folder: Path, tasks: list[str], demos: int) -> None:
     """As if ``demos`` demos of each task had been collected into folder/<task>/."""
     for task in tasks:
@@ -292,16 +309,7 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
 
     finished.add("ricl-x")
     commands.clear()
-    started: list[tuple[str, dict[str, str]]] = []
-
-    @contextlib.contextmanager
-    def fake_server(name: str, **settings: str):
-        started.append((name, settings))
-        yield f"http://{name}"
-
-    monkeypatch.setattr(mastery, "server", fake_server)
-    monkeypatch.setattr(RecordingRest, "uploads", {})
-    monkeypatch.setattr(mastery, "RestClient", RecordingRest)
+    started = fake_servers(mastery, monkeypatch)
     uploads = RecordingRest.uploads
     collected(tmp_path / "demos" / "x-unseen", unseen, 5)  # no collection runs for these
     evaluated(tmp_path / "eval" / "in-context-x")
@@ -311,7 +319,7 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert [m.split("=")[0] for m in methods] == list(mastery.IN_CONTEXT_METHODS)
     assert evaluate[evaluate.index("--tasks") + 1 : evaluate.index("--tasks") + 3] == unseen
     assert evaluate[evaluate.index("--seed") + 1] == "1"
-    settings = dict(started)
+    settings = started
     assert settings["in-context-x-ricl"]["checkpoint"] == str(tmp_path / "ckpts" / "ricl-x")
     assert settings["in-context-x-retrieve-and-play"]["encoder"] == mastery.ENCODER
     assert settings["in-context-x-base"]["policy"] == "base"
@@ -333,7 +341,7 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
         "ricl=http://in-context-x-lam1-ricl"
     ]
     assert evaluate[evaluate.index("--out") + 1] == str(tmp_path / "eval" / "in-context-x-lam1")
-    assert dict(started)["in-context-x-lam1-ricl"]["checkpoint"] == str(
+    assert started["in-context-x-lam1-ricl"]["checkpoint"] == str(
         tmp_path / "ckpts" / "ricl-x-lam1"
     )
 
@@ -345,7 +353,7 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     mastery.main([*args, "--stages", "ricl", "in-context", "--unseen", *unseen,
                   "--context-demos", "4", "--retrieval-camera", "wrist"])  # fmt: skip
     assert commands == [commands[0]]  # ricl-x-wrist is finished: only the evaluation runs
-    settings = dict(started)
+    settings = started
     wrist = f"{mastery.ENCODER}/wrist"
     assert settings["in-context-x-wrist-retrieve-and-play"]["encoder"] == wrist
     assert settings["in-context-x-wrist-ricl"]["checkpoint"] == str(
@@ -410,16 +418,7 @@ def test_mastery_finetunes_both_networks_on_each_unseen_task_and_adds_their_cell
 ) -> None:
     finished = {"base-x", "ricl-x-lam1"}
     mastery, commands = mastery_without_runs(tmp_path, monkeypatch, finished)
-    started: dict[str, dict[str, str]] = {}
-
-    @contextlib.contextmanager
-    def fake_server(name: str, **settings: str):
-        started[name] = settings
-        yield f"http://{name}"
-
-    monkeypatch.setattr(mastery, "server", fake_server)
-    monkeypatch.setattr(RecordingRest, "uploads", {})
-    monkeypatch.setattr(mastery, "RestClient", RecordingRest)
+    started = fake_servers(mastery, monkeypatch)
     trained_on, unseen = reproduce.priming()[:2], reproduce.priming()[2:4]
     collected(tmp_path / "demos" / "x-unseen", unseen, 4)
     evaluated(tmp_path / "eval" / "in-context-x-lam1")
@@ -460,3 +459,31 @@ def test_mastery_finetunes_both_networks_on_each_unseen_task_and_adds_their_cell
     finished.discard("ricl-x-lam1")
     with pytest.raises(SystemExit, match="not a finished training run"):
         mastery.main(args)
+
+
+def test_mastery_ablation_serves_ricl_with_the_first_5_and_10_context_demos(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    finished: set[str] = set()
+    mastery, commands = mastery_without_runs(tmp_path, monkeypatch, finished)
+    started = fake_servers(mastery, monkeypatch)
+    trained_on, unseen = reproduce.priming()[:2], reproduce.priming()[2:4]
+    collected(tmp_path / "demos" / "x-unseen", unseen, 20)
+    evaluated(tmp_path / "eval" / "in-context-x-wrist")
+    args = ["--name", "x", "--tasks", *trained_on, "--unseen", *unseen,
+            "--retrieval-camera", "wrist", "--stages", "ablation"]  # fmt: skip
+    with pytest.raises(SystemExit, match="not a finished training run"):
+        mastery.main(args)
+    finished.add("ricl-x-wrist")
+    mastery.main(args)
+    (evaluate,) = commands
+    methods = [evaluate[i + 1] for i, a in enumerate(evaluate) if a == "--method"]
+    assert methods == [f"ricl-{n}demos=http://ablation-x-wrist-{n}demos" for n in (5, 10)]
+    assert "--merge" in evaluate
+    assert evaluate[evaluate.index("--out") + 1] == str(tmp_path / "eval" / "in-context-x-wrist")
+    for n in (5, 10):
+        assert started[f"ablation-x-wrist-{n}demos"]["checkpoint"] == str(
+            tmp_path / "ckpts" / "ricl-x-wrist"
+        )
+        uploads = RecordingRest.uploads[f"http://ablation-x-wrist-{n}demos"]
+        assert uploads == [(t, t, n) for t in unseen]  # the first n of the task's 20
