@@ -10,6 +10,7 @@ current network without a gradient, the query with one.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import time
@@ -156,9 +157,17 @@ class TrainingSet:
             )
             return
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._encode_steps(model, views, generator, "query features", progress, partial=path)
-        os.replace(_partial_paths(path)[0], path)  # complete: what the next run reads
-        _partial_paths(path)[1].unlink(missing_ok=True)
+        with open(path.with_suffix(".lock"), "w") as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:  # another run is filling this entry: do not share its file
+                self.query_features = self._encode_steps(
+                    model, views, generator, "query features", progress
+                )
+                return
+            self._encode_steps(model, views, generator, "query features", progress, partial=path)
+            os.replace(_partial_paths(path)[0], path)  # complete: what the next run reads
+            _partial_paths(path)[1].unlink(missing_ok=True)
         self.query_features = np.load(path, allow_pickle=False)
 
     def _query_feature_shape(self, views: int) -> tuple[int, ...]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -600,8 +601,17 @@ def test_an_interrupted_query_feature_pass_goes_on_where_it_stopped(
     batches = -(-len(resumed) // 4)
     assert len(calls) == 2 * (batches - 2)  # two views of each batch but the first two
     np.testing.assert_array_equal(resumed.query_features, whole.query_features)
-    left = sorted(p.name for p in (tmp_path / "b" / "query-features").iterdir())
-    assert len(left) == 1 and left[0].endswith(".npy")  # the partial files are gone
+    entry = tmp_path / "b" / "query-features"
+    left = sorted(p.suffix for p in entry.iterdir())
+    assert left == [".lock", ".npy"]  # the partial files are gone
+    (cached,) = entry.glob("*.npy")
+    cached.unlink()  # a second run while another fills the same entry: its own array
+    with open(cached.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        other = training_set(demos, base, train_config())
+        other.cache_query_features(base.model, 2, seed=0, progress=False, cache_dir=entry.parent)
+    np.testing.assert_array_equal(other.query_features, whole.query_features)
+    assert sorted(p.suffix for p in entry.iterdir()) == [".lock"]  # the other run's to write
 
 
 def test_prime_can_train_the_front_end_first_and_then_freeze_it(tmp_path: Path) -> None:
