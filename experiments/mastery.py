@@ -236,9 +236,11 @@ def stage_in_context(a: argparse.Namespace) -> None:
             name = f"in-context-{ricl_name(a)}-{method}"
             url = stack.enter_context(taught_server(name, settings, buffers, a.context_demos))
             methods += ["--method", f"{method}={url}"]
+        # merged: methods evaluated at different times (--methods) share one table
         run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
              "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
-             "--trace", "--out", str(out)], f"evaluate-in-context-{ricl_name(a)}")  # fmt: skip
+             "--trace", "--merge", "--out", str(out)],
+            f"evaluate-in-context-{ricl_name(a)}")  # fmt: skip
     # how far each method leaned on the neighbour: interpolation weights, network vs copy
     diagnostics = figures.diagnostics_table(out, a.methods, a.unseen)
     (out / "diagnostics.md").write_text(diagnostics)

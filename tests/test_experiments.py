@@ -319,6 +319,7 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert [m.split("=")[0] for m in methods] == list(mastery.IN_CONTEXT_METHODS)
     assert evaluate[evaluate.index("--tasks") + 1 : evaluate.index("--tasks") + 3] == unseen
     assert evaluate[evaluate.index("--seed") + 1] == "1"
+    assert "--merge" in evaluate  # a later run of one method keeps the others' cells
     settings = started
     assert settings["in-context-x-ricl"]["checkpoint"] == str(tmp_path / "ckpts" / "ricl-x")
     assert settings["in-context-x-retrieve-and-play"]["encoder"] == mastery.ENCODER
