@@ -10,6 +10,7 @@ its task (leave one demo out), by each feature set:
   ... wrist           the same frozen encoder on the wrist camera's frames (--encoder/wrist)
   ... top + wrist     both embeddings side by side
   front end, top      the checkpoint's own learned front end, top camera only
+  front end, wrist    the same front end, wrist camera only (what the policy computes anyway)
   front end, all      the same front end, every camera's features side by side
 
 and the L1 between the two steps' normalised action chunks (the checkpoint's statistics):
@@ -29,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from client import schema
 from model.checkpoint import load_checkpoint
 from model.data import DemoRecord, PoolRows, load_demos, step_chunks
 from model.encoders import make_encoder
@@ -36,6 +38,7 @@ from model.inference import Predictor
 from model.train import DEFAULT_CACHE_DIR
 
 SAME_STEP = "same step, mean of the other demos"
+TOP, WRIST = schema.CAMERAS.index("top"), schema.CAMERAS.index("wrist")
 
 
 def nearest_chunk_error(features: list[np.ndarray], chunks: list[np.ndarray]) -> np.ndarray:
@@ -78,7 +81,8 @@ def feature_sets(
         "retrieval encoder, top + wrist": [
             np.hstack(pair) for pair in zip(top, by_wrist, strict=True)
         ],
-        "front end, top": [f[:, 0] for f in front_end],
+        "front end, top": [f[:, TOP] for f in front_end],
+        "front end, wrist": [f[:, WRIST] for f in front_end],
         "front end, all": [f.reshape(len(f), -1) for f in front_end],
     }
 

@@ -771,7 +771,8 @@ def test_the_neighbour_probe_runs_on_a_checkpoint_and_demos(
     for task, figures in results.items():
         assert set(figures) == {"retrieval encoder", "retrieval encoder, wrist",
                                 "retrieval encoder, top + wrist", "front end, top",
-                                "front end, all", neighbours.SAME_STEP}  # fmt: skip
+                                "front end, wrist", "front end, all",
+                                neighbours.SAME_STEP}  # fmt: skip
         steps = sum(len(np.load(p)["actions"]) for p in (demos_dir / task).glob("demo_*.npz"))
         assert all(f["steps"] == steps and f["median"] >= 0 for f in figures.values())
     assert "| task-0 |" in capsys.readouterr().out
