@@ -150,6 +150,9 @@ def markdown_table(results: Results) -> str:
     )
 
 
+PLOT_COLUMNS = 6
+
+
 def plot_results(results: Results, path: Path) -> Path:
     """Stacked bars: darkest = full-task success, lighter = earlier waypoints, grey = none."""
     import matplotlib
@@ -159,11 +162,15 @@ def plot_results(results: Results, path: Path) -> Path:
 
     methods = list(results)
     task_names = list(dict.fromkeys(t for m in methods for t in results[m]))
+    columns = min(len(task_names), PLOT_COLUMNS)  # many tasks wrap onto more rows
+    rows = -(-len(task_names) // columns)
     fig, axes = plt.subplots(
-        1, len(task_names), figsize=(2.2 * len(task_names) + 1, 4.4), sharey=True, squeeze=False
+        rows, columns, figsize=(2.2 * columns + 1, 4.4 * rows), sharey=True, squeeze=False
     )
+    for ax in axes.flat[len(task_names) :]:
+        ax.set_visible(False)
     cmap = plt.get_cmap("Blues")
-    for ax, t in zip(axes[0], task_names, strict=True):
+    for ax, t in zip(axes.flat, task_names, strict=False):
         for i, m in enumerate(methods):
             cell = results[m].get(t)
             if cell is None:
@@ -181,8 +188,11 @@ def plot_results(results: Results, path: Path) -> Path:
         ax.set_xticks(range(len(methods)), methods, rotation=45, ha="right", fontsize=7)
         ax.set_ylim(0, 1)
         ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.4), frameon=False)
-    axes[0][0].set_ylabel("fraction of episodes")
-    fig.subplots_adjust(left=0.06, right=0.99, top=0.9, bottom=0.42, wspace=0.15)
+    for row in axes:
+        row[0].set_ylabel("fraction of episodes")
+    bottom = 0.42 / rows  # room for the legends under each row
+    fig.subplots_adjust(left=0.06, right=0.99, top=1 - 0.1 / rows, bottom=bottom, wspace=0.15,
+                        hspace=0.95)  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=150)
     plt.close(fig)
@@ -249,7 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.replot:
-        write_reports(read_results(args.out), args.out)
+        if not (results := read_results(args.out)):
+            raise SystemExit(f"{args.out / 'results.json'} is missing or holds no results")
+        write_reports(results, args.out)
         return 0
     if not args.method:
         raise SystemExit("give at least one --method NAME=URL")

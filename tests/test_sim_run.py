@@ -258,3 +258,19 @@ def test_stacked_fractions_are_monotone() -> None:
     segments = evaluate.stacked_fractions(cell, ["a", "b", "c", "d"])
     assert segments == pytest.approx([0.2, 0.4, 0.0, 0.2])
     assert sum(segments) <= 1.0
+
+
+def test_replot_draws_many_tasks_in_rows_and_refuses_an_empty_folder(tmp_path: Path) -> None:
+    import imageio.v3 as iio
+
+    cells = {
+        f"task-{i}": {"episodes": 10, "successes": i, "waypoints": {"reached": 9, "placed": i}}
+        for i in range(8)
+    }
+    (tmp_path / "results.json").write_text(json.dumps({"methods": {"base": cells}}))
+    assert evaluate.main(["--replot", "--out", str(tmp_path)]) == 0
+    height, width = iio.imread(tmp_path / "results.png").shape[:2]
+    assert height > width / 2  # two rows of at most PLOT_COLUMNS panels, not one long strip
+    assert "task-7" in (tmp_path / "results.md").read_text()
+    with pytest.raises(SystemExit, match="holds no results"):
+        evaluate.main(["--replot", "--out", str(tmp_path / "nothing")])
