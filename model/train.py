@@ -357,7 +357,7 @@ def prime(
     data = training_set(demos, ckpt, train_config)
     if train_config.front_end_steps and not _has_stage(ckpt, "front-end"):
         fe_config = dataclasses.replace(train_config, lr=FRONT_END_LR, warmup_steps=100)
-        _front_end_stage(ckpt, data, train_config.front_end_steps, fe_config, progress)
+        _front_end_stage(ckpt, data, train_config.front_end_steps, fe_config, progress, init_from)
         save_checkpoint(out, ckpt)  # a resumed run starts the policy from here
     if not _has_stage(ckpt, "prime"):
         _record_data(ckpt, data, demos_dirs, "prime", init_from)

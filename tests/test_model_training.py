@@ -620,13 +620,14 @@ def test_prime_can_train_the_front_end_first_and_then_freeze_it(tmp_path: Path) 
     base_config = RiclConfig(**{**TINY.__dict__, "num_neighbours": 0, "interpolation": False})
     encoder = TinyEncoder()
 
-    def run(out: Path, steps: int, resume: bool = False):
+    def run(out: Path, steps: int, resume: bool = False, init_from: Path | None = None):
         cfg = train_config(
             max_steps=steps, front_end_steps=4, freeze_front_end=True, feature_views=2
         )
         cache = tmp_path / "cache"
         return prime([demos_dir], out, encoder, encoder.encoder_id, base_config, cfg,
-                     cache_dir=cache, resume=resume, progress=False, **FAST)  # fmt: skip
+                     cache_dir=cache, resume=resume, progress=False, init_from=init_from,
+                     **FAST)  # fmt: skip
 
     run(tmp_path / "front-end-only", steps=0)  # saved by the front-end stage alone
     trained = run(tmp_path / "policy", steps=3)
@@ -639,6 +640,9 @@ def test_prime_can_train_the_front_end_first_and_then_freeze_it(tmp_path: Path) 
     resumed = run(tmp_path / "policy", steps=5, resume=True)
     assert [s["stage"] for s in resumed.meta.training["stages"]] == stages  # not redone
     assert resumed.meta.training["step"] == 5
+    continued = run(tmp_path / "continued", steps=0, init_from=tmp_path / "policy")
+    first = continued.meta.training["stages"][0]
+    assert (first["stage"], first["init_from"]) == ("front-end", "policy")
 
 
 def test_a_frozen_front_end_gives_the_neighbours_the_cached_features(
