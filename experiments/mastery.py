@@ -74,6 +74,7 @@ from experiments.reproduce import (
     resume_flag,
     run,
     server,
+    stop_cleanly_on_sigterm,
     trained,
 )
 from retrieval_store.encoder import RETRIEVAL_CAMERA
@@ -407,4 +408,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    stop_cleanly_on_sigterm()
     raise SystemExit(main())

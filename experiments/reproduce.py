@@ -37,6 +37,7 @@ import json
 import os
 import random
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -139,13 +140,30 @@ def run_side_by_side(jobs: list[tuple[list[str], str]]) -> None:
         out = open(LOGS / f"{log}.log", "ab")  # noqa: SIM115 - closed below
         processes.append((subprocess.Popen(args, cwd=REPO, stdout=out, stderr=out), out, log))
     failed = []
-    for process, out, log in processes:
-        if process.wait() != 0:
-            failed.append(log)
-        out.close()
+    try:
+        for process, out, log in processes:
+            if process.wait() != 0:
+                failed.append(log)
+            out.close()
+    finally:  # stopped (Ctrl-C, SIGTERM): the commands stop with it, none left running
+        for process, out, _ in processes:
+            if process.poll() is None:
+                process.terminate()
+                process.wait()
+            out.close()
     if failed:
         raise SystemExit(f"failed: {failed}; see {LOGS}/<name>.log")
     print(f"  done in {time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
+
+
+def stop_cleanly_on_sigterm() -> None:
+    """SIGTERM raises SystemExit, so the driver's servers and commands are stopped by their
+    ``finally`` blocks instead of outliving it (Python's default dies without them)."""
+
+    def stop(signum: int, frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
 
 
 def free_port() -> int:
@@ -685,4 +703,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    stop_cleanly_on_sigterm()
     raise SystemExit(main())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -488,3 +489,33 @@ def test_mastery_ablation_serves_ricl_with_the_first_5_and_10_context_demos(
         )
         uploads = RecordingRest.uploads[f"http://ablation-x-wrist-{n}demos"]
         assert uploads == [(t, t, n) for t in unseen]  # the first n of the task's 20
+
+
+def test_a_driver_stopped_by_sigterm_stops_the_commands_it_started(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    pid_file = tmp_path / "child.pid"
+    script = textwrap.dedent(f"""
+        import sys
+        from pathlib import Path
+        from experiments import reproduce
+        reproduce.LOGS = Path({str(tmp_path)!r})
+        reproduce.stop_cleanly_on_sigterm()
+        child = ("import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); "
+                 "time.sleep(60)")
+        reproduce.run([sys.executable, "-c", child], "sleeper")
+    """)
+    driver = subprocess.Popen([sys.executable, "-c", script], cwd=reproduce.REPO)
+    deadline = time.monotonic() + 30
+    while not (pid_file.is_file() and pid_file.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    child = int(pid_file.read_text())
+    driver.terminate()
+    assert driver.wait(timeout=10) == 128 + 15
+    with pytest.raises(ProcessLookupError):  # gone (reaped by the driver), not orphaned
+        for _ in range(100):
+            os.kill(child, 0)
+            time.sleep(0.05)
