@@ -159,15 +159,17 @@ def gif_tasks(results: evaluate.Results, count: int = 3) -> list[str]:
 def retrieval_figure(
     data_dir: Path, encoder_spec: str, tasks: list[str], seed: int, path: Path
 ) -> None:
-    """Row per task: the query's top image (initial condition `seed`, episode 0), then its
-    4 nearest demo steps in the server's buffer, with the L2 distance."""
+    """Row per task: the query's image of the camera the encoder retrieves by (initial
+    condition `seed`, episode 0), then its 4 nearest demo steps in the server's buffer, with
+    the L2 distance."""
     from model.encoders import make_encoder
-    from retrieval_store.encoder import retrieval_embedding
+    from retrieval_store.encoder import retrieval_camera, retrieval_embedding
     from retrieval_store.images import resize_batch_with_pad
     from retrieval_store.store import RetrievalStore
     from sim_client.episode import make_env, reset_episode
 
     encoder = make_encoder(encoder_spec)
+    camera = retrieval_camera(encoder)
     store = RetrievalStore(data_dir, encoder)
     store.load()
     fig, axes = plt.subplots(len(tasks), 5, figsize=(10, 2.2 * len(tasks)), squeeze=False)
@@ -176,13 +178,13 @@ def retrieval_figure(
         env = make_env(task)
         obs, _ = reset_episode(env, task, seed, 0)
         env.close()
-        top = obs["observation/top_image"]
-        features = encoder.encode(resize_batch_with_pad(top[None], encoder.image_size))
+        query = obs[f"observation/{camera}_image"]
+        features = encoder.encode(resize_batch_with_pad(query[None], encoder.image_size))
         neighbours = store.get(task_name).query(retrieval_embedding(features), 4)[0]
-        row[0].imshow(top)
-        row[0].set_title(f"query: {task_name}", fontsize=7)
+        row[0].imshow(query)
+        row[0].set_title(f"query: {task_name} ({camera})", fontsize=7)
         for ax, n in zip(row[1:], neighbours, strict=True):
-            ax.imshow(store.demo_images(task_name, n.demo_id, "top")[n.step])
+            ax.imshow(store.demo_images(task_name, n.demo_id, camera)[n.step])
             ax.set_title(f"{n.demo_id} step {n.step}, d={n.distance:.1f}", fontsize=7)
         for ax in row:
             ax.axis("off")
@@ -253,9 +255,13 @@ def gate_table(gate: evaluate.Results) -> str:
     return aggregate_table(gate) + "\n" + evaluate.markdown_table(gate)
 
 
+def is_ablation(method: str) -> bool:
+    """ricl-Ndemos: RICL with only N of each task's demos in its buffer."""
+    return method.startswith("ricl-") and method.endswith("demos")
+
+
 def make_all(
     main: Path,
-    ablation: Path,
     no_loss: Path,
     gate: Path,
     docs: Path,
@@ -263,25 +269,31 @@ def make_all(
     encoder_spec: str,
     eval_seed: int,
     no_loss_tasks: tuple[str, ...],
+    serving: dict[str, str] | None = None,
 ) -> None:
+    """``main``: the held-out results (the ablation's ricl-Ndemos methods among them);
+    ``gate``: the base on the priming tasks (method "base", or the one its selection.json
+    names); ``no_loss``: RICL on priming tasks with unrelated demos in its buffers."""
     out = docs / "results"
     out.mkdir(parents=True, exist_ok=True)
     everything = ordered(evaluate.read_results(main))
     results = {m: c for m, c in everything.items() if m in METHOD_ORDER}
-    extra = {m: c for m, c in everything.items() if m not in METHOD_ORDER}
+    ablated = {m: c for m, c in everything.items() if is_ablation(m)}
+    extra = {m: c for m, c in everything.items() if m not in METHOD_ORDER and m not in ablated}
     gate_results = evaluate.read_results(gate)
-    selection = json.loads((gate / "selection.json").read_text()) if gate_results else {}
-    served = gate_results.get(selection.get("method", ""), {})  # the base as served
-    ablation_results = ablation_methods(results, evaluate.read_results(ablation))
+    selection_file = gate / "selection.json"
+    selection = json.loads(selection_file.read_text()) if selection_file.is_file() else {}
+    served = gate_results.get(selection.get("method", "base"), {})  # the base as served
+    ablation_results = ablation_methods(results, ablated)
     no_loss_results = evaluate.read_results(no_loss)
     if served:  # the gate ran the same seeded initial conditions
         no_loss_results["base"] = {t: served[t] for t in no_loss_tasks if t in served}
     record = {
         "methods": {**results, **ablation_results},
-        "priming": {"base": served, **gate_results},
+        "priming": {**gate_results, "base": served},
         "no_loss": no_loss_results,
         "other_heads": extra,
-        "serving": {k: selection.get(k) for k in ("serve_head", "schedule")},
+        "serving": serving or {k: selection.get(k) for k in ("serve_head", "schedule")},
     }
     (docs / "results.json").write_text(json.dumps(record, indent=2) + "\n")
     evaluate.plot_results(results, out / "success.png")
@@ -316,7 +328,7 @@ def make_all(
     sections.append("## Retrieval and decoding during the rollouts\n\n" + diagnostics)
     (out / "tables.md").write_text("\n".join(sections))
     for task in gif_tasks(results):
-        if (main / "episodes" / "base" / task).is_dir():
+        if (main / "episodes" / "base" / task / "episode_0000.gif").is_file():  # --video gif
             i = pick_episode(main, task)
             side_by_side(
                 main / "episodes" / "base" / task / f"episode_{i:04d}.gif",

@@ -29,7 +29,7 @@ suite is spent on it:
             retrieval encoder and buffer) and the base (no demos: what it does untaught), then
             sim_client.evaluate on all three from the same seeded initial conditions (seed 1)
   finetune  the base and the RICL-VLA each finetuned on every unseen task's context demos
-            (model.train finetune, experiments.reproduce's schedule), evaluated on it as the
+            (model.train finetune, FINETUNE_TRAINING), evaluated on it as the
             in-context stage evaluates (RICL-finetuned retrieving from the same demos), the
             cells added to its results: base-finetuned, ricl-finetuned
   ablation  RICL with only the first 5 and 10 of those context demos in its buffer, same
@@ -38,7 +38,7 @@ suite is spent on it:
             demos of the next trained task in --tasks, under this task's id and prompt), seed 1:
             does RICL keep the base's success when its context says nothing (the paper's check)?
 
-Layout, under experiments.reproduce's work folder (RICL_WORK_DIR, default data/):
+Layout, under the work folder (experiments.workdir: RICL_WORK_DIR, default data/):
 demos/NAME-clean, demos/NAME-noisy (--demos-of OTHER: OTHER's), demos/NAME-miss (always
 NAME's own), demos/NAME-unseen, checkpoints/base-NAME and ricl-NAME
 (+ .train/ while training: the stage again resumes), their finetuned copies
@@ -60,14 +60,11 @@ from pathlib import Path
 from client.demos import demo_paths
 from client.rest import RestClient
 from experiments import figures
-from experiments.reproduce import (
-    ABLATION_DEMOS,
+from experiments.workdir import (
     CACHE,
     CKPTS,
     DEMOS,
     EVAL,
-    FINETUNE_TRAINING,
-    HEADS,
     PYTHON,
     SERVERS,
     complete_demo_dir,
@@ -83,8 +80,11 @@ from sim_client import tasks as task_lib
 ENCODER = "efficientnet-lite0@160"
 NOISE = 0.08
 STAGES = ("demos", "train", "evaluate", "ricl", "in-context", "finetune", "ablation", "no-loss")
-# RICL priming of the base, as experiments.reproduce does it (RICL_TRAINING there)
+HEADS = ("tokens", "chunk")
+# RICL priming of the base: the paper's wrong-prompt and unrelated-neighbour contexts
 RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
+FINETUNE_TRAINING = ("--epochs", "20", "--lr", "1e-4", "--warmup", "50")
+ABLATION_DEMOS = (5, 10)  # and the in-context stage's --context-demos
 IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
 RICL_LAMBDA = 10.0  # the paper's
 
@@ -240,7 +240,7 @@ def stage_in_context(a: argparse.Namespace) -> None:
         # merged: methods evaluated at different times (--methods) share one table
         run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
              "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
-             "--trace", "--merge", "--out", str(out)],
+             "--trace", "--merge", "--video", a.video, "--out", str(out)],
             f"evaluate-in-context-{ricl_name(a)}")  # fmt: skip
     # how far each method leaned on the neighbour: interpolation weights, network vs copy
     diagnostics = figures.diagnostics_table(out, a.methods, a.unseen)
@@ -390,6 +390,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+", choices=IN_CONTEXT_METHODS,
                    default=list(IN_CONTEXT_METHODS),
                    help="in-context stage: the methods evaluated")  # fmt: skip
+    p.add_argument("--video", choices=("none", "gif"), default="none",
+                   help="in-context stage: each episode's video too (for gifs)")  # fmt: skip
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES[:3]))
     a = p.parse_args(argv)
     for task in a.tasks:

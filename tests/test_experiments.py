@@ -14,73 +14,65 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from experiments import figures, reproduce
+from experiments import figures, reproduce, workdir
 
 
 def cell(episodes: int, successes: int, **waypoints: int) -> dict:
     return {"episodes": episodes, "successes": successes, "waypoints": waypoints}
 
 
-def test_every_method_of_the_issue_is_evaluated_on_every_held_out_task() -> None:
-    main = [e for e in reproduce.evaluations() if e.out == reproduce.MAIN]
-    methods = {e.method for e in main} - {f"ricl-{h}-head" for h in reproduce.HEADS}
-    assert methods == {"base", "retrieve-and-play", "ricl", "ricl-finetuned", "base-finetuned"}
-    for method in methods:
-        covered = sorted(t for e in main if e.method == method for t in e.tasks)
-        assert covered == sorted(reproduce.held_out())
+def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    calls: list[list[str]] = []
+    monkeypatch.setattr(reproduce.mastery, "main", lambda argv: calls.append(argv) or 0)
+    stages = [s for s in reproduce.STAGES if s not in ("ship", "figures")]
+    assert reproduce.main(["--stages", *stages]) == 0
+    assert [c[c.index("--stages") + 1] for c in calls] == [
+        "demos", "train", "evaluate", "ricl", "in-context", "finetune", "ablation", "no-loss"
+    ]  # fmt: skip
+    for argv in calls:
+        tasks = argv[argv.index("--tasks") + 1 : argv.index("--unseen")]
+        unseen = argv[argv.index("--unseen") + 1 :][: len(reproduce.held_out())]
+        assert sorted(tasks) == sorted(reproduce.priming())  # every priming task
+        assert sorted(unseen) == sorted(reproduce.held_out())  # every held-out one, unseen
+    episodes = {c[c.index("--stages") + 1]: c[c.index("--episodes") + 1]
+                for c in calls if "--episodes" in c}  # fmt: skip
+    assert episodes == {"evaluate": "10", "in-context": "20", "finetune": "20",
+                        "ablation": "20", "no-loss": "10"}  # fmt: skip
+    (in_context,) = [c for c in calls if c[c.index("--stages") + 1] == "in-context"]
+    assert in_context[in_context.index("--video") + 1] == "gif"  # the figures' rollouts
 
 
-def test_finetuned_runs_serve_their_own_task_checkpoint() -> None:
-    assert len(reproduce.selected(["ricl-finetuned-*"])) == len(reproduce.held_out())
-    assert [e.name for e in reproduce.selected(["ricl"])] == ["ricl"]  # exact unless a pattern
-    for e in reproduce.selected(["ricl-finetuned-*"]):
-        (task,) = e.tasks
-        assert e.settings["checkpoint"].endswith(f"ricl-ft/{task}")
-        assert e.settings["policy"] == "ricl"
-    assert not reproduce.selected(["nothing-is-called-this"])
+def test_reproduce_reads_masterys_layout_for_its_figures_and_ships_its_ricl_run() -> None:
+    from experiments import mastery
+
+    name = reproduce.ricl_name()
+    assert name == "s-lam1-wrist"
+    assert reproduce.ricl_checkpoint() == mastery.CKPTS / f"ricl-{name}"
+    dirs = reproduce.results_dirs()
+    assert dirs["main"] == mastery.EVAL / f"in-context-{name}"
+    assert dirs["no-loss"] == mastery.EVAL / f"no-loss-{name}"
+    assert dirs["gate"] == mastery.EVAL / "mastery-s"
 
 
-def test_done_needs_every_task_at_the_asked_episode_count(tmp_path: Path) -> None:
-    run = reproduce.Evaluation("x", "ricl", tmp_path, ("a", "b"), "held-out", {})
-    assert not reproduce.done(run, 10)
-    (tmp_path / "results.json").write_text(json.dumps({"methods": {"ricl": {"a": cell(10, 1)}}}))
-    assert not reproduce.done(run, 10)
-    cells = {"a": cell(10, 1), "b": cell(10, 0)}
-    (tmp_path / "results.json").write_text(json.dumps({"methods": {"ricl": cells}}))
-    assert reproduce.done(run, 10)
-    assert not reproduce.done(run, 20)
+def test_ship_refuses_an_unfinished_ricl_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(reproduce, "trained", lambda ckpt: False)
+    with pytest.raises(SystemExit, match="not a finished training run"):
+        reproduce.main(["--stages", "ship"])
 
 
 def test_a_run_stopped_after_its_front_end_stage_is_resumed_not_restarted(
     tmp_path: Path,
 ) -> None:
     out = tmp_path / "base-x"
-    assert reproduce.resume_flag(out) == []  # nothing yet: a fresh run
+    assert workdir.resume_flag(out) == []  # nothing yet: a fresh run
     out.mkdir()
     (out / "config.json").write_text("{}")  # saved once the front end was trained
-    assert reproduce.resume_flag(out) == ["--resume"]
+    assert workdir.resume_flag(out) == ["--resume"]
     (out / "config.json").unlink()
     (tmp_path / "base-x.train").mkdir()  # optimiser state of a periodic checkpoint
-    assert reproduce.resume_flag(out) == ["--resume"]
-
-
-def test_unrelated_demos_never_come_from_the_task_itself(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.setattr(reproduce, "WORK", tmp_path)
-    monkeypatch.setattr(reproduce, "DEMOS", tmp_path / "demos")
-    for name in reproduce.priming()[:4]:
-        folder = tmp_path / "demos" / reproduce.PRIMING_SETS[0].name / name
-        folder.mkdir(parents=True)
-        for i in range(3):
-            (folder / f"demo_{i:04d}.npz").write_bytes(name.encode())
-    task = reproduce.priming()[0]
-    folder = reproduce.unrelated_demos(task, 5)
-    chosen = json.loads((folder / "sources.json").read_text())
-    assert len(chosen) == 5 and all(f"/{task}/" not in p for p in chosen)
-    assert len(list(folder.glob("demo_*.npz"))) == 5
-    again = json.loads((reproduce.unrelated_demos(task, 5) / "sources.json").read_text())
-    assert again == chosen  # seeded
+    assert workdir.resume_flag(out) == ["--resume"]
 
 
 def test_rates_pool_episodes_and_average_waypoints() -> None:
@@ -125,41 +117,6 @@ def test_gifs_show_rolls_where_ricl_did_best_and_base_did_not(tmp_path: Path) ->
             record = {"success": success, "waypoints": {f"w{k}": k < reached for k in range(4)}}
             (folder / f"episode_{i:04d}.json").write_text(json.dumps(record))
     assert figures.pick_episode(tmp_path, "t") == 2  # RICL succeeded where base failed
-
-
-def test_the_served_head_is_chosen_on_priming_tasks_by_success_then_waypoints() -> None:
-    assert reproduce.choose({"tokens": (0.0, 0.5), "chunk": (0.1, 0.0)}) == "chunk"
-    assert reproduce.choose({"tokens": (0.1, 0.2), "chunk": (0.1, 0.3)}) == "chunk"
-    assert reproduce.choose({"tokens": (0.1, 0.3), "chunk": (0.1, 0.3)}) == "tokens"
-    gate = reproduce.gate_evaluations()
-    assert {e.method for e in gate} >= {f"base-{h}" for h in reproduce.HEADS}
-    assert {e.schedule for e in gate} == {"chunk", "state"}  # both deploy schedules compared
-    hidden = [e for e in gate if e.settings.get("hide_joints") == "true"]
-    assert [e.method for e in hidden] == ["base-chunk-hidden-joints"]
-    assert len({e.method for e in gate}) == len(gate) == len(reproduce.GATE_CANDIDATES)
-    (only,) = reproduce.gate_evaluations(["chunk/chunk/hidden-joints"])
-    assert only == hidden[0]
-    with pytest.raises(SystemExit, match="no gate candidate"):
-        reproduce.gate_candidates(["chunk/sideways"])
-    for e in gate:
-        assert sorted(e.tasks) == sorted(reproduce.priming())  # every priming task
-        assert not set(e.tasks) & set(reproduce.held_out())  # and no held-out one
-        assert e.episodes == reproduce.GATE_EPISODES and e.settings["policy"] == "base"
-    assert reproduce.EVAL_SEED not in {s.seed for s in reproduce.PRIMING_SETS}  # unseen starts
-    assert not {e.name for e in reproduce.selected(None)} & {e.name for e in gate}
-
-
-def test_the_ablation_and_no_loss_runs() -> None:
-    ablation = [e for e in reproduce.evaluations() if e.out == reproduce.ABLATION]
-    assert {e.method for e in ablation} == {"ricl-5demos", "ricl-10demos"}
-    assert all(sorted(e.tasks) == sorted(reproduce.held_out()) for e in ablation)
-    for n in (5, 10):
-        assert set(reproduce.expected_buffers(f"held-out-{n}demos").values()) == {n}
-    (no_loss,) = reproduce.selected(["no-loss-ricl"])
-    assert set(no_loss.tasks) <= set(reproduce.priming())
-    assert no_loss.settings["policy"] == "ricl"
-    # sim_client.evaluate reads --method NAME=URL: a name must not contain "="
-    assert all("=" not in e.method for e in reproduce.evaluations())
 
 
 def test_mastery_collects_wide_start_demos_and_trains_the_base_on_them(
@@ -501,14 +458,14 @@ def test_a_driver_stopped_by_sigterm_stops_the_commands_it_started(tmp_path: Pat
     script = textwrap.dedent(f"""
         import sys
         from pathlib import Path
-        from experiments import reproduce
-        reproduce.LOGS = Path({str(tmp_path)!r})
-        reproduce.stop_cleanly_on_sigterm()
+        from experiments import workdir
+        workdir.LOGS = Path({str(tmp_path)!r})
+        workdir.stop_cleanly_on_sigterm()
         child = ("import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); "
                  "time.sleep(60)")
-        reproduce.run([sys.executable, "-c", child], "sleeper")
+        workdir.run([sys.executable, "-c", child], "sleeper")
     """)
-    driver = subprocess.Popen([sys.executable, "-c", script], cwd=reproduce.REPO)
+    driver = subprocess.Popen([sys.executable, "-c", script], cwd=workdir.REPO)
     deadline = time.monotonic() + 30
     while not (pid_file.is_file() and pid_file.read_text()) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -519,3 +476,43 @@ def test_a_driver_stopped_by_sigterm_stops_the_commands_it_started(tmp_path: Pat
         for _ in range(100):
             os.kill(child, 0)
             time.sleep(0.05)
+
+
+def test_figures_read_masterys_layout_into_the_issues_results_json(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The held-out results hold the ablation's methods beside the five (mastery merges
+    them there); the gate's "base" is the priming figure and no-loss's baseline."""
+    drawn: list[str] = []
+    monkeypatch.setattr(figures, "retrieval_figure", lambda *args: drawn.append(args[1]))
+
+    def results(folder: Path, methods: dict) -> Path:
+        folder.mkdir(parents=True)
+        (folder / "results.json").write_text(json.dumps({"methods": methods}))
+        return folder
+
+    held_out = {"t": cell(20, 8, reach=20)}
+    main = results(tmp_path / "main", {
+        "base": {"t": cell(20, 1, reach=9)}, "retrieve-and-play": {"t": cell(20, 3, reach=12)},
+        "ricl": held_out, "ricl-5demos": {"t": cell(20, 2, reach=15)},
+        "ricl-10demos": {"t": cell(20, 5, reach=18)},
+    })  # fmt: skip
+    gate = results(tmp_path / "gate", {"base": {"p": cell(10, 7, reach=10), "q": cell(10, 9)}})
+    no_loss = results(tmp_path / "no-loss", {"ricl-unrelated": {"p": cell(10, 6, reach=9)}})
+    docs = tmp_path / "docs"
+    figures.make_all(main=main, no_loss=no_loss, gate=gate, docs=docs,
+                     server_data_dir=tmp_path, encoder_spec="efficientnet-lite0@160/wrist",
+                     eval_seed=1, no_loss_tasks=("p",),
+                     serving={"serve_head": "chunk", "schedule": "chunk"})  # fmt: skip
+    record = json.loads((docs / "results.json").read_text())
+    assert list(record["methods"]) == [
+        "base", "retrieve-and-play", "ricl", "ricl-5demos", "ricl-10demos", "ricl-20demos"
+    ]  # fmt: skip
+    assert record["methods"]["ricl-20demos"] == held_out  # the main run is the 20-demo point
+    assert record["priming"]["base"]["p"]["successes"] == 7
+    assert record["no_loss"]["base"] == {"p": cell(10, 7, reach=10)}  # the gate's, same starts
+    assert record["other_heads"] == {}  # the ablation is not mistaken for another method
+    assert record["serving"] == {"serve_head": "chunk", "schedule": "chunk"}
+    assert (docs / "results" / "ablation.png").is_file()
+    assert "## The gate" in (docs / "results" / "tables.md").read_text()
+    assert drawn == ["efficientnet-lite0@160/wrist"]
