@@ -21,6 +21,9 @@ Stages (experiments.mastery's, with RECIPE; each skips what is done, training re
   finetune    base-finetuned and ricl-finetuned on each held-out task's 20 demos
   ablation    ricl-5demos, ricl-10demos (the in-context stage's RICL is the 20)
   no-loss     RICL on the priming tasks with another task's demos in each buffer, 10 episodes
+  keep        the finished base and RICL checkpoints -> checkpoints/base-s, ricl-s-lam1-wrist
+              in the repository (to be committed): a work folder may not outlive its machine,
+              and every run restores what it finds there instead of training again
   ship        the RICL-VLA -> checkpoints/ricl-default, serving the chunk head
   figures     docs/results.json, docs/results/*.png, rollout gifs, tables.md
 
@@ -73,7 +76,8 @@ MASTERY_STAGES: dict[str, tuple[str, int | None]] = {
     "ablation": ("ablation", HELD_OUT_EPISODES),
     "no-loss": ("no-loss", GATE_EPISODES),  # the gate's initial conditions, its base beside
 }
-STAGES = (*MASTERY_STAGES, "ship", "figures")
+STAGES = (*MASTERY_STAGES, "keep", "ship", "figures")
+KEPT = REPO / "checkpoints"  # where keep copies the trained networks
 
 
 def held_out() -> list[str]:
@@ -119,13 +123,42 @@ def mastery_args(stage: str) -> list[str]:
     return [*recipe(), *extra, "--stages", mastery_stage]
 
 
+def kept_checkpoints() -> list[Path]:
+    """The trainings worth keeping: the base VLA and the RICL-VLA primed from it."""
+    return [mastery.checkpoint(NAME), ricl_checkpoint()]
+
+
+def copy_checkpoint(source: Path, target: Path) -> None:
+    """A finished checkpoint's files (not its optimiser state), replaced whole."""
+    staging = target.with_name(target.name + ".staging")
+    shutil.rmtree(staging, ignore_errors=True)
+    shutil.copytree(source, staging)
+    shutil.rmtree(target, ignore_errors=True)
+    staging.rename(target)
+
+
+def stage_keep() -> None:
+    for ckpt in kept_checkpoints():
+        if not trained(ckpt):
+            raise SystemExit(f"{ckpt} is not a finished training run; nothing to keep")
+        copy_checkpoint(ckpt, KEPT / ckpt.name)
+        print(f"kept {ckpt} in {KEPT / ckpt.name}: commit it", file=sys.stderr)
+
+
+def restore_kept() -> None:
+    """Checkpoints kept in the repository stand in for a work folder that lost them."""
+    for ckpt in kept_checkpoints():
+        if not trained(ckpt) and trained(KEPT / ckpt.name):
+            copy_checkpoint(KEPT / ckpt.name, ckpt)
+            print(f"restored {ckpt} from {KEPT / ckpt.name}", file=sys.stderr)
+
+
 def stage_ship() -> None:
     source = ricl_checkpoint()
     if not trained(source):
         raise SystemExit(f"{source} is not a finished training run; run the ricl stage")
-    staging = SHIPPED.with_name(SHIPPED.name + ".staging")
-    shutil.rmtree(staging, ignore_errors=True)
-    shutil.copytree(source, staging)
+    staging = SHIPPED.with_name(SHIPPED.name + ".new")
+    copy_checkpoint(source, staging)
     run([PYTHON, "-m", "model.train", "serve", str(staging), "--head", SERVED_HEAD, "--reason",
          "v3s: the recipe trains the chunk head only (experiments.reproduce)"], "ship")  # fmt: skip
     shutil.rmtree(SHIPPED, ignore_errors=True)
@@ -154,6 +187,8 @@ def stage_figures() -> None:
 def run_stage(stage: str) -> None:
     if stage in MASTERY_STAGES:
         mastery.main(mastery_args(stage))
+    elif stage == "keep":
+        stage_keep()
     elif stage == "ship":
         stage_ship()
     else:
@@ -165,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
+    restore_kept()
     for stage in args.stages:
         started = time.perf_counter()
         print(f"== {stage}", file=sys.stderr, flush=True)

@@ -26,7 +26,7 @@ def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
 ) -> None:
     calls: list[list[str]] = []
     monkeypatch.setattr(reproduce.mastery, "main", lambda argv: calls.append(argv) or 0)
-    stages = [s for s in reproduce.STAGES if s not in ("ship", "figures")]
+    stages = list(reproduce.MASTERY_STAGES)
     assert reproduce.main(["--stages", *stages]) == 0
     assert [c[c.index("--stages") + 1] for c in calls] == [
         "demos", "train", "evaluate", "ricl", "in-context", "finetune", "ablation", "no-loss"
@@ -516,3 +516,36 @@ def test_figures_read_masterys_layout_into_the_issues_results_json(
     assert (docs / "results" / "ablation.png").is_file()
     assert "## The gate" in (docs / "results" / "tables.md").read_text()
     assert drawn == ["efficientnet-lite0@160/wrist"]
+
+
+def test_keep_copies_the_finished_networks_into_the_repo_and_a_new_machine_restores_them(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from experiments import mastery
+
+    work, repo = tmp_path / "work", tmp_path / "repo"
+    monkeypatch.setattr(mastery, "CKPTS", work)
+    monkeypatch.setattr(reproduce, "KEPT", repo)
+    monkeypatch.setattr(reproduce, "trained", lambda ckpt: (ckpt / "done").is_file())
+    base, ricl = reproduce.kept_checkpoints()
+    (base / "model.safetensors").parent.mkdir(parents=True)
+    (base / "done").write_text("")
+    (base / "model.safetensors").write_bytes(b"base weights")
+    (work / "base-s.train").mkdir()  # optimiser state: not kept
+    with pytest.raises(SystemExit, match="nothing to keep"):
+        reproduce.stage_keep()  # the RICL run is not finished
+    ricl.mkdir()
+    (ricl / "done").write_text("")
+    reproduce.stage_keep()
+    assert sorted(p.name for p in repo.iterdir()) == ["base-s", "ricl-s-lam1-wrist"]
+    assert (repo / "base-s" / "model.safetensors").read_bytes() == b"base weights"
+    for ckpt in (base, ricl):  # a fresh machine: the work folder is gone
+        for f in ckpt.iterdir():
+            f.unlink()
+        ckpt.rmdir()
+    reproduce.restore_kept()
+    assert (base / "model.safetensors").read_bytes() == b"base weights"
+    assert (ricl / "done").is_file()
+    (base / "model.safetensors").write_bytes(b"trained again")
+    reproduce.restore_kept()  # a finished run in the work folder is never overwritten
+    assert (base / "model.safetensors").read_bytes() == b"trained again"
