@@ -15,15 +15,15 @@ Stages (experiments.mastery's, with RECIPE; each skips what is done, training re
   ricl        RICL priming from the base: 4 neighbours retrieved by the wrist camera's
               frozen EfficientNet-Lite0 features, the interpolation layer at lambda 1 (the
               lambda whose median training weight reaches 0.5 on priming data), 1 epoch
+  keep        the finished base and RICL checkpoints -> checkpoints/base-s, ricl-s-lam1-wrist
+              in the repository (to be committed): a work folder may not outlive its machine,
+              and every run restores what it finds there instead of training again
   in-context  every held-out task: 20 clean demos uploaded over REST to RICL and
               retrieve-and-play (same retrieval encoder and buffer), the base shown none;
               20 episodes each, seed 1, with videos
   finetune    base-finetuned and ricl-finetuned on each held-out task's 20 demos
   ablation    ricl-5demos, ricl-10demos (the in-context stage's RICL is the 20)
   no-loss     RICL on the priming tasks with another task's demos in each buffer, 10 episodes
-  keep        the finished base and RICL checkpoints -> checkpoints/base-s, ricl-s-lam1-wrist
-              in the repository (to be committed): a work folder may not outlive its machine,
-              and every run restores what it finds there instead of training again
   ship        the RICL-VLA -> checkpoints/ricl-default, serving the chunk head
   figures     docs/results.json, docs/results/*.png, rollout gifs, tables.md
 
@@ -76,7 +76,19 @@ MASTERY_STAGES: dict[str, tuple[str, int | None]] = {
     "ablation": ("ablation", HELD_OUT_EPISODES),
     "no-loss": ("no-loss", GATE_EPISODES),  # the gate's initial conditions, its base beside
 }
-STAGES = (*MASTERY_STAGES, "keep", "ship", "figures")
+STAGES = (
+    "demos",
+    "train",
+    "gate",
+    "ricl",
+    "keep",
+    "in-context",
+    "finetune",
+    "ablation",
+    "no-loss",
+    "ship",
+    "figures",
+)  # keep as soon as both networks are trained
 KEPT = REPO / "checkpoints"  # where keep copies the trained networks
 
 
