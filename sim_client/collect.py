@@ -17,6 +17,7 @@ import argparse
 import json
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -230,13 +231,20 @@ def main(argv: list[str] | None = None) -> int:
             total += len(paths)
             if args.upload:
                 upload_task(args.upload, task, paths, args.api_key)
-    finally:
+    finally:  # stopped too: queued episodes dropped, the running ones end, workers exit
         if pool is not None:
-            pool.shutdown()
+            pool.shutdown(cancel_futures=True)
     elapsed = time.perf_counter() - start
     print(f"{total} demos in {elapsed:.1f} s ({total / elapsed:.2f} demos/s) -> {args.out}")
     return 0
 
 
+def exit_on_sigterm() -> None:
+    """SIGTERM (a driver stopping its commands) raises SystemExit, so main's ``finally``
+    shuts the worker pool down; by default the process dies and its workers live on."""
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+
+
 if __name__ == "__main__":
+    exit_on_sigterm()
     raise SystemExit(main())

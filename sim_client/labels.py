@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from client import schema
 from client.demos import aux_labels_path
-from sim_client.collect import make_pool, save_aux
+from sim_client.collect import exit_on_sigterm, make_pool, save_aux
 from sim_client.episode import Perturbation, expert_episode
 
 
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                 problems.append(problem)
     finally:
         if pool is not None:
-            pool.shutdown()
+            pool.shutdown(cancel_futures=True)
     for problem in problems:
         print(problem, file=sys.stderr)
     print(f"{len(todo) - len(problems)} demos labelled, {len(problems)} did not replay")
@@ -83,4 +83,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    exit_on_sigterm()
     raise SystemExit(main())

@@ -274,3 +274,35 @@ def test_replot_draws_many_tasks_in_rows_and_refuses_an_empty_folder(tmp_path: P
     assert "task-7" in (tmp_path / "results.md").read_text()
     with pytest.raises(SystemExit, match="holds no results"):
         evaluate.main(["--replot", "--out", str(tmp_path / "nothing")])
+
+
+def test_collect_stopped_by_sigterm_takes_its_worker_processes_with_it(tmp_path: Path) -> None:
+    """A driver stops its commands with SIGTERM; collect's spawned workers used to outlive it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    command = [sys.executable, "-m", "sim_client.collect", "--task", TASK.name, "--demos", "50",
+               "--workers", "2", "--out", str(tmp_path)]  # fmt: skip
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    process = subprocess.Popen(command, env=env, stderr=subprocess.DEVNULL)
+
+    def workers() -> list[int]:
+        children = Path(f"/proc/{process.pid}/task/{process.pid}/children")
+        return [int(p) for p in children.read_text().split()] if children.is_file() else []
+
+    deadline = time.monotonic() + 120
+    while len(workers()) < 3 and time.monotonic() < deadline:  # 2 workers + resource tracker
+        time.sleep(0.2)
+    spawned = workers()
+    assert len(spawned) >= 3, "collect never started its workers"
+    time.sleep(2)  # episodes under way
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=120) == 128 + signal.SIGTERM
+    deadline = time.monotonic() + 30
+    while any(Path(f"/proc/{pid}").exists() for pid in spawned) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    alive = [pid for pid in spawned if Path(f"/proc/{pid}").exists()]
+    assert not alive, f"workers left running: {alive}"
