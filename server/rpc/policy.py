@@ -59,10 +59,12 @@ class PolicyService(ricl_pb2_grpc.PolicyServicer):
 
     async def InferStream(
         self, request_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext
-    ) -> AsyncIterator[pb.ActionChunk]:
-        """In order, one at a time; the first refusal ends the stream with its status."""
+    ) -> None:
+        """In order, one at a time; the first refusal ends the stream with its status.
+        Read and written through the context, not as an async generator: paired over the
+        websocket, +0.15 / +0.18 ms against +0.19 / +0.25 ms (docs/benchmarks/bench_transports.txt)."""
         prev_total_ms: float | None = None
-        async for observation in request_iterator:
+        while (observation := await context.read()) is not grpc.aio.EOF:
             started = time.perf_counter()
             try:
                 reply = await self._infer(observation)
@@ -70,7 +72,7 @@ class PolicyService(ricl_pb2_grpc.PolicyServicer):
                 await abort(context, exc, self.state.metrics, "InferStream")
             if prev_total_ms is not None:
                 reply["server_timing"]["prev_total_ms"] = prev_total_ms
-            yield protowire.to_action_chunk(reply)
+            await context.write(protowire.to_action_chunk(reply))
             self.state.metrics.requests.labels("grpc InferStream", "OK").inc()
             prev_total_ms = 1e3 * (time.perf_counter() - started)
 
