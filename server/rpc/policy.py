@@ -62,7 +62,7 @@ class PolicyService(ricl_pb2_grpc.PolicyServicer):
     ) -> None:
         """In order, one at a time; the first refusal ends the stream with its status.
         Read and written through the context, not as an async generator: paired over the
-        websocket, +0.15 / +0.18 ms against +0.19 / +0.25 ms (docs/benchmarks/bench_transports.txt)."""
+        websocket +0.15 / +0.18 ms against +0.19 / +0.25 ms (bench_transports.txt)."""
         prev_total_ms: float | None = None
         while (observation := await context.read()) is not grpc.aio.EOF:
             started = time.perf_counter()
