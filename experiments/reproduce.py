@@ -16,8 +16,9 @@ Stages (experiments.mastery's, with RECIPE; each skips what is done, training re
               frozen EfficientNet-Lite0 features, the interpolation layer at lambda 1 (the
               lambda whose median training weight reaches 0.5 on priming data), 1 epoch
   keep        the finished base and RICL checkpoints -> checkpoints/base-s, ricl-s-lam1-wrist
-              in the repository (to be committed): a work folder may not outlive its machine,
-              and every run restores what it finds there instead of training again
+              in the repository (to be committed; train and ricl also keep what they
+              finish): a work folder may not outlive its machine, and every run restores
+              what it finds there instead of training again
   in-context  every held-out task: 20 clean demos uploaded over REST to RICL and
               retrieve-and-play (same retrieval encoder and buffer), the base shown none;
               20 episodes each, seed 1, with videos
@@ -150,9 +151,12 @@ def copy_checkpoint(source: Path, target: Path) -> None:
 
 
 def stage_keep() -> None:
-    for ckpt in kept_checkpoints():
-        if not trained(ckpt):
-            raise SystemExit(f"{ckpt} is not a finished training run; nothing to keep")
+    """Each finished network copied into the repository (the base as soon as it is trained:
+    a run cut short before RICL is done keeps it); nothing finished is an error."""
+    finished = [ckpt for ckpt in kept_checkpoints() if trained(ckpt)]
+    if not finished:
+        raise SystemExit("no finished training run; nothing to keep (run the train stage)")
+    for ckpt in finished:
         copy_checkpoint(ckpt, KEPT / ckpt.name)
         print(f"kept {ckpt} in {KEPT / ckpt.name}: commit it", file=sys.stderr)
 
@@ -199,6 +203,8 @@ def stage_figures() -> None:
 def run_stage(stage: str) -> None:
     if stage in MASTERY_STAGES:
         mastery.main(mastery_args(stage))
+        if stage in ("train", "ricl"):
+            stage_keep()  # a network is kept the moment it is trained
     elif stage == "keep":
         stage_keep()
     elif stage == "ship":

@@ -26,11 +26,15 @@ def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
 ) -> None:
     calls: list[list[str]] = []
     monkeypatch.setattr(reproduce.mastery, "main", lambda argv: calls.append(argv) or 0)
+    monkeypatch.setattr(reproduce, "stage_keep", lambda: calls.append(["--stages", "keep"]))
     stages = list(reproduce.MASTERY_STAGES)
     assert reproduce.main(["--stages", *stages]) == 0
+    # each network is kept the moment it is trained
     assert [c[c.index("--stages") + 1] for c in calls] == [
-        "demos", "train", "evaluate", "ricl", "in-context", "finetune", "ablation", "no-loss"
+        "demos", "train", "keep", "evaluate", "ricl", "keep", "in-context", "finetune",
+        "ablation", "no-loss",
     ]  # fmt: skip
+    calls = [c for c in calls if c[-1] != "keep"]
     for argv in calls:
         tasks = argv[argv.index("--tasks") + 1 : argv.index("--unseen")]
         unseen = argv[argv.index("--unseen") + 1 :][: len(reproduce.held_out())]
@@ -529,12 +533,14 @@ def test_keep_copies_the_finished_networks_into_the_repo_and_a_new_machine_resto
     monkeypatch.setattr(reproduce, "trained", lambda ckpt: (ckpt / "done").is_file())
     base, ricl = reproduce.kept_checkpoints()
     (base / "model.safetensors").parent.mkdir(parents=True)
-    (base / "done").write_text("")
     (base / "model.safetensors").write_bytes(b"base weights")
     (work / "base-s.train").mkdir()  # optimiser state: not kept
-    with pytest.raises(SystemExit, match="nothing to keep"):
-        reproduce.stage_keep()  # the RICL run is not finished
     ricl.mkdir()
+    with pytest.raises(SystemExit, match="nothing to keep"):
+        reproduce.stage_keep()  # neither run is finished
+    (base / "done").write_text("")
+    reproduce.stage_keep()  # the base alone, before RICL is trained
+    assert sorted(p.name for p in repo.iterdir()) == ["base-s"]
     (ricl / "done").write_text("")
     reproduce.stage_keep()
     assert sorted(p.name for p in repo.iterdir()) == ["base-s", "ricl-s-lam1-wrist"]
