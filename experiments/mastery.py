@@ -71,11 +71,11 @@ from experiments.workdir import (
     resume_flag,
     run,
     server,
-    stop_cleanly_on_sigterm,
     trained,
 )
 from retrieval_store.encoder import RETRIEVAL_CAMERA
 from sim_client import tasks as task_lib
+from sim_client.collect import exit_on_sigterm
 
 ENCODER = "efficientnet-lite0@160"
 NOISE = 0.08
@@ -410,5 +410,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    stop_cleanly_on_sigterm()
+    exit_on_sigterm()  # its servers and commands stop with it
     raise SystemExit(main())

@@ -48,10 +48,10 @@ from experiments.workdir import (
     REPO,
     SERVERS,
     run,
-    stop_cleanly_on_sigterm,
     trained,
 )
 from sim_client import tasks as task_lib
+from sim_client.collect import exit_on_sigterm
 
 NAME = "s"
 RICL_LAMBDA = 1.0
@@ -228,5 +228,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    stop_cleanly_on_sigterm()
+    exit_on_sigterm()  # its servers and commands stop with it
     raise SystemExit(main())

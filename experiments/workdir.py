@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -62,16 +61,6 @@ def run_side_by_side(jobs: list[tuple[list[str], str]]) -> None:
     if failed:
         raise SystemExit(f"failed: {failed}; see {LOGS}/<name>.log")
     print(f"  done in {time.perf_counter() - started:.0f} s", file=sys.stderr, flush=True)
-
-
-def stop_cleanly_on_sigterm() -> None:
-    """SIGTERM raises SystemExit, so the driver's servers and commands are stopped by their
-    ``finally`` blocks instead of outliving it (Python's default dies without them)."""
-
-    def stop(signum: int, frame: object) -> None:
-        raise SystemExit(128 + signum)
-
-    signal.signal(signal.SIGTERM, stop)
 
 
 def free_port() -> int:

@@ -240,8 +240,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def exit_on_sigterm() -> None:
-    """SIGTERM (a driver stopping its commands) raises SystemExit, so main's ``finally``
-    shuts the worker pool down; by default the process dies and its workers live on."""
+    """SIGTERM (a driver stopping its commands) raises SystemExit, so ``finally`` blocks run:
+    here main's shuts the worker pool down, in experiments' drivers they stop the servers and
+    commands started; by default the process dies and what it started lives on."""
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
 
 

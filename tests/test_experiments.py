@@ -463,8 +463,9 @@ def test_a_driver_stopped_by_sigterm_stops_the_commands_it_started(tmp_path: Pat
         import sys
         from pathlib import Path
         from experiments import workdir
+        from sim_client.collect import exit_on_sigterm
         workdir.LOGS = Path({str(tmp_path)!r})
-        workdir.stop_cleanly_on_sigterm()
+        exit_on_sigterm()
         child = ("import os, time; open({str(pid_file)!r}, 'w').write(str(os.getpid())); "
                  "time.sleep(60)")
         workdir.run([sys.executable, "-c", child], "sleeper")
