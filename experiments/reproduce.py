@@ -1,7 +1,7 @@
 """The paper's comparison in simulation, end to end: experiments.mastery's recipe (v3s) on
 the whole suite, then the shipped checkpoint and the figures of docs/RESULTS.md.
 
-    python -m experiments.reproduce                       # every stage, in order
+    python -m experiments.reproduce                       # every stage, in order (keep within)
     python -m experiments.reproduce --stages figures
     RICL_WORK_DIR=/big/disk python -m experiments.reproduce   # work files elsewhere
 
@@ -89,7 +89,9 @@ STAGES = (
     "no-loss",
     "ship",
     "figures",
-)  # keep as soon as both networks are trained
+)
+# train and ricl keep what they finish, so a whole run needs no separate keep
+DEFAULT_STAGES = tuple(stage for stage in STAGES if stage != "keep")
 KEPT = REPO / "checkpoints"  # where keep copies the trained networks
 
 
@@ -215,7 +217,7 @@ def run_stage(stage: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES))
+    p.add_argument("--stages", nargs="+", choices=STAGES, default=list(DEFAULT_STAGES))
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     restore_kept()
