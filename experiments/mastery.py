@@ -39,11 +39,11 @@ suite is spent on it:
             does RICL keep the base's success when its context says nothing (the paper's check)?
 
 Layout, under the work folder (experiments.workdir: RICL_WORK_DIR, default data/):
-demos/NAME-clean, demos/NAME-noisy (--demos-of OTHER: OTHER's), demos/NAME-miss (always
-NAME's own), demos/NAME-unseen, checkpoints/base-NAME and ricl-NAME
-(+ .train/ while training: the stage again resumes), their finetuned copies
-checkpoints/base-NAME-ft/TASK and ricl-NAME-ft/TASK, eval/mastery-NAME, eval/in-context-NAME,
-logs/.
+demos/NAME-clean, demos/NAME-noisy (--demos-of OTHER: OTHER's), demos/NAME-miss (NAME's own
+unless --continue-from), demos/NAME-unseen (--continue-from OTHER: OTHER's),
+checkpoints/base-NAME and ricl-NAME (+ .train/ while training: the stage again resumes),
+their finetuned copies checkpoints/base-NAME-ft/TASK and ricl-NAME-ft/TASK,
+eval/mastery-NAME, eval/in-context-NAME, logs/.
 Each stage skips what is already done.
 """
 
@@ -99,12 +99,14 @@ class DemoSet:
 
 
 def sets(a: argparse.Namespace) -> list[DemoSet]:
-    """The clean and the noisy demos (--demos-of's), and the staged-miss ones if asked."""
+    """The clean and the noisy demos (--demos-of's), and the staged-miss ones if asked
+    (--continue-from: every set is the earlier attempt's)."""
     source = a.demos_of or a.name
     chosen = [DemoSet(DEMOS / f"{source}-clean", a.demos, 0, 0.0),
               DemoSet(DEMOS / f"{source}-noisy", a.demos, 2, NOISE)]  # fmt: skip
     if a.miss_demos:
-        chosen.append(DemoSet(DEMOS / f"{a.name}-miss", a.miss_demos, 3, NOISE, miss_rate=1.0))
+        miss = a.continue_from or a.name
+        chosen.append(DemoSet(DEMOS / f"{miss}-miss", a.miss_demos, 3, NOISE, miss_rate=1.0))
     return chosen
 
 
@@ -249,10 +251,11 @@ def stage_in_context(a: argparse.Namespace) -> None:
 
 
 def unseen_demos(a: argparse.Namespace) -> Path:
-    """demos/NAME-unseen, with --context-demos clean demos (seed 0) of each --unseen task."""
+    """demos/NAME-unseen (--continue-from's), with --context-demos clean demos (seed 0) of
+    each --unseen task."""
     if not a.unseen:
         raise SystemExit("the in-context and finetune stages need --unseen TASK ...")
-    demos = DEMOS / f"{a.name}-unseen"
+    demos = DEMOS / f"{a.continue_from or a.name}-unseen"
     for task in a.unseen:
         if not complete_demo_dir(demos / task, a.context_demos):
             run([PYTHON, "-m", "sim_client.collect", "--task", task,
@@ -358,6 +361,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--demos-of", help="use the demos of this earlier attempt (default: NAME's)")
     p.add_argument("--init-from", metavar="OTHER",
                    help="start from this attempt's checkpoint")  # fmt: skip
+    p.add_argument("--continue-from", metavar="OTHER",
+                   help="train OTHER's finished base on for --epochs more, on OTHER's demos "
+                        "(every set), its front end kept: --demos-of, --init-from OTHER, "
+                        "--front-end-steps 0")  # fmt: skip
     p.add_argument("--tasks", nargs="+", required=True, help="priming tasks")
     p.add_argument("--demos", type=int, default=60, help="per task and set (clean, noisy)")
     p.add_argument("--miss-demos", type=int, default=0,
@@ -394,6 +401,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="in-context stage: each episode's video too (for gifs)")  # fmt: skip
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES[:3]))
     a = p.parse_args(argv)
+    if a.continue_from:
+        if a.front_end_steps:
+            raise SystemExit("--continue-from keeps OTHER's front end: drop --front-end-steps")
+        a.demos_of = a.init_from = a.continue_from
     for task in a.tasks:
         if task_lib.get_task(task).split != task_lib.PRIMING:
             raise SystemExit(f"{task} is not a priming task; the gate is about priming tasks")

@@ -171,6 +171,18 @@ def test_mastery_collects_wide_start_demos_and_trains_the_base_on_them(
         str(tmp_path / "demos" / "z-miss") in train and str(tmp_path / "demos" / "x-noisy") in train
     )
     assert train[train.index("--init-from") + 1] == str(tmp_path / "checkpoints" / "base-x")
+    commands.clear()
+    mastery.main(["--name", "c", "--continue-from", "x", "--demos", "6", "--miss-demos", "4",
+                  "--tasks", task, "--stages", "train"])  # fmt: skip
+    train = commands[0]  # every set x's, x's weights, no front-end stage of its own
+    for demo_set in ("x-clean", "x-noisy", "x-miss"):
+        assert str(tmp_path / "demos" / demo_set) in train
+    assert train[train.index("--init-from") + 1] == str(tmp_path / "checkpoints" / "base-x")
+    assert train[train.index("--front-end-steps") + 1] == "0"
+    assert train[train.index("--out") + 1] == str(tmp_path / "checkpoints" / "base-c")
+    with pytest.raises(SystemExit, match="keeps OTHER's front end"):
+        mastery.main(["--name", "c", "--continue-from", "x", "--front-end-steps", "100",
+                      "--tasks", task])  # fmt: skip
     with pytest.raises(SystemExit, match="not a priming task"):
         mastery.main(["--name", "x", "--tasks", reproduce.held_out()[0]])
 
