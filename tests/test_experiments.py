@@ -483,12 +483,12 @@ def test_a_driver_stopped_by_sigterm_stops_the_commands_it_started(tmp_path: Pat
         workdir.run([sys.executable, "-c", child], "sleeper")
     """)
     driver = subprocess.Popen([sys.executable, "-c", script], cwd=workdir.REPO)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 120  # a loaded machine starts Python slowly
     while not (pid_file.is_file() and pid_file.read_text()) and time.monotonic() < deadline:
         time.sleep(0.05)
     child = int(pid_file.read_text())
     driver.terminate()
-    assert driver.wait(timeout=10) == 128 + 15
+    assert driver.wait(timeout=60) == 128 + 15
     with pytest.raises(ProcessLookupError):  # gone (reaped by the driver), not orphaned
         for _ in range(100):
             os.kill(child, 0)
