@@ -1,4 +1,4 @@
-"""The paper's comparison in simulation, end to end: experiments.mastery's recipe (v3s) on
+"""The paper's comparison in simulation, end to end: experiments.mastery's recipe (v3t) on
 the whole suite, then the shipped checkpoint and the figures of docs/RESULTS.md.
 
     python -m experiments.reproduce                       # every stage, in order (keep within)
@@ -8,14 +8,16 @@ the whole suite, then the shipped checkpoint and the figures of docs/RESULTS.md.
 Stages (experiments.mastery's, with RECIPE; each skips what is done, training resumes):
   demos       per priming task 15 clean demos (seed 0), 15 with DART-style joint noise (seed
               2) and 15 that begin with a staged missed grasp (seed 3), from wide start poses
-  train       the base VLA: its visual front end alone (2,000 steps), then the policy on the
-              frozen front end's features, chunk head, 7 epochs
+  train       the base VLA's first pass (v3s): its visual front end alone (2,000 steps),
+              then the policy on the frozen front end's features, chunk head, 7 epochs
+  train-more  that base trained on for 7 more epochs (v3t: a fresh warm-up and cosine
+              schedule, the same demos and frozen front end); every later stage uses it
   gate        the base closed loop on every priming task, 10 episodes, seed 1 (initial
               conditions no demo used): the issue's "priming" figures
   ricl        RICL priming from the base: 4 neighbours retrieved by the wrist camera's
               frozen EfficientNet-Lite0 features, the interpolation layer at lambda 1 (the
               lambda whose median training weight reaches 0.5 on priming data), 1 epoch
-  keep        the finished base and RICL checkpoints -> checkpoints/base-s, ricl-s-lam1-wrist
+  keep        the finished checkpoints -> checkpoints/base-s, base-t, ricl-t-lam1-wrist
               in the repository (to be committed; train and ricl also keep what they
               finish): a work folder may not outlive its machine, and every run restores
               what it finds there instead of training again
@@ -53,15 +55,21 @@ from experiments.workdir import (
 from sim_client import tasks as task_lib
 from sim_client.collect import exit_on_sigterm
 
-NAME = "s"
+FIRST_PASS = "s"  # demos, front end and the first 7 epochs
+NAME = "t"  # the base trained on from FIRST_PASS's, and everything after it
 RICL_LAMBDA = 1.0
 RETRIEVAL_CAMERA = "wrist"
 SERVED_HEAD = "chunk"
 EVAL_SEED = 1  # mastery evaluates every method from seed 1's initial conditions
 GATE_EPISODES, HELD_OUT_EPISODES = 10, 20
+NAMES = {  # each stage's attempt in mastery's layout
+    "demos": ("--name", FIRST_PASS, "--front-end-steps", "2000"),
+    "train": ("--name", FIRST_PASS, "--front-end-steps", "2000"),
+}
+LATER = ("--name", NAME, "--continue-from", FIRST_PASS)
 RECIPE = (
-    "--name", NAME, "--demos", "15", "--miss-demos", "15", "--front-end-steps", "2000",
-    "--freeze-front-end", "--wrist-relative", "--heads", SERVED_HEAD, "--head", SERVED_HEAD,
+    "--demos", "15", "--miss-demos", "15", "--freeze-front-end", "--wrist-relative",
+    "--heads", SERVED_HEAD, "--head", SERVED_HEAD,
     "--epochs", "7", "--ricl-epochs", "1", "--ricl-lambda", f"{RICL_LAMBDA:g}",
     "--retrieval-camera", RETRIEVAL_CAMERA, "--context-demos", "20",
 )  # fmt: skip
@@ -70,6 +78,7 @@ SHIPPED = REPO / "checkpoints" / "ricl-default"
 MASTERY_STAGES: dict[str, tuple[str, int | None]] = {
     "demos": ("demos", None),
     "train": ("train", None),
+    "train-more": ("train", None),
     "gate": ("evaluate", GATE_EPISODES),
     "ricl": ("ricl", None),
     "in-context": ("in-context", HELD_OUT_EPISODES),
@@ -80,6 +89,7 @@ MASTERY_STAGES: dict[str, tuple[str, int | None]] = {
 STAGES = (
     "demos",
     "train",
+    "train-more",
     "gate",
     "ricl",
     "keep",
@@ -103,8 +113,8 @@ def priming() -> list[str]:
     return [t.name for t in task_lib.tasks_in_split(task_lib.PRIMING)]
 
 
-def recipe() -> list[str]:
-    return [*RECIPE, "--tasks", *priming(), "--unseen", *held_out()]
+def recipe(stage: str) -> list[str]:
+    return [*NAMES.get(stage, LATER), *RECIPE, "--tasks", *priming(), "--unseen", *held_out()]
 
 
 def ricl_name() -> str:
@@ -135,12 +145,13 @@ def mastery_args(stage: str) -> list[str]:
     extra = ["--episodes", str(episodes)] if episodes else []
     if stage == "in-context":
         extra += ["--video", "gif"]
-    return [*recipe(), *extra, "--stages", mastery_stage]
+    return [*recipe(stage), *extra, "--stages", mastery_stage]
 
 
 def kept_checkpoints() -> list[Path]:
-    """The trainings worth keeping: the base VLA and the RICL-VLA primed from it."""
-    return [mastery.checkpoint(NAME), ricl_checkpoint()]
+    """The trainings worth keeping: the base VLA's two passes (the second starts from the
+    first) and the RICL-VLA primed from the second."""
+    return [mastery.checkpoint(FIRST_PASS), mastery.checkpoint(NAME), ricl_checkpoint()]
 
 
 def copy_checkpoint(source: Path, target: Path) -> None:
@@ -178,7 +189,7 @@ def stage_ship() -> None:
     staging = SHIPPED.with_name(SHIPPED.name + ".new")
     copy_checkpoint(source, staging)
     run([PYTHON, "-m", "model.train", "serve", str(staging), "--head", SERVED_HEAD, "--reason",
-         "v3s: the recipe trains the chunk head only (experiments.reproduce)"], "ship")  # fmt: skip
+         "v3t: the recipe trains the chunk head only (experiments.reproduce)"], "ship")  # fmt: skip
     shutil.rmtree(SHIPPED, ignore_errors=True)
     staging.rename(SHIPPED)
 
@@ -205,7 +216,7 @@ def stage_figures() -> None:
 def run_stage(stage: str) -> None:
     if stage in MASTERY_STAGES:
         mastery.main(mastery_args(stage))
-        if stage in ("train", "ricl"):
+        if stage in ("train", "train-more", "ricl"):
             stage_keep()  # a network is kept the moment it is trained
     elif stage == "keep":
         stage_keep()

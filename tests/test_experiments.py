@@ -31,10 +31,16 @@ def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
     assert reproduce.main(["--stages", *stages]) == 0
     # each network is kept the moment it is trained
     assert [c[c.index("--stages") + 1] for c in calls] == [
-        "demos", "train", "keep", "evaluate", "ricl", "keep", "in-context", "finetune",
-        "ablation", "no-loss",
+        "demos", "train", "keep", "train", "keep", "evaluate", "ricl", "keep", "in-context",
+        "finetune", "ablation", "no-loss",
     ]  # fmt: skip
     calls = [c for c in calls if c[-1] != "keep"]
+    names = [c[c.index("--name") + 1] for c in calls]
+    assert names == ["s", "s", *["t"] * 7]  # the first pass, then the base trained on
+    for argv in calls[2:]:  # on the first pass's demos and weights, its front end kept
+        assert argv[argv.index("--continue-from") + 1] == "s"
+        assert "--front-end-steps" not in argv
+    assert calls[1][calls[1].index("--front-end-steps") + 1] == "2000"
     for argv in calls:
         tasks = argv[argv.index("--tasks") + 1 : argv.index("--unseen")]
         unseen = argv[argv.index("--unseen") + 1 :][: len(reproduce.held_out())]
@@ -52,12 +58,12 @@ def test_reproduce_reads_masterys_layout_for_its_figures_and_ships_its_ricl_run(
     from experiments import mastery
 
     name = reproduce.ricl_name()
-    assert name == "s-lam1-wrist"
+    assert name == "t-lam1-wrist"
     assert reproduce.ricl_checkpoint() == mastery.CKPTS / f"ricl-{name}"
     dirs = reproduce.results_dirs()
     assert dirs["main"] == mastery.EVAL / f"in-context-{name}"
     assert dirs["no-loss"] == mastery.EVAL / f"no-loss-{name}"
-    assert dirs["gate"] == mastery.EVAL / "mastery-s"
+    assert dirs["gate"] == mastery.EVAL / "mastery-t"
 
 
 def test_ship_refuses_an_unfinished_ricl_run(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -544,20 +550,21 @@ def test_keep_copies_the_finished_networks_into_the_repo_and_a_new_machine_resto
     monkeypatch.setattr(mastery, "CKPTS", work)
     monkeypatch.setattr(reproduce, "KEPT", repo)
     monkeypatch.setattr(reproduce, "trained", lambda ckpt: (ckpt / "done").is_file())
-    base, ricl = reproduce.kept_checkpoints()
+    first, base, ricl = reproduce.kept_checkpoints()
+    assert (first.name, base.name) == ("base-s", "base-t")
     (base / "model.safetensors").parent.mkdir(parents=True)
     (base / "model.safetensors").write_bytes(b"base weights")
-    (work / "base-s.train").mkdir()  # optimiser state: not kept
+    (work / "base-t.train").mkdir()  # optimiser state: not kept
     ricl.mkdir()
     with pytest.raises(SystemExit, match="nothing to keep"):
         reproduce.stage_keep()  # neither run is finished
     (base / "done").write_text("")
     reproduce.stage_keep()  # the base alone, before RICL is trained
-    assert sorted(p.name for p in repo.iterdir()) == ["base-s"]
+    assert sorted(p.name for p in repo.iterdir()) == ["base-t"]
     (ricl / "done").write_text("")
     reproduce.stage_keep()
-    assert sorted(p.name for p in repo.iterdir()) == ["base-s", "ricl-s-lam1-wrist"]
-    assert (repo / "base-s" / "model.safetensors").read_bytes() == b"base weights"
+    assert sorted(p.name for p in repo.iterdir()) == ["base-t", "ricl-t-lam1-wrist"]
+    assert (repo / "base-t" / "model.safetensors").read_bytes() == b"base weights"
     for ckpt in (base, ricl):  # a fresh machine: the work folder is gone
         for f in ckpt.iterdir():
             f.unlink()
