@@ -247,3 +247,13 @@ def test_speculation_runs_only_where_the_copy_wins_and_changes_nothing(
     assert make_policy(settings)[0].metadata()["speculative_draft"] == 4
     with pytest.raises(ValueError, match="draft"):
         Predictor(ckpt, draft=-1)
+
+
+def test_a_head_the_checkpoint_never_trained_is_refused(checkpoints: dict[str, Path]) -> None:
+    ckpt = load_checkpoint(checkpoints["ricl"])
+    assert Predictor(ckpt, head="tokens").head == "tokens"  # trained both heads
+    ckpt.meta.training["train_config"]["heads"] = "chunk"
+    ckpt.meta.serve_head = "tokens"  # a checkpoint never marked for serving says tokens
+    assert Predictor(ckpt).head == "chunk"  # unset: the head it trained
+    with pytest.raises(ValueError, match=r"trained its chunk head only.*RICL_ACTION_HEAD=chunk"):
+        Predictor(ckpt, head="tokens")
