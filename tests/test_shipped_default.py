@@ -55,7 +55,7 @@ def test_shipped_ricl_serves_a_new_task_from_one_uploaded_demo(
 ) -> None:
     info = default_server.get("/v1/info").json()
     assert info["policy"] == "ricl" and info["num_neighbours"] == 4
-    assert info["checkpoint"] and info["encoder"] == "efficientnet-lite0@160/pool2x2"
+    assert info["checkpoint"] and info["encoder"] == "efficientnet-lite0@160/pool2x2/wrist"
     assert default_server.put(f"/v1/tasks/{TASK.name}", json={"prompt": TASK.prompt}).is_success
     demo = {k: expert_demo[k] for k in schema.DEMO_KEYS}
     upload = default_server.post(
@@ -70,9 +70,10 @@ def test_shipped_ricl_serves_a_new_task_from_one_uploaded_demo(
     )
     assert response.status_code == 200, response.text
     reply = unpackb(response.content)
-    # The query is a stored step: distance ~0 (stored features are float16; nearest
-    # neighbours of other steps are 14-48 away), so the interpolation layer plays that
-    # step's action tokens back, and the chunk is the demo's own, up to FAST rounding.
+    # The query is a stored step: distance ~0 (stored features are float16), so the
+    # interpolation weight exp(-lambda d / d_max) is ~1 and the layer
+    # plays that step's chunk back (the shipped head interpolates in action space; the
+    # tokens head would copy its FAST tokens, equal up to FAST rounding).
     assert reply["neighbours"][0]["step"] == step and reply["neighbours"][0]["distance"] < 0.1
     assert reply["interpolation_weight"] == pytest.approx(1.0, abs=0.01)
     assert reply["decode_ok"] is True
