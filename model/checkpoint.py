@@ -53,6 +53,26 @@ class CheckpointMeta:
     def choice(self, key: str) -> str:
         return self.serve_choices.get(key, "not chosen: the default")
 
+    @property
+    def trained_heads(self) -> str:
+        """ "both", or the one head its last training run trained ("tokens" or "chunk")."""
+        return self.training.get("train_config", {}).get("heads", "both")
+
+    @property
+    def default_head(self) -> str:
+        """serve_head, unless that head was never trained: then the one that was."""
+        return self.serve_head if self.trained_heads == "both" else self.trained_heads
+
+    def check_head_trained(self, head: str) -> None:
+        """A head the checkpoint never trained would answer with untrained weights."""
+        trained = self.trained_heads
+        if trained not in ("both", head):
+            raise ValueError(
+                f"this checkpoint trained its {trained} head only, so its {head} head would "
+                f"answer with untrained weights; serve the {trained} head "
+                f"(RICL_ACTION_HEAD={trained}, or leave it unset)"
+            )
+
 
 @dataclass
 class Checkpoint:

@@ -95,16 +95,10 @@ class Predictor:
             raise ValueError(f"draft must be >= 0, got {draft}")
         self.draft = draft
         self.draft_min_weight = DRAFT_MIN_WEIGHT if draft_min_weight is None else draft_min_weight
-        trained = ckpt.meta.training.get("train_config", {}).get("heads", "both")
-        self.head = head or (ckpt.meta.serve_head if trained == "both" else trained)
+        self.head = head or ckpt.meta.default_head
         if self.head not in HEADS:
             raise ValueError(f"unknown action head {self.head!r}; use one of {HEADS}")
-        if trained not in ("both", self.head):  # the other head's weights are untrained
-            raise ValueError(
-                f"{ckpt.path or 'this checkpoint'} trained its {trained} head only, so its "
-                f"{self.head} head would answer with untrained weights; serve the {trained} "
-                f"head (RICL_ACTION_HEAD={trained}, or leave it unset)"
-            )
+        ckpt.meta.check_head_trained(self.head)
         self.ckpt = ckpt
         self._lambda_override = interpolation_lambda
         self.hide_joints = ckpt.meta.serve_hide_joints if hide_joints is None else hide_joints

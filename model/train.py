@@ -701,6 +701,8 @@ def set_serving(
     ckpt = load_checkpoint(checkpoint)
     if lam is not None and lam <= 0:
         raise ValueError(f"the serving lambda must be positive, got {lam}")
+    if head is not None:
+        ckpt.meta.check_head_trained(head)  # never mark an untrained head for serving
     for key, value in (("serve_head", head), ("serve_lambda", lam),
                        ("serve_hide_joints", hide_joints)):  # fmt: skip
         if value is not None:

@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 from client import schema
 from client.demos import aux_labels_path
 from model.batch import STATE_HIDDEN
-from model.checkpoint import Checkpoint, load_checkpoint
+from model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from model.data import DemoRecord, load_demos, training_neighbours
 from model.dataset import HAND_COLUMNS, Augment
 from model.inference import Predictor
@@ -392,6 +392,10 @@ def test_serving_defaults_record_how_they_were_chosen(
     assert ckpt.meta.choice("serve_lambda").startswith("not chosen")
     assert Predictor(ckpt).hide_joints and not Predictor(ckpt, hide_joints=False).hide_joints
     assert "closed-loop gate" in capsys.readouterr().out
+    ckpt.meta.training["train_config"]["heads"] = "chunk"
+    save_checkpoint(tmp_path / "base", ckpt)
+    with pytest.raises(ValueError, match="trained its chunk head only"):
+        set_serving(tmp_path / "base", "by hand", head="tokens")
 
 
 def test_augmented_contexts(demos_dir: Path, tmp_path: Path) -> None:
@@ -706,7 +710,6 @@ def test_perception_scores_each_cameras_read_out_of_the_primary_object(
     camera's error is the distance from it to the object's labelled slot (found by
     matching the task's own target), in the world and, for the wrist, relative to the hand."""
     from experiments import perception
-    from model.checkpoint import save_checkpoint
 
     demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=1, demos_per_task=2, steps=8)
     ckpt = quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=1)
