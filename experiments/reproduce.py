@@ -1,7 +1,7 @@
 """The paper's comparison in simulation, end to end: experiments.mastery's recipe (v3t) on
 the whole suite, then the shipped checkpoint and the figures of docs/RESULTS.md.
 
-    python -m experiments.reproduce                       # every stage, in order (keep within)
+    python -m experiments.reproduce                       # every stage, in order
     python -m experiments.reproduce --stages figures
     RICL_WORK_DIR=/big/disk python -m experiments.reproduce   # work files elsewhere
 
@@ -18,8 +18,8 @@ Stages (experiments.mastery's, with RECIPE; each skips what is done, training re
               frozen EfficientNet-Lite0 features, the interpolation layer at lambda 1 (the
               lambda whose median training weight reaches 0.5 on priming data), 1 epoch
   keep        the finished checkpoints -> checkpoints/base-s, base-t, ricl-t-lam1-wrist
-              in the repository (to be committed; train and ricl also keep what they
-              finish): a work folder may not outlive its machine, and every run restores
+              in the repository (to be committed; train, train-more and ricl also keep
+              what they finish): a work folder may not outlive its machine, and every run restores
               what it finds there instead of training again
   in-context  every held-out task: 20 clean demos uploaded over REST to RICL and
               retrieve-and-play (same retrieval encoder and buffer), the base shown none;
@@ -62,11 +62,10 @@ RETRIEVAL_CAMERA = "wrist"
 SERVED_HEAD = "chunk"
 EVAL_SEED = 1  # mastery evaluates every method from seed 1's initial conditions
 GATE_EPISODES, HELD_OUT_EPISODES = 10, 20
-NAMES = {  # each stage's attempt in mastery's layout
-    "demos": ("--name", FIRST_PASS, "--front-end-steps", "2000"),
-    "train": ("--name", FIRST_PASS, "--front-end-steps", "2000"),
-}
-LATER = ("--name", NAME, "--continue-from", FIRST_PASS)
+# each stage's attempt in mastery's layout: the first pass's, or the one trained on from it
+FIRST_PASS_STAGES = ("demos", "train")
+FIRST_PASS_ARGS = ("--name", FIRST_PASS, "--front-end-steps", "2000")
+LATER_ARGS = ("--name", NAME, "--continue-from", FIRST_PASS)
 RECIPE = (
     "--demos", "15", "--miss-demos", "15", "--freeze-front-end", "--wrist-relative",
     "--heads", SERVED_HEAD, "--head", SERVED_HEAD,
@@ -100,7 +99,7 @@ STAGES = (
     "ship",
     "figures",
 )
-# train and ricl keep what they finish, so a whole run needs no separate keep
+# train, train-more and ricl keep what they finish, so a whole run needs no separate keep
 DEFAULT_STAGES = tuple(stage for stage in STAGES if stage != "keep")
 KEPT = REPO / "checkpoints"  # where keep copies the trained networks
 
@@ -114,7 +113,8 @@ def priming() -> list[str]:
 
 
 def recipe(stage: str) -> list[str]:
-    return [*NAMES.get(stage, LATER), *RECIPE, "--tasks", *priming(), "--unseen", *held_out()]
+    names = FIRST_PASS_ARGS if stage in FIRST_PASS_STAGES else LATER_ARGS
+    return [*names, *RECIPE, "--tasks", *priming(), "--unseen", *held_out()]
 
 
 def ricl_name() -> str:
@@ -216,7 +216,7 @@ def stage_figures() -> None:
 def run_stage(stage: str) -> None:
     if stage in MASTERY_STAGES:
         mastery.main(mastery_args(stage))
-        if stage in ("train", "train-more", "ricl"):
+        if MASTERY_STAGES[stage][0] in ("train", "ricl"):
             stage_keep()  # a network is kept the moment it is trained
     elif stage == "keep":
         stage_keep()
