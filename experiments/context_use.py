@@ -1,7 +1,7 @@
 """Does the RICL-VLA use its retrieved context? Teacher-forced measurements on demos.
 
     python -m experiments.context_use --ricl CKPT --base CKPT --demos DIR [DIR ...]
-        [--batches 20] [--out docs/results/context_use.json]
+        [--batches 20] [--lambdas 0.5 1 2 4] [--out docs/results/context_use.json]
 
 Every step of every demo under DIR is a query whose 4 neighbours come from the other
 demos of its task, exactly as in training (model.data, pools of 25). Over a seeded
@@ -15,6 +15,12 @@ greedy token accuracy (teacher-forced), the chunk head's L1 to the true chunk
   ricl, unrelated       neighbours from other tasks (model.dataset.Augment), no interp.
   ricl, wrong prompt    another task's prompt, the true neighbours, no interp.
   1-NN                  the nearest neighbour's chunk / aligned tokens as the prediction
+  ricl, lambda=L        (with --lambdas) the same network output interpolated at lambda L
+                        instead of the checkpoint's: which serving lambda fits these demos
+
+The lambda sweep reuses one forward pass per batch: the network's output does not depend
+on lambda, only the weight it is mixed with does (a network trained at one lambda is
+scored at the others as it stands, not retrained).
 
 A network that reads its context does better with the true neighbours than with
 unrelated ones; one that reads its context to find the task does well with a wrong
@@ -36,7 +42,11 @@ from model.data import load_demos
 from model.dataset import Augment, TrainingSet
 from model.encoders import make_encoder
 from model.inference import Predictor
-from model.interpolation import interpolated_probs, interpolation_weight_torch
+from model.interpolation import (
+    interpolated_chunk,
+    interpolated_probs,
+    interpolation_weight_torch,
+)
 from model.train import DEFAULT_CACHE_DIR, TrainConfig, training_set
 
 BATCH = 16
@@ -80,6 +90,7 @@ def measure(
     ricl_data: TrainingSet,
     base_data: TrainingSet | None,
     rows: np.ndarray,
+    lambdas: tuple[float, ...] = (),
 ) -> dict[str, dict[str, float]]:
     totals: dict[str, np.ndarray] = {}
     lam = Predictor(ricl).interpolation_lambda
@@ -97,11 +108,12 @@ def measure(
             logits, chunk = ricl.model(batch.context)
             probs = logits.softmax(-1)
             if name == "ricl":
-                w = interpolation_weight_torch(batch.distance, ricl.meta.d_max, lam)
-                mixed = interpolated_probs(logits, batch.copy_tokens, w)
                 nearest = batch.context.neighbour_chunks[:, 0]
-                mixed_chunk = w[:, None, None] * nearest + (1 - w[:, None, None]) * chunk
-                add(totals, "ricl", scores(mixed, mixed_chunk, batch))
+                for label, lam_used in (("ricl", lam), *lambda_labels(lambdas)):
+                    w = interpolation_weight_torch(batch.distance, ricl.meta.d_max, lam_used)
+                    mixed = interpolated_probs(logits, batch.copy_tokens, w)
+                    mixed_chunk = interpolated_chunk(chunk, nearest, w)
+                    add(totals, label, scores(mixed, mixed_chunk, batch))
                 add(totals, "ricl, no interp.", scores(probs, chunk, batch))
                 add(totals, "1-NN", scores(copy_probs(batch, vocab), nearest, batch))
             else:
@@ -111,6 +123,10 @@ def measure(
             logits, chunk = base.model(batch.context)
             add(totals, "base", scores(logits.softmax(-1), chunk, batch))
     return {name: summary(total) for name, total in totals.items()}
+
+
+def lambda_labels(lambdas: tuple[float, ...]) -> list[tuple[str, float]]:
+    return [(f"ricl, lambda={lam:g}", lam) for lam in lambdas]
 
 
 def add(totals: dict[str, np.ndarray], name: str, values: np.ndarray) -> None:
@@ -126,8 +142,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--lambdas",
+        type=float,
+        nargs="*",
+        default=[],
+        help="also score the interpolated output at each of these lambdas",
+    )
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
+    if any(lam < 0 for lam in args.lambdas):
+        p.error(f"--lambdas must be >= 0 (0: the neighbour alone), got {args.lambdas}")
     torch.set_num_threads(args.threads)
     ricl = load_checkpoint(args.ricl)
     encoder = make_encoder(ricl.meta.encoder_spec)
@@ -144,7 +169,7 @@ def main(argv: list[str] | None = None) -> None:
         "base": str(args.base) if args.base else None,
         "demos": [str(d) for d in args.demos],
         "queries": len(rows),
-        "conditions": measure(ricl, base, ricl_data, base_data, rows),
+        "conditions": measure(ricl, base, ricl_data, base_data, rows, tuple(args.lambdas)),
     }
     text = json.dumps(result, indent=2)
     print(text)

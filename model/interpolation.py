@@ -69,6 +69,15 @@ def plain_nll(logits: torch.Tensor, targets: torch.Tensor, ignore: torch.Tensor)
     return (nll * keep).sum() / keep.sum().clamp(min=1.0)
 
 
+def interpolated_chunk(
+    chunk: torch.Tensor, nearest: torch.Tensor | float, w: torch.Tensor
+) -> torch.Tensor:
+    """REGENT's interpolation in action space: w * the nearest neighbour's chunk + (1 - w) *
+    the network's, per query (chunk (B, H, D), nearest (B, H, D) or 0, w (B,))."""
+    weight = w[:, None, None]
+    return weight * nearest + (1 - weight) * chunk
+
+
 def interpolation_weight_torch(
     distance: torch.Tensor, d_max: float, lam: float = DEFAULT_LAMBDA
 ) -> torch.Tensor:

@@ -3,7 +3,7 @@
     python -m model.train prime --demos DIR [DIR ...] --out CKPT  [--base] [--init-from BASE]
     python -m model.train finetune --task-demos DIR/<task> --from CKPT --out CKPT_FT
     python -m model.train features --demos DIR          # fill the caches only
-    python -m model.train calibrate CKPT --demos DIR    # the serving lambda, by NLL
+    python -m model.train calibrate CKPT --demos DIR    # the serving lambda, by error
     python -m model.train serve CKPT --head chunk --reason WHY   # serving defaults
     python -m model.train front-end --demos DIR --from CKPT --out CKPT_FE
 
@@ -45,7 +45,12 @@ from model.checkpoint import (
 from model.data import DemoRecord, load_demos, step_chunks, training_neighbours
 from model.dataset import HAND_COLUMNS, Augment, TrainingSet
 from model.fast import FastTokenizer
-from model.interpolation import interpolated_nll, interpolation_weight_torch, plain_nll
+from model.interpolation import (
+    interpolated_chunk,
+    interpolated_nll,
+    interpolation_weight_torch,
+    plain_nll,
+)
 from model.model import RiclConfig, RiclTransformer
 from model.normalize import NormStats, QuantileStats
 from model.text import WordVocabulary, prompt_encoder_id, prompt_inputs
@@ -127,8 +132,7 @@ def compute_loss(
         parts["token_nll"] = float(token_loss.detach())
     if cfg.heads in ("both", "chunk"):
         nearest = batch.context.neighbour_chunks[:, 0] if mc.num_neighbours else 0.0
-        w = weight[:, None, None]
-        mixed = w * nearest + (1 - w) * chunk  # REGENT's interpolation in action space
+        mixed = interpolated_chunk(chunk, nearest, weight)
         chunk_loss = (mixed - batch.target_chunks).abs().mean()
         loss = loss + cfg.chunk_loss_weight * chunk_loss
         parts["chunk_l1"] = float(chunk_loss.detach())
@@ -549,23 +553,35 @@ LAMBDA_GRID = (20.0, 10.0, 7.0, 5.0, 3.0, 2.0, 1.0, 0.5)
 
 
 @torch.no_grad()
-def nll_by_lambda(
-    ckpt: Checkpoint, data: TrainingSet, rows: np.ndarray, lambdas: tuple[float, ...]
+def score_by_lambda(
+    ckpt: Checkpoint,
+    data: TrainingSet,
+    rows: np.ndarray,
+    lambdas: tuple[float, ...],
+    head: str = "tokens",
 ) -> dict[float, float]:
-    """Teacher-forced NLL per action token of the interpolated output, for each lambda."""
-    model, sums, tokens = ckpt.model.eval(), dict.fromkeys(lambdas, 0.0), 0
+    """The interpolated output's teacher-forced error for each lambda: for the tokens head
+    the NLL per action token, for the chunk head the L1 to the true chunk (normalised)."""
+    model, sums, counted = ckpt.model.eval(), dict.fromkeys(lambdas, 0.0), 0
     data.refresh_features(model, progress=False)
     generator = torch.Generator().manual_seed(0)
     for start in range(0, len(rows), 16):
         batch = data.batch(rows[start : start + 16], generator, Augment(shift=False))
-        logits, _ = model(batch.context)
-        counted = int((~batch.ignore).sum())
+        logits, chunk = model(batch.context)
+        count = int((~batch.ignore).sum()) if head == "tokens" else len(batch.distance)
         for lam in lambdas:
             w = interpolation_weight_torch(batch.distance, ckpt.meta.d_max, lam)
-            nll = interpolated_nll(logits, batch.targets, batch.copy_tokens, w, batch.ignore)
-            sums[lam] += float(nll) * counted
-        tokens += counted
-    return {lam: total / max(tokens, 1) for lam, total in sums.items()}
+            if head == "tokens":
+                error = interpolated_nll(logits, batch.targets, batch.copy_tokens, w, batch.ignore)
+            else:
+                mixed = interpolated_chunk(chunk, batch.context.neighbour_chunks[:, 0], w)
+                error = (mixed - batch.target_chunks).abs().mean()
+            sums[lam] += float(error) * count
+        counted += count
+    return {lam: total / max(counted, 1) for lam, total in sums.items()}
+
+
+CALIBRATION_SCORES = {"tokens": "nll_per_token", "chunk": "chunk_l1"}
 
 
 def calibrate(
@@ -578,12 +594,15 @@ def calibrate(
     seed: int = 0,
     cache_dir: str | Path = DEFAULT_CACHE_DIR,
 ) -> Checkpoint:
-    """Write into CHECKPOINT the lambda (of ``lambdas``) with the lowest teacher-forced NLL
-    on a seeded sample of the steps of DEMOS as queries, and append the scores to its
-    training record; the weights are untouched. One lambda given: set it."""
+    """Write into CHECKPOINT the lambda (of ``lambdas``) whose interpolated output has the
+    lowest teacher-forced error on a seeded sample of the steps of DEMOS as queries, scored
+    on the head it serves (tokens: NLL per token; chunk: L1 to the true chunk), and append
+    the scores to its training record; the weights are untouched. One lambda given: set it."""
     ckpt = load_checkpoint(checkpoint)
     if not (ckpt.config.num_neighbours and ckpt.config.interpolation):
         raise ValueError(f"{checkpoint} has no interpolation layer to calibrate")
+    head = ckpt.meta.default_head
+    score = CALIBRATION_SCORES[head]
     if len(lambdas) == 1:
         scores = {lambdas[0]: float("nan")}
         rows = np.zeros(0)
@@ -592,19 +611,20 @@ def calibrate(
         data = training_set(demos, ckpt, TrainConfig(seed=seed))
         rng = np.random.default_rng(seed)
         rows = rng.choice(len(data), size=min(len(data), queries), replace=False)
-        scores = nll_by_lambda(ckpt, data, rows, lambdas)
+        scores = score_by_lambda(ckpt, data, rows, lambdas, head)
     ckpt.meta.serve_lambda = min(scores, key=scores.__getitem__)
     ckpt.meta.serve_choices["serve_lambda"] = (
         f"set by hand to {lambdas[0]} (model.train calibrate with one lambda)"
         if len(lambdas) == 1
-        else f"lowest teacher-forced NLL per token over {list(lambdas)} on {len(rows)} "
-        f"queries from {Path(demos_dir).name}"
+        else f"lowest teacher-forced {score} of the {head} head over {list(lambdas)} on "
+        f"{len(rows)} queries from {Path(demos_dir).name}"
     )
     ckpt.meta.training.setdefault("calibrations", []).append(
         {
             "demos_dir": str(demos_dir),
             "queries": len(rows),
-            "nll_per_token_by_lambda": {str(k): v for k, v in scores.items()},
+            "head": head,
+            f"{score}_by_lambda": {str(k): v for k, v in scores.items()},
             "serve_lambda": ckpt.meta.serve_lambda,
         }
     )

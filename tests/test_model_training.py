@@ -26,9 +26,9 @@ from model.train import (
     calibrate,
     compute_loss,
     finetune,
-    nll_by_lambda,
     pretrain_front_end,
     prime,
+    score_by_lambda,
     set_serving,
     training_set,
 )
@@ -85,6 +85,7 @@ def quick(
     config: RiclConfig = TINY,
     seed: int = 0,
     init_from: Path | None = None,
+    heads: str = "both",
 ):
     encoder = TinyEncoder()
     return prime(
@@ -93,7 +94,7 @@ def quick(
         encoder,
         encoder.encoder_id,
         config,
-        train_config(max_steps=steps, seed=seed),
+        train_config(max_steps=steps, seed=seed, heads=heads),
         init_from=init_from,
         cache_dir=cache,
         resume=resume,
@@ -345,12 +346,14 @@ def test_calibrate_picks_the_lowest_nll_lambda(demos_dir: Path, tmp_path: Path) 
     calibrated = calibrate(
         tmp_path / "primed", demos_dir, TinyEncoder(), queries=40, cache_dir=tmp_path / "cache"
     )
-    scores = calibrated.meta.training["calibrations"][-1]["nll_per_token_by_lambda"]
+    record = calibrated.meta.training["calibrations"][-1]
+    assert record["head"] == "tokens"
+    scores = record["nll_per_token_by_lambda"]
     assert len(set(scores.values())) == len(scores)  # lambda changes the objective
     best = min(scores, key=scores.__getitem__)
     assert calibrated.meta.serve_lambda == float(best)
     assert primed.meta.choice("serve_lambda").startswith("not chosen")
-    assert "lowest teacher-forced NLL" in calibrated.meta.choice("serve_lambda")
+    assert "lowest teacher-forced nll_per_token" in calibrated.meta.choice("serve_lambda")
     reloaded = load_checkpoint(tmp_path / "primed")
     assert Predictor(reloaded).interpolation_lambda == float(best)
     assert torch.equal(weights(tmp_path / "primed")["head.weight"], primed.model.head.weight)
@@ -371,7 +374,35 @@ def test_calibrate_picks_the_lowest_nll_lambda(demos_dir: Path, tmp_path: Path) 
         return batch
 
     data.batch = perfect_copies  # type: ignore[method-assign]
-    perfect = nll_by_lambda(reloaded, data, np.arange(10), (10.0, 0.5))
+    perfect = score_by_lambda(reloaded, data, np.arange(10), (10.0, 0.5))
+    assert perfect[0.5] < perfect[10.0]
+
+
+def test_calibrate_scores_the_chunk_head_by_the_interpolated_chunks_l1(
+    demos_dir: Path, tmp_path: Path
+) -> None:
+    primed = quick(tmp_path / "primed", demos_dir, tmp_path / "cache", steps=4, heads="chunk")
+    assert primed.meta.default_head == "chunk"
+    calibrated = calibrate(
+        tmp_path / "primed", demos_dir, TinyEncoder(), queries=40, cache_dir=tmp_path / "cache"
+    )
+    record = calibrated.meta.training["calibrations"][-1]
+    assert record["head"] == "chunk" and "nll_per_token_by_lambda" not in record
+    scores = record["chunk_l1_by_lambda"]
+    assert calibrated.meta.serve_lambda == float(min(scores, key=scores.__getitem__))
+    assert "chunk_l1 of the chunk head" in calibrated.meta.choice("serve_lambda")
+    # a neighbour whose chunk is the true one makes the neighbour-heavy (small) lambda win
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    data = training_set(demos, calibrated, train_config(heads="chunk"))
+    original = data.batch
+
+    def perfect_neighbours(*args, **kwargs):
+        batch = original(*args, **kwargs)
+        batch.context.neighbour_chunks[:, 0] = batch.target_chunks
+        return batch
+
+    data.batch = perfect_neighbours  # type: ignore[method-assign]
+    perfect = score_by_lambda(calibrated, data, np.arange(10), (10.0, 0.5), "chunk")
     assert perfect[0.5] < perfect[10.0]
 
 
@@ -801,3 +832,23 @@ def test_training_embeds_the_camera_the_retrieval_encoder_names(
     np.testing.assert_array_equal(by_wrist[0].retrieval, encode_retrieval(frames[2], top))
     np.testing.assert_array_equal(by_top[0].retrieval, encode_retrieval(frames[0], top))
     assert not np.array_equal(by_top[0].retrieval, by_wrist[0].retrieval)
+
+
+def test_context_use_scores_the_lambda_sweep_from_one_forward_pass(
+    demos_dir: Path, tmp_path: Path
+) -> None:
+    from experiments.context_use import measure
+
+    primed = quick(tmp_path / "primed", demos_dir, tmp_path / "cache", steps=4)
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    data = training_set(demos, primed, train_config())
+    data.refresh_features(primed.model, progress=False)
+    result = measure(primed, None, data, None, np.arange(20), (0.0, 10.0, 1e6))
+    # lambda 0 is the neighbour alone; the checkpoint's own lambda (10) is the deployed row;
+    # a huge lambda is the network alone
+    assert result["ricl, lambda=0"]["chunk_l1"] == pytest.approx(result["1-NN"]["chunk_l1"])
+    assert result["ricl, lambda=10"] == pytest.approx(result["ricl"])
+    assert result["ricl, lambda=1e+06"]["chunk_l1"] == pytest.approx(
+        result["ricl, no interp."]["chunk_l1"], rel=1e-4
+    )
+    assert result["ricl, lambda=0"]["chunk_l1"] != pytest.approx(result["ricl"]["chunk_l1"])
