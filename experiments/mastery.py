@@ -23,6 +23,11 @@ suite is spent on it:
             neighbours in context, the interpolation layer), with RICL's wrong-prompt and
             unrelated-neighbour contexts; with --freeze-front-end it keeps the base's front end
             and so reads the base's cached query features
+  calibrate  the serving lambda chosen on priming data the networks never trained on:
+            --context-demos clean demos (seed 5) of each --calibration-tasks task, and
+            model.train calibrate on the ricl stage's checkpoint over CALIBRATION_LAMBDAS
+            (the interpolated chunk's teacher-forced L1 on them; the lowest is written in as
+            its serving lambda, with the scores)
   in-context  --unseen tasks (priming tasks of the suite this network never trained on, or
             held-out ones): --context-demos clean demos each (seed 0) uploaded over REST to
             three servers, RICL (the ricl stage's checkpoint), retrieve-and-play (the same
@@ -51,6 +56,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import shutil
 from collections.abc import Iterator
@@ -79,7 +85,8 @@ from sim_client.collect import exit_on_sigterm
 
 ENCODER = "efficientnet-lite0@160"
 NOISE = 0.08
-STAGES = ("demos", "train", "evaluate", "ricl", "in-context", "finetune", "ablation", "no-loss")
+STAGES = ("demos", "train", "evaluate", "ricl", "calibrate", "in-context", "finetune", "ablation",
+          "no-loss")  # fmt: skip
 HEADS = ("tokens", "chunk")
 # RICL priming of the base: the paper's wrong-prompt and unrelated-neighbour contexts
 RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
@@ -87,6 +94,10 @@ FINETUNE_TRAINING = ("--epochs", "20", "--lr", "1e-4", "--warmup", "50")
 ABLATION_DEMOS = (5, 10)  # and the in-context stage's --context-demos
 IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
 RICL_LAMBDA = 10.0  # the paper's
+# initial conditions that neither the training demos (seeds 0, 2, 3) nor the evaluations (1) use
+CALIBRATION_SEED = 5
+CALIBRATION_LAMBDAS = ("0.25", "0.5", "1", "2", "3", "5", "7", "10", "20")
+CALIBRATION_QUERIES = 640
 
 
 @dataclass(frozen=True)
@@ -193,6 +204,41 @@ def stage_ricl(a: argparse.Namespace) -> None:
          *(["--freeze-front-end"] if a.freeze_front_end else []),
          *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
         f"train-ricl-{ricl_name(a)}")  # fmt: skip
+
+
+def calibration_demos(a: argparse.Namespace) -> Path:
+    """demos/NAME-calibrate: --context-demos clean demos (CALIBRATION_SEED) of each
+    --calibration-tasks task, collected if missing."""
+    demos = DEMOS / f"{a.name}-calibrate"
+    for task in a.calibration_tasks:
+        if not complete_demo_dir(demos / task, a.context_demos):
+            run([PYTHON, "-m", "sim_client.collect", "--task", task,
+                 "--demos", str(a.context_demos), "--seed", str(CALIBRATION_SEED),
+                 "--noise", "0", "--home-noise", str(a.home_noise),
+                 "--workers", str(a.threads), "--out", str(demos)],
+                f"collect-{a.name}-calibrate")  # fmt: skip
+    return demos
+
+
+def calibrated_on(ckpt: Path) -> list[str]:
+    """The demo folders CKPT's serving lambda was calibrated on, oldest first."""
+    config = json.loads((ckpt / "config.json").read_text())
+    return [c["demos_dir"] for c in config.get("training", {}).get("calibrations", [])]
+
+
+def stage_calibrate(a: argparse.Namespace) -> None:
+    ricl = checkpoint(ricl_name(a), "ricl")
+    if not trained(ricl):
+        raise SystemExit(f"{ricl} is not a finished training run; run the ricl stage")
+    if not a.calibration_tasks:
+        raise SystemExit("the calibrate stage needs --calibration-tasks TASK ... (priming tasks)")
+    demos = calibration_demos(a)
+    if str(demos) in calibrated_on(ricl):
+        return
+    run([PYTHON, "-m", "model.train", "calibrate", str(ricl), "--demos", str(demos),
+         "--queries", str(CALIBRATION_QUERIES), "--lambdas", *CALIBRATION_LAMBDAS,
+         "--cache-dir", str(CACHE), "--threads", str(a.threads)],
+        f"calibrate-{ricl_name(a)}")  # fmt: skip
 
 
 def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
@@ -390,6 +436,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--retrieval-camera", choices=("top", "wrist"), default=RETRIEVAL_CAMERA,
                    help="the camera RICL and retrieve-and-play retrieve by (RICL's: top; "
                         "another: ricl-NAME-CAMERA and evaluations *-NAME-CAMERA)")  # fmt: skip
+    p.add_argument("--calibration-tasks", nargs="+", default=[],
+                   help="calibrate stage: priming tasks whose fresh demos pick lambda")  # fmt: skip
     p.add_argument("--unseen", nargs="+", default=[],
                    help="in-context stage: tasks the network never trained on")  # fmt: skip
     p.add_argument("--context-demos", type=int, default=20,
@@ -408,11 +456,14 @@ def main(argv: list[str] | None = None) -> int:
     for task in a.tasks:
         if task_lib.get_task(task).split != task_lib.PRIMING:
             raise SystemExit(f"{task} is not a priming task; the gate is about priming tasks")
+    if outside := sorted(set(a.calibration_tasks) - set(a.tasks)):
+        raise SystemExit(f"{outside}: not among --tasks; lambda is chosen on priming tasks")
     if overlap := sorted(set(a.unseen) & set(a.tasks)):
         raise SystemExit(f"{overlap}: trained on, so not unseen; pick tasks outside --tasks")
     os.environ.setdefault("MUJOCO_GL", "egl")
     runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate,
-               "ricl": stage_ricl, "in-context": stage_in_context,
+               "ricl": stage_ricl, "calibrate": stage_calibrate,
+               "in-context": stage_in_context,
                "finetune": stage_finetune, "ablation": stage_ablation,
                "no-loss": stage_no_loss}  # fmt: skip
     for stage in a.stages:

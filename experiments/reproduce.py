@@ -17,6 +17,9 @@ Stages (experiments.mastery's, with RECIPE; each skips what is done, training re
   ricl        RICL priming from the base: 4 neighbours retrieved by the wrist camera's
               frozen EfficientNet-Lite0 features, the interpolation layer at lambda 1 (the
               lambda whose median training weight reaches 0.5 on priming data), 1 epoch
+  calibrate   the serving lambda checked on priming data no network trained on: 20 fresh
+              clean demos (seed 5) of each of CALIBRATION_TASKS, the interpolated chunk's
+              teacher-forced L1 over mastery.CALIBRATION_LAMBDAS; the lowest is served
   keep        the finished checkpoints -> checkpoints/base-s, base-t, ricl-t-lam1-wrist
               in the repository (to be committed; train, train-more and ricl also keep
               what they finish): a work folder may not outlive its machine, and every run restores
@@ -66,11 +69,17 @@ GATE_EPISODES, HELD_OUT_EPISODES = 10, 20
 FIRST_PASS_STAGES = ("demos", "train")
 FIRST_PASS_ARGS = ("--name", FIRST_PASS, "--front-end-steps", "2000")
 LATER_ARGS = ("--name", NAME, "--continue-from", FIRST_PASS)
+# six priming tasks, both skills, five of the six objects, both goals of each kind
+CALIBRATION_TASKS = (
+    "move-red-block-right", "move-green-can-left", "put-blue-block-in-bowl",
+    "put-green-can-in-tray", "put-orange-in-tray", "move-white-cup-left",
+)  # fmt: skip
 RECIPE = (
     "--demos", "15", "--miss-demos", "15", "--freeze-front-end", "--wrist-relative",
     "--heads", SERVED_HEAD, "--head", SERVED_HEAD,
     "--epochs", "7", "--ricl-epochs", "1", "--ricl-lambda", f"{RICL_LAMBDA:g}",
     "--retrieval-camera", RETRIEVAL_CAMERA, "--context-demos", "20",
+    "--calibration-tasks", *CALIBRATION_TASKS,
 )  # fmt: skip
 SHIPPED = REPO / "checkpoints" / "ricl-default"
 # reproduce's stage -> (mastery's stage, episodes per task and method; None: evaluates none)
@@ -80,6 +89,7 @@ MASTERY_STAGES: dict[str, tuple[str, int | None]] = {
     "train-more": ("train", None),
     "gate": ("evaluate", GATE_EPISODES),
     "ricl": ("ricl", None),
+    "calibrate": ("calibrate", None),
     "in-context": ("in-context", HELD_OUT_EPISODES),
     "finetune": ("finetune", HELD_OUT_EPISODES),
     "ablation": ("ablation", HELD_OUT_EPISODES),
@@ -91,6 +101,7 @@ STAGES = (
     "train-more",
     "gate",
     "ricl",
+    "calibrate",
     "keep",
     "in-context",
     "finetune",
@@ -216,7 +227,7 @@ def stage_figures() -> None:
 def run_stage(stage: str) -> None:
     if stage in MASTERY_STAGES:
         mastery.main(mastery_args(stage))
-        if MASTERY_STAGES[stage][0] in ("train", "ricl"):
+        if MASTERY_STAGES[stage][0] in ("train", "ricl", "calibrate"):
             stage_keep()  # a network is kept the moment it is trained
     elif stage == "keep":
         stage_keep()

@@ -598,6 +598,8 @@ def calibrate(
     lowest teacher-forced error on a seeded sample of the steps of DEMOS as queries, scored
     on the head it serves (tokens: NLL per token; chunk: L1 to the true chunk), and append
     the scores to its training record; the weights are untouched. One lambda given: set it."""
+    if not lambdas or min(lambdas) <= 0:
+        raise ValueError(f"serving lambdas must be positive, got {list(lambdas)}")
     ckpt = load_checkpoint(checkpoint)
     if not (ckpt.config.num_neighbours and ckpt.config.interpolation):
         raise ValueError(f"{checkpoint} has no interpolation layer to calibrate")

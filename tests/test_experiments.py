@@ -31,12 +31,12 @@ def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
     assert reproduce.main(["--stages", *stages]) == 0
     # each network is kept the moment it is trained
     assert [c[c.index("--stages") + 1] for c in calls] == [
-        "demos", "train", "keep", "train", "keep", "evaluate", "ricl", "keep", "in-context",
-        "finetune", "ablation", "no-loss",
+        "demos", "train", "keep", "train", "keep", "evaluate", "ricl", "keep", "calibrate",
+        "keep", "in-context", "finetune", "ablation", "no-loss",
     ]  # fmt: skip
     calls = [c for c in calls if c[-1] != "keep"]
     names = [c[c.index("--name") + 1] for c in calls]
-    assert names == ["s", "s", *["t"] * 7]  # the first pass, then the base trained on
+    assert names == ["s", "s", *["t"] * 8]  # the first pass, then the base trained on
     for argv in calls[2:]:  # on the first pass's demos and weights, its front end kept
         assert argv[argv.index("--continue-from") + 1] == "s"
         assert "--front-end-steps" not in argv
@@ -52,6 +52,7 @@ def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
                         "ablation": "20", "no-loss": "10"}  # fmt: skip
     (in_context,) = [c for c in calls if c[c.index("--stages") + 1] == "in-context"]
     assert in_context[in_context.index("--video") + 1] == "gif"  # the figures' rollouts
+    assert set(reproduce.CALIBRATION_TASKS) <= set(reproduce.priming())  # lambda: priming data
 
 
 def test_reproduce_reads_masterys_layout_for_its_figures_and_ships_its_ricl_run() -> None:
@@ -344,6 +345,42 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     commands.clear()
     mastery.main([*args, "--stages", "ricl", "--retrieval-camera", "wrist"])
     assert commands[0][commands[0].index("--encoder") + 1] == wrist
+
+
+def test_mastery_calibrates_lambda_on_fresh_demos_of_trained_tasks_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    finished: set[str] = set()
+    mastery, commands = mastery_without_runs(tmp_path, monkeypatch, finished)
+    trained_on = reproduce.priming()[:3]
+    args = ["--name", "x", "--tasks", *trained_on, "--ricl-lambda", "1", "--stages", "calibrate"]
+    with pytest.raises(SystemExit, match="not a finished training run"):
+        mastery.main(args)
+    finished.add("ricl-x-lam1")
+    with pytest.raises(SystemExit, match="--calibration-tasks"):
+        mastery.main(args)
+    with pytest.raises(SystemExit, match="not among --tasks"):
+        mastery.main([*args, "--calibration-tasks", reproduce.priming()[5]])
+    ricl = tmp_path / "ckpts" / "ricl-x-lam1"
+    ricl.mkdir(parents=True)
+    (ricl / "config.json").write_text(json.dumps({"training": {}}))
+    collected(tmp_path / "demos" / "x-calibrate", trained_on[:1], 4)  # one already there
+    mastery.main([*args, "--calibration-tasks", *trained_on[:2], "--context-demos", "4"])
+    collect, calibrate = commands
+    assert collect[collect.index("--task") + 1] == trained_on[1]  # only the missing one
+    assert collect[collect.index("--seed") + 1] == str(mastery.CALIBRATION_SEED)
+    assert mastery.CALIBRATION_SEED not in (0, 1, 2, 3)  # the demos' and evaluations' seeds
+    assert collect[collect.index("--noise") + 1] == "0"
+    assert calibrate[2:5] == ["model.train", "calibrate", str(ricl)]
+    assert calibrate[calibrate.index("--demos") + 1] == str(tmp_path / "demos" / "x-calibrate")
+    lambdas = calibrate[calibrate.index("--lambdas") + 1 : calibrate.index("--cache-dir")]
+    assert lambdas == list(mastery.CALIBRATION_LAMBDAS) and "1" in lambdas
+    calibration = {"demos_dir": str(tmp_path / "demos" / "x-calibrate")}
+    (ricl / "config.json").write_text(json.dumps({"training": {"calibrations": [calibration]}}))
+    collected(tmp_path / "demos" / "x-calibrate", trained_on[1:2], 4)
+    commands.clear()
+    mastery.main([*args, "--calibration-tasks", *trained_on[:2], "--context-demos", "4"])
+    assert commands == []  # calibrated on these demos already
 
 
 def test_mastery_no_loss_fills_each_buffer_with_another_trained_tasks_demos(
