@@ -76,6 +76,34 @@ def plot_aggregate(results: evaluate.Results, path: Path) -> None:
     plt.close(fig)
 
 
+def latest_calibration(checkpoint: Path) -> dict | None:
+    """The last ``model.train calibrate`` record in CHECKPOINT's config, if any."""
+    config = json.loads((checkpoint / "config.json").read_text())
+    calibrations = config.get("training", {}).get("calibrations", [])
+    return calibrations[-1] if calibrations else None
+
+
+def plot_calibration(record: dict, path: Path) -> None:
+    """The calibration's error of the interpolated output against lambda, the chosen one
+    marked: how much the serving lambda matters, and which side of it is worse."""
+    (key,) = [k for k in record if k.endswith("_by_lambda")]
+    lambdas, errors = zip(*sorted((float(k), v) for k, v in record[key].items()), strict=True)
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    ax.plot(lambdas, errors, "o-", color="#08519c")
+    chosen = record["serve_lambda"]
+    ax.axvline(chosen, color="#999999", linestyle="--", label=f"served lambda = {chosen:g}")
+    ax.set_xscale("log")
+    ax.set_xlabel("lambda (w = exp(-lambda d / d_max))")
+    ax.set_ylabel(key.removesuffix("_by_lambda").replace("_", " "))
+    ax.set_title(
+        f"{record['head']} head, {record['queries']} queries from {Path(record['demos_dir']).name}"
+    )
+    ax.legend(frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
 MAIN_DEMOS = 20  # the main run's buffers: the ablation's last point
 
 

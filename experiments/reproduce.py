@@ -222,6 +222,8 @@ def stage_figures() -> None:
         no_loss_tasks=tuple(priming()),
         serving={"serve_head": SERVED_HEAD, "schedule": "chunk"},
     )
+    if trained(ricl_checkpoint()) and (record := figures.latest_calibration(ricl_checkpoint())):
+        figures.plot_calibration(record, DOCS / "results" / "calibration.png")
 
 
 def run_stage(stage: str) -> None:

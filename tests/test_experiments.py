@@ -578,6 +578,21 @@ def test_figures_read_masterys_layout_into_the_issues_results_json(
     assert drawn == ["efficientnet-lite0@160/wrist"]
 
 
+def test_the_calibration_figure_reads_the_checkpoints_last_calibration(tmp_path: Path) -> None:
+    ckpt = tmp_path / "ricl"
+    ckpt.mkdir()
+    (ckpt / "config.json").write_text(json.dumps({"training": {}}))
+    assert figures.latest_calibration(ckpt) is None  # never calibrated: nothing to draw
+    old = {"head": "chunk", "chunk_l1_by_lambda": {"1.0": 0.2}, "serve_lambda": 1.0}
+    scores = {"0.5": 0.12, "1.0": 0.1, "10.0": 0.26}
+    last = {"demos_dir": "/w/demos/t-calibrate", "queries": 640, "head": "chunk",
+            "chunk_l1_by_lambda": scores, "serve_lambda": 1.0}  # fmt: skip
+    (ckpt / "config.json").write_text(json.dumps({"training": {"calibrations": [old, last]}}))
+    assert figures.latest_calibration(ckpt) == last
+    figures.plot_calibration(last, tmp_path / "calibration.png")
+    assert iio.imread(tmp_path / "calibration.png").shape[:2] == (480, 825)  # 5.5 x 3.2 in
+
+
 def test_keep_copies_the_finished_networks_into_the_repo_and_a_new_machine_restores_them(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
