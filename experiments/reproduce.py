@@ -31,7 +31,8 @@ Stages (experiments.mastery's, with RECIPE; each skips what is done, training re
   ablation    ricl-5demos, ricl-10demos (the in-context stage's RICL is the 20)
   no-loss     RICL on the priming tasks with another task's demos in each buffer, 10 episodes
   ship        the RICL-VLA -> checkpoints/ricl-default, serving the chunk head
-  figures     docs/results.json, docs/results/*.png, rollout gifs, tables.md
+  figures     docs/results.json, docs/results/*.png (calibration.png among them), rollout
+              gifs, tables.md
 
 Work files: experiments.workdir (RICL_WORK_DIR, default data/).
 """
