@@ -20,6 +20,7 @@ import imageio.v3 as iio
 import matplotlib
 import numpy as np
 
+from experiments.workdir import calibrations
 from sim_client import evaluate
 from sim_client import tasks as task_lib
 
@@ -78,9 +79,8 @@ def plot_aggregate(results: evaluate.Results, path: Path) -> None:
 
 def latest_calibration(checkpoint: Path) -> dict | None:
     """The last ``model.train calibrate`` record in CHECKPOINT's config, if any."""
-    config = json.loads((checkpoint / "config.json").read_text())
-    calibrations = config.get("training", {}).get("calibrations", [])
-    return calibrations[-1] if calibrations else None
+    records = calibrations(checkpoint)
+    return records[-1] if records else None
 
 
 def plot_calibration(record: dict, path: Path) -> None:

@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import shutil
 from collections.abc import Iterator
@@ -73,6 +72,7 @@ from experiments.workdir import (
     EVAL,
     PYTHON,
     SERVERS,
+    calibrations,
     complete_demo_dir,
     resume_flag,
     run,
@@ -220,12 +220,6 @@ def calibration_demos(a: argparse.Namespace) -> Path:
     return demos
 
 
-def calibrated_on(ckpt: Path) -> list[str]:
-    """The demo folders CKPT's serving lambda was calibrated on, oldest first."""
-    config = json.loads((ckpt / "config.json").read_text())
-    return [c["demos_dir"] for c in config.get("training", {}).get("calibrations", [])]
-
-
 def stage_calibrate(a: argparse.Namespace) -> None:
     ricl = checkpoint(ricl_name(a), "ricl")
     if not trained(ricl):
@@ -233,7 +227,7 @@ def stage_calibrate(a: argparse.Namespace) -> None:
     if not a.calibration_tasks:
         raise SystemExit("the calibrate stage needs --calibration-tasks TASK ... (priming tasks)")
     demos = calibration_demos(a)
-    if str(demos) in calibrated_on(ricl):
+    if str(demos) in [record["demos_dir"] for record in calibrations(ricl)]:
         return
     run([PYTHON, "-m", "model.train", "calibrate", str(ricl), "--demos", str(demos),
          "--queries", str(CALIBRATION_QUERIES), "--lambdas", *CALIBRATION_LAMBDAS,

@@ -231,7 +231,7 @@ def run_stage(stage: str) -> None:
     if stage in MASTERY_STAGES:
         mastery.main(mastery_args(stage))
         if MASTERY_STAGES[stage][0] in ("train", "ricl", "calibrate"):
-            stage_keep()  # a network is kept the moment it is trained
+            stage_keep()  # a network is kept the moment it is trained or calibrated
     elif stage == "keep":
         stage_keep()
     elif stage == "ship":

@@ -121,6 +121,12 @@ def trained(ckpt: Path) -> bool:
     return training.get("step") is not None and training.get("step") == training.get("total_steps")
 
 
+def calibrations(ckpt: Path) -> list[dict]:
+    """CKPT's ``model.train calibrate`` records, oldest first (none: not calibrated)."""
+    config = checkpoint_config(ckpt) or {}
+    return config.get("training", {}).get("calibrations", [])
+
+
 def resume_flag(out: Path) -> list[str]:
     """--resume when an interrupted run left something to go on from: its optimiser state
     (model.train's OUT.train/) or a checkpoint in OUT, such as the one saved once the front
