@@ -127,12 +127,15 @@ def checkpoint(name: str, kind: str = "base") -> Path:
 
 def ricl_name(a: argparse.Namespace) -> str:
     """NAME for RICL's lambda (10) and retrieval camera (top); NAME-lamL, NAME-wrist,
-    NAME-lamL-wrist otherwise: the RICL checkpoint's and the evaluations' name."""
+    NAME-lamL-wrist otherwise, then -res for a residual chunk head: the RICL checkpoint's
+    and the evaluations' name."""
     parts = [a.name]
     if a.ricl_lambda != RICL_LAMBDA:
         parts.append(f"lam{a.ricl_lambda:g}")
     if a.retrieval_camera != RETRIEVAL_CAMERA:
         parts.append(a.retrieval_camera)
+    if getattr(a, "ricl_residual", False):
+        parts.append("res")
     return "-".join(parts)
 
 
@@ -200,6 +203,7 @@ def stage_ricl(a: argparse.Namespace) -> None:
          "--encoder", retrieval_encoder(a), "--cache-dir", str(CACHE), "--out", str(out),
          "--epochs", str(a.ricl_epochs), "--lr", "3e-4", "--warmup", "200", *RICL_AUGMENT,
          "--interpolation-lambda", str(a.ricl_lambda),
+         *(["--chunk-residual"] if a.ricl_residual else []),
          "--checkpoint-every", "250", "--threads", str(a.threads), "--heads", a.heads,
          *(["--freeze-front-end"] if a.freeze_front_end else []),
          *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
@@ -427,6 +431,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ricl-lambda", type=float, default=RICL_LAMBDA,
                    help="the interpolation layer's lambda, trained and served (not 10: "
                         "checkpoint ricl-NAME-lamL, evaluations *-NAME-lamL)")  # fmt: skip
+    p.add_argument("--ricl-residual", action="store_true",
+                   help="the ricl stage's chunk head regresses a correction to the "
+                        "nearest neighbour's chunk, from zero (ricl-NAME-...-res)")  # fmt: skip
     p.add_argument("--retrieval-camera", choices=("top", "wrist"), default=RETRIEVAL_CAMERA,
                    help="the camera RICL and retrieve-and-play retrieve by (RICL's: top; "
                         "another: ricl-NAME-CAMERA and evaluations *-NAME-CAMERA)")  # fmt: skip

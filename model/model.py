@@ -68,6 +68,9 @@ class RiclConfig:
     mlp_ratio: int = 4
     interpolation: bool = True  # RICL's action interpolation layer (off: ablation, base VLA)
     interpolation_lambda: float = 10.0
+    # The chunk head regresses a correction added to the nearest neighbour's chunk, so a
+    # network that has learned nothing replays the neighbour (needs num_neighbours > 0)
+    chunk_residual: bool = False
     aux_dim: int = 5  # the training-only aux head's output (where the task's object is)
     aux_slots: int = 12  # scene-item slots the per-camera aux heads locate (training only)
 
@@ -183,6 +186,8 @@ class Block(nn.Module):
 class RiclTransformer(nn.Module):
     def __init__(self, config: RiclConfig) -> None:
         super().__init__()
+        if config.chunk_residual and not config.num_neighbours:
+            raise ValueError("chunk_residual adds the nearest neighbour's chunk: needs neighbours")
         self.config = config
         d = config.d_model
         self.front_end = VisualFrontEnd(config.cameras, config.conv_width, config.keypoints)
@@ -224,6 +229,13 @@ class RiclTransformer(nn.Module):
         for name, p in self.named_parameters():
             if name.endswith("proj.weight") and "blocks" in name:  # residual projections
                 nn.init.normal_(p, std=0.02 / math.sqrt(2 * config.n_layers))
+
+    def zero_chunk_correction(self) -> None:
+        """A residual head's last layer to zero: the network then outputs the neighbour's
+        chunk, retrieve-and-play, and training learns the corrections from there."""
+        last = self.chunk_head[-1]
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -308,10 +320,14 @@ class RiclTransformer(nn.Module):
     def logits_of(self, hidden: torch.Tensor) -> torch.Tensor:
         return self.head(hidden) + self.never_predicted
 
-    def chunk_of(self, bos_hidden: torch.Tensor) -> torch.Tensor:
-        """(B, d) hidden state at BOS -> (B, horizon, action_dim) normalised chunk."""
+    def chunk_of(self, bos_hidden: torch.Tensor, ctx: Context) -> torch.Tensor:
+        """(B, d) hidden state at BOS -> (B, horizon, action_dim) normalised chunk: the
+        head's output, plus the nearest neighbour's chunk for a residual head."""
         cfg = self.config
-        return self.chunk_head(bos_hidden).float().view(-1, cfg.horizon, cfg.action_dim)
+        chunk = self.chunk_head(bos_hidden).float().view(-1, cfg.horizon, cfg.action_dim)
+        if cfg.chunk_residual:
+            chunk = chunk + ctx.neighbour_chunks[:, 0].float()
+        return chunk
 
     def forward(self, ctx: Context) -> tuple[torch.Tensor, torch.Tensor]:
         """Token logits (B, Lq, vocab) for the query's next tokens, and the regressed chunk."""
@@ -327,7 +343,7 @@ class RiclTransformer(nn.Module):
         x, features = self._embed(ctx)
         hidden = self._run(x, self.attention_mask(query_len, x.device))[:, -query_len:]
         bos = hidden[:, 0]
-        logits, chunk = self.logits_of(hidden).float(), self.chunk_of(bos)
+        logits, chunk = self.logits_of(hidden).float(), self.chunk_of(bos, ctx)
         return logits, chunk, self.aux_head(bos).float(), self.locate_items(features)
 
     def locate_items(self, features: torch.Tensor) -> torch.Tensor:
@@ -340,7 +356,7 @@ class RiclTransformer(nn.Module):
     def predict_chunk(self, ctx: Context) -> torch.Tensor:
         """The chunk head alone: one pass over the context with just BOS as the query's actions."""
         x = self.embed(ctx)
-        return self.chunk_of(self._run(x, self.attention_mask(1, x.device))[:, -1])
+        return self.chunk_of(self._run(x, self.attention_mask(1, x.device))[:, -1], ctx)
 
     @torch.no_grad()
     def generate(

@@ -416,6 +416,8 @@ def _new_checkpoint(
     if source is not None:
         copied = transfer_weights(source.model, model)
         print(f"initialised {len(copied)} tensors from {source.path}")
+    if config.chunk_residual and not (source is not None and source.config.chunk_residual):
+        model.zero_chunk_correction()  # a base's head regresses whole chunks, not corrections
     meta = CheckpointMeta(
         d_max=d_max,
         encoder_id=encoder.encoder_id,

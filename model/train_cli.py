@@ -136,6 +136,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--base", action="store_true", help="the base VLA: no retrieved groups")
     p.add_argument("--init-from", type=Path, help="start from this checkpoint's weights")
     p.add_argument("--no-interpolation", action="store_true", help="ablate the layer")
+    p.add_argument("--chunk-residual", action="store_true",
+                   help="the chunk head regresses a correction to the nearest "
+                        "neighbour's chunk")  # fmt: skip
     p.add_argument("--interpolation-lambda", type=float, default=10.0,
                    help="w = exp(-lambda d / d_max) in training; serving uses it too")  # fmt: skip
     p.add_argument("--encoder", default="efficientnet-lite0@160", help="retrieval encoder spec")
@@ -229,10 +232,13 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps({"demos": len(demos), "steps": sum(d.length for d in demos)}))
         return
     if args.command == "prime":
+        if args.base and args.chunk_residual:
+            raise SystemExit("--chunk-residual corrects a retrieved chunk: the --base VLA has none")
         config = RiclConfig(
             num_neighbours=0 if args.base else args.num_neighbours,
             interpolation=not (args.base or args.no_interpolation),
             interpolation_lambda=args.interpolation_lambda,
+            chunk_residual=args.chunk_residual,
             prompt_encoder=args.prompt_encoder,
             image_size=args.image_size,
             d_model=args.d_model,

@@ -258,3 +258,38 @@ def test_a_base_network_primes_a_ricl_one() -> None:
     assert "front_end.encoders.0.body.0.weight" in copied and "blocks.1.mlp.0.weight" in copied
     torch.testing.assert_close(ricl.blocks[0].attn.qkv.weight, base.blocks[0].attn.qkv.weight)
     torch.testing.assert_close(ricl.group_emb.weight[-1], base.group_emb.weight[0])
+
+
+RESIDUAL = RiclConfig(**{**CONFIG.__dict__, "chunk_residual": True})
+
+
+def test_a_residual_chunk_head_adds_its_correction_to_the_nearest_neighbours_chunk() -> None:
+    torch.manual_seed(0)
+    residual = RiclTransformer(RESIDUAL)
+    plain = RiclTransformer(CONFIG)
+    plain.load_state_dict(residual.state_dict())
+    batch = just_bos(random_batch(np.random.default_rng(8), [1, 1]))
+    with torch.no_grad():
+        corrected = residual.predict_chunk(batch.context)
+        _, from_forward = residual(batch.context)
+        correction = plain.predict_chunk(batch.context)
+    nearest = batch.context.neighbour_chunks[:, 0]
+    torch.testing.assert_close(corrected, correction + nearest)
+    torch.testing.assert_close(from_forward, corrected)
+    assert correction.abs().max() > 0  # a random head's correction is not zero
+
+
+def test_a_zeroed_residual_head_replays_the_nearest_neighbour_whatever_else_it_reads() -> None:
+    torch.manual_seed(0)
+    residual = RiclTransformer(RESIDUAL)
+    residual.zero_chunk_correction()
+    batch = just_bos(random_batch(np.random.default_rng(9), [1, 1]))
+    batch.context.neighbour_features += 3.0
+    with torch.no_grad():
+        chunk = residual.predict_chunk(batch.context)
+    torch.testing.assert_close(chunk, batch.context.neighbour_chunks[:, 0].float())
+
+
+def test_a_residual_head_needs_retrieved_neighbours() -> None:
+    with pytest.raises(ValueError, match="needs neighbours"):
+        RiclTransformer(RiclConfig(**{**RESIDUAL.__dict__, "num_neighbours": 0}))

@@ -852,3 +852,25 @@ def test_context_use_scores_the_lambda_sweep_from_one_forward_pass(
         result["ricl, no interp."]["chunk_l1"], rel=1e-4
     )
     assert result["ricl, lambda=0"]["chunk_l1"] != pytest.approx(result["ricl"]["chunk_l1"])
+
+
+def test_a_residual_ricl_primed_from_a_base_starts_as_retrieve_and_play(
+    demos_dir: Path, tmp_path: Path
+) -> None:
+    base_config = RiclConfig(**{**TINY.__dict__, "num_neighbours": 0, "interpolation": False})
+    quick(tmp_path / "base", demos_dir, tmp_path / "cache", steps=2, config=base_config)
+    residual = RiclConfig(**{**TINY.__dict__, "chunk_residual": True})
+    start = quick(tmp_path / "start", demos_dir, tmp_path / "cache", steps=0, config=residual,
+                  init_from=tmp_path / "base", heads="chunk")  # fmt: skip
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    predictor = Predictor(start, head="chunk")  # 0 steps: the network as initialised
+    queries, neighbours = _queries(demos, predictor)
+    actions = start.norm.actions
+    for result, near in zip(predictor.predict(queries, neighbours), neighbours, strict=True):
+        replayed = actions.unnormalize(np.clip(actions.normalize(near[0].actions), -1.0, 1.0))
+        np.testing.assert_allclose(result.actions, replayed, atol=1e-5)
+    assert start.config.chunk_residual
+    trained = quick(tmp_path / "trained", demos_dir, tmp_path / "cache", steps=4,
+                    config=residual, init_from=tmp_path / "base", heads="chunk")  # fmt: skip
+    assert load_checkpoint(tmp_path / "trained").config.chunk_residual
+    assert trained.model.chunk_head[-1].weight.abs().max() > 0  # it learned a correction
