@@ -27,7 +27,7 @@ import torch
 from model.batch import hide_joints, pad_tokens
 from model.checkpoint import Checkpoint, checkpoint_id, load_checkpoint
 from model.decoding import ActionGrammar, copy_table
-from model.interpolation import interpolation_weight
+from model.interpolation import interpolated_chunk, interpolation_weight
 from model.model import Context
 from model.text import prompt_inputs
 from model.vision import prepare_images
@@ -241,18 +241,18 @@ class Predictor:
     def _predict_chunks(
         self, context: Context, weights: np.ndarray, nearest: list[float | None]
     ) -> list[Prediction]:
-        network = self.model.predict_chunk(context).numpy()
+        network = self.model.predict_chunk(context)
+        differs: list[float | None] = [None] * len(network)
+        served = network
+        if self.config.num_neighbours:
+            neighbour = context.neighbour_chunks[:, 0].float()
+            differs = (network - neighbour).abs().mean(dim=(1, 2)).tolist()
+            served = interpolated_chunk(network, neighbour, torch.from_numpy(weights))
         results = []
-        for i, chunk in enumerate(network):
-            differs = None
-            if self.config.num_neighbours:
-                neighbour = context.neighbour_chunks[i, 0].numpy()
-                differs = float(np.abs(chunk - neighbour).mean())
-                chunk = weights[i] * neighbour + (1 - weights[i]) * chunk
-            actions = self.ckpt.norm.actions.unnormalize(np.clip(chunk, -1.0, 1.0))
-            results.append(
-                Prediction(actions, "chunk", [], True, "", float(weights[i]), nearest[i], differs)
-            )
+        for i, chunk in enumerate(served.clamp(-1.0, 1.0).numpy()):
+            actions = self.ckpt.norm.actions.unnormalize(chunk)
+            w = float(weights[i])
+            results.append(Prediction(actions, "chunk", [], True, "", w, nearest[i], differs[i]))
         return results
 
     def _predict_tokens(

@@ -874,3 +874,24 @@ def test_a_residual_ricl_primed_from_a_base_starts_as_retrieve_and_play(
                     config=residual, init_from=tmp_path / "base", heads="chunk")  # fmt: skip
     assert load_checkpoint(tmp_path / "trained").config.chunk_residual
     assert trained.model.chunk_head[-1].weight.abs().max() > 0  # it learned a correction
+
+
+def test_the_served_chunk_is_the_interpolation_of_the_network_and_the_neighbour(
+    demos_dir: Path, tmp_path: Path
+) -> None:
+    ckpt = quick(tmp_path / "ricl", demos_dir, tmp_path / "cache", steps=2, heads="chunk")
+    predictor = Predictor(ckpt, head="chunk")
+    demos = load_demos(demos_dir, TinyEncoder(), SIDE, tmp_path / "cache")
+    queries, neighbours = _queries(demos, predictor)
+    for found in neighbours:  # _queries' nearest is at distance 0: w = 1 would mix nothing
+        found[0].distance = 0.3 * ckpt.meta.d_max
+    results = predictor.predict(queries, neighbours)
+    context, _ = predictor._context(queries, neighbours)
+    network = ckpt.model.predict_chunk(context).numpy()
+    for i, result in enumerate(results):
+        nearest = context.neighbour_chunks[i, 0].numpy()
+        w = result.interpolation_weight
+        mixed = np.clip(w * nearest + (1 - w) * network[i], -1.0, 1.0)
+        np.testing.assert_allclose(result.actions, ckpt.norm.actions.unnormalize(mixed), atol=1e-6)
+        assert result.differs_from_neighbour == pytest.approx(np.abs(network[i] - nearest).mean())
+        assert 0.0 < w < 1.0
