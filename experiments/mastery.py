@@ -134,7 +134,7 @@ def ricl_name(a: argparse.Namespace) -> str:
         parts.append(f"lam{a.ricl_lambda:g}")
     if a.retrieval_camera != RETRIEVAL_CAMERA:
         parts.append(a.retrieval_camera)
-    if getattr(a, "ricl_residual", False):
+    if a.ricl_residual:
         parts.append("res")
     return "-".join(parts)
 

@@ -132,7 +132,7 @@ def recipe(stage: str) -> list[str]:
 def ricl_name() -> str:
     """The RICL run's name in mastery's layout (NAME-lamL-CAMERA)."""
     chosen = argparse.Namespace(
-        name=NAME, ricl_lambda=RICL_LAMBDA, retrieval_camera=RETRIEVAL_CAMERA
+        name=NAME, ricl_lambda=RICL_LAMBDA, retrieval_camera=RETRIEVAL_CAMERA, ricl_residual=False
     )
     return mastery.ricl_name(chosen)
 

@@ -417,7 +417,7 @@ def _new_checkpoint(
         copied = transfer_weights(source.model, model)
         print(f"initialised {len(copied)} tensors from {source.path}")
     if config.chunk_residual and not (source is not None and source.config.chunk_residual):
-        model.zero_chunk_correction()  # a base's head regresses whole chunks, not corrections
+        model.zero_chunk_correction()  # start at replay: a base's head regresses whole chunks
     meta = CheckpointMeta(
         d_max=d_max,
         encoder_id=encoder.encoder_id,

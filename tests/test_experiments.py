@@ -284,6 +284,12 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     mastery.main([*args, "--stages", "ricl", "--ricl-lambda", "1"])
     assert commands[0][commands[0].index("--interpolation-lambda") + 1] == "1.0"
     assert commands[0][commands[0].index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
+    assert "--chunk-residual" not in commands[0]
+    commands.clear()
+    mastery.main([*args, "--stages", "ricl", "--ricl-lambda", "1", "--ricl-residual"])
+    assert "--chunk-residual" in commands[0]
+    out = commands[0][commands[0].index("--out") + 1]
+    assert out == str(tmp_path / "ckpts" / "ricl-x-lam1-res")  # beside the plain run, not over it
     commands.clear()
     with pytest.raises(SystemExit, match="not unseen"):
         mastery.main([*args, "--stages", "in-context", "--unseen", trained_on[0]])
