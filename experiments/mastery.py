@@ -90,6 +90,8 @@ STAGES = ("demos", "train", "evaluate", "ricl", "calibrate", "in-context", "fine
 HEADS = ("tokens", "chunk")
 # RICL priming of the base: the paper's wrong-prompt and unrelated-neighbour contexts
 RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
+# the relative chunk head alone (a 1M-parameter MLP): bigger batches, a higher rate
+RELATIVE_HEAD_TRAINING = ("--batch-size", "256", "--lr", "1e-3", "--warmup", "100")
 FINETUNE_TRAINING = ("--epochs", "20", "--lr", "1e-4", "--warmup", "50")
 ABLATION_DEMOS = (5, 10)  # and the in-context stage's --context-demos
 IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
@@ -127,8 +129,8 @@ def checkpoint(name: str, kind: str = "base") -> Path:
 
 def ricl_name(a: argparse.Namespace) -> str:
     """NAME for RICL's lambda (10) and retrieval camera (top); NAME-lamL, NAME-wrist,
-    NAME-lamL-wrist otherwise, then -res for a residual chunk head: the RICL checkpoint's
-    and the evaluations' name."""
+    NAME-lamL-wrist otherwise, then -res for a residual chunk head and -rel for a relative
+    one: the RICL checkpoint's and the evaluations' name."""
     parts = [a.name]
     if a.ricl_lambda != RICL_LAMBDA:
         parts.append(f"lam{a.ricl_lambda:g}")
@@ -136,6 +138,8 @@ def ricl_name(a: argparse.Namespace) -> str:
         parts.append(a.retrieval_camera)
     if a.ricl_residual:
         parts.append("res")
+    if a.ricl_chunk_head == "relative":
+        parts.append("rel")
     return "-".join(parts)
 
 
@@ -193,6 +197,9 @@ def stage_evaluate(a: argparse.Namespace) -> None:
 
 
 def stage_ricl(a: argparse.Namespace) -> None:
+    if a.ricl_chunk_head == "relative":
+        stage_relative_head(a)
+        return
     base, out = checkpoint(a.name), checkpoint(ricl_name(a), "ricl")
     if not trained(base):
         raise SystemExit(f"{base} is not a finished training run; run the train stage")
@@ -205,6 +212,29 @@ def stage_ricl(a: argparse.Namespace) -> None:
          "--interpolation-lambda", str(a.ricl_lambda),
          *(["--chunk-residual"] if a.ricl_residual else []),
          "--checkpoint-every", "250", "--threads", str(a.threads), "--heads", a.heads,
+         *(["--freeze-front-end"] if a.freeze_front_end else []),
+         *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
+        f"train-ricl-{ricl_name(a)}")  # fmt: skip
+
+
+def stage_relative_head(a: argparse.Namespace) -> None:
+    """A relative chunk head trained alone on the priming demos, onto the RICL-VLA of the
+    same recipe (ricl-NAME-..., its transformer and token head kept as they are). No
+    wrong-prompt or unrelated-neighbour contexts: the head reads no prompt, and it learns
+    to adapt a neighbour, which an unrelated one does not show."""
+    plain = argparse.Namespace(**{**vars(a), "ricl_chunk_head": "hidden"})
+    source, out = checkpoint(ricl_name(plain), "ricl"), checkpoint(ricl_name(a), "ricl")
+    if not trained(source):
+        raise SystemExit(f"{source} is not a finished RICL run; run the ricl stage without "
+                         "--ricl-chunk-head first")  # fmt: skip
+    if trained(out):
+        return
+    folders = [str(demo_set.folder) for demo_set in sets(a)]
+    run([PYTHON, "-m", "model.train", "prime", "--demos", *folders, "--init-from", str(source),
+         "--encoder", retrieval_encoder(a), "--cache-dir", str(CACHE), "--out", str(out),
+         "--epochs", str(a.ricl_epochs), *RELATIVE_HEAD_TRAINING,
+         "--interpolation-lambda", str(a.ricl_lambda), "--chunk-head", "relative",
+         "--checkpoint-every", "250", "--threads", str(a.threads), "--heads", "chunk",
          *(["--freeze-front-end"] if a.freeze_front_end else []),
          *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
         f"train-ricl-{ricl_name(a)}")  # fmt: skip
@@ -434,6 +464,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ricl-residual", action="store_true",
                    help="the ricl stage's chunk head regresses a correction to the "
                         "nearest neighbour's chunk, from zero (ricl-NAME-...-res)")  # fmt: skip
+    p.add_argument("--ricl-chunk-head", choices=("hidden", "relative"), default="hidden",
+                   help="relative: the ricl stage trains a relative chunk head alone onto "
+                        "the same recipe's RICL-VLA (ricl-NAME-...-rel)")  # fmt: skip
     p.add_argument("--retrieval-camera", choices=("top", "wrist"), default=RETRIEVAL_CAMERA,
                    help="the camera RICL and retrieve-and-play retrieve by (RICL's: top; "
                         "another: ricl-NAME-CAMERA and evaluations *-NAME-CAMERA)")  # fmt: skip

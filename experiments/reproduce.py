@@ -132,7 +132,11 @@ def recipe(stage: str) -> list[str]:
 def ricl_name() -> str:
     """The RICL run's name in mastery's layout (NAME-lamL-CAMERA)."""
     chosen = argparse.Namespace(
-        name=NAME, ricl_lambda=RICL_LAMBDA, retrieval_camera=RETRIEVAL_CAMERA, ricl_residual=False
+        name=NAME,
+        ricl_lambda=RICL_LAMBDA,
+        retrieval_camera=RETRIEVAL_CAMERA,
+        ricl_residual=False,
+        ricl_chunk_head="hidden",
     )
     return mastery.ricl_name(chosen)
 

@@ -37,6 +37,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from model.interpolation import interpolated_probs
+from model.relative import RelativeChunkHead
 from model.vision import VisualFrontEnd
 
 if TYPE_CHECKING:
@@ -45,6 +46,7 @@ if TYPE_CHECKING:
 PREFIX_SLOTS = 5  # 3 cameras, prompt, state
 CHUNK_SLOT = PREFIX_SLOTS  # a neighbour's action chunk
 BOS_SLOT = PREFIX_SLOTS + 1  # the query's BOS; its action tokens follow
+CHUNK_HEADS = ("hidden", "relative")
 
 
 @dataclass
@@ -71,6 +73,10 @@ class RiclConfig:
     # The chunk head regresses a correction added to the nearest neighbour's chunk, so a
     # network that has learned nothing replays the neighbour (needs num_neighbours > 0)
     chunk_residual: bool = False
+    # "hidden": the chunk head reads BOS's hidden state; "relative": model.relative's head
+    # reads only the neighbours and how the query differs from them (needs neighbours)
+    chunk_head: str = "hidden"
+    relative_camera: int = 2  # the camera whose features the relative head compares (wrist)
     aux_dim: int = 5  # the training-only aux head's output (where the task's object is)
     aux_slots: int = 12  # scene-item slots the per-camera aux heads locate (training only)
 
@@ -188,6 +194,12 @@ class RiclTransformer(nn.Module):
         super().__init__()
         if config.chunk_residual and not config.num_neighbours:
             raise ValueError("chunk_residual adds the nearest neighbour's chunk: needs neighbours")
+        if config.chunk_head not in CHUNK_HEADS:
+            raise ValueError(f"chunk_head must be one of {CHUNK_HEADS}, got {config.chunk_head!r}")
+        if config.chunk_head == "relative" and not config.num_neighbours:
+            raise ValueError(
+                "the relative chunk head compares the query with neighbours: needs some"
+            )
         self.config = config
         d = config.d_model
         self.front_end = VisualFrontEnd(config.cameras, config.conv_width, config.keypoints)
@@ -222,6 +234,17 @@ class RiclTransformer(nn.Module):
         self.slot_heads = nn.ModuleList(
             nn.Linear(config.feature_dim, 3 * config.aux_slots) for _ in range(config.cameras)
         )
+        self.relative_head = (
+            RelativeChunkHead(
+                config.num_neighbours,
+                config.horizon,
+                config.action_dim,
+                config.state_dim,
+                config.feature_dim,
+            )
+            if config.chunk_head == "relative"
+            else None
+        )
         never = torch.zeros(config.vocab_size)
         never[[config.pad_id, config.bos_id]] = float("-inf")
         self.register_buffer("never_predicted", never, persistent=False)
@@ -229,6 +252,8 @@ class RiclTransformer(nn.Module):
         for name, p in self.named_parameters():
             if name.endswith("proj.weight") and "blocks" in name:  # residual projections
                 nn.init.normal_(p, std=0.02 / math.sqrt(2 * config.n_layers))
+        if self.relative_head is not None:
+            self.relative_head.start_at_neighbour()
 
     def zero_chunk_correction(self) -> None:
         """A residual head's last layer to zero: the network then outputs the neighbour's
@@ -283,10 +308,7 @@ class RiclTransformer(nn.Module):
                 f"action sequence of {query_len} tokens; max_action_tokens is "
                 f"{cfg.max_action_tokens}"
             )
-        if ctx.query_features is None:
-            query_features = self.front_end(ctx.query_images)[:, None]
-        else:
-            query_features = ctx.query_features.float()[:, None]
+        query_features = self.query_features(ctx)[:, None]
         features = torch.cat([ctx.neighbour_features.to(query_features.dtype), query_features], 1)
         prefix = self._prefix(features, ctx.prompts, ctx.states)  # (B, K + 1, 5, d)
         batch = prefix.shape[0]
@@ -320,10 +342,15 @@ class RiclTransformer(nn.Module):
     def logits_of(self, hidden: torch.Tensor) -> torch.Tensor:
         return self.head(hidden) + self.never_predicted
 
-    def chunk_of(self, bos_hidden: torch.Tensor, ctx: Context) -> torch.Tensor:
+    def chunk_of(
+        self, bos_hidden: torch.Tensor, ctx: Context, query_features: torch.Tensor
+    ) -> torch.Tensor:
         """(B, d) hidden state at BOS -> (B, horizon, action_dim) normalised chunk: the
-        head's output, plus the nearest neighbour's chunk for a residual head."""
+        head's output, plus the nearest neighbour's chunk for a residual head; a relative
+        head reads the context and the query's (B, cameras, F) features instead."""
         cfg = self.config
+        if self.relative_head is not None:
+            return self.relative_chunk(ctx, query_features)
         chunk = self.chunk_head(bos_hidden).float().view(-1, cfg.horizon, cfg.action_dim)
         if cfg.chunk_residual:
             chunk = chunk + ctx.neighbour_chunks[:, 0].float()
@@ -343,7 +370,7 @@ class RiclTransformer(nn.Module):
         x, features = self._embed(ctx)
         hidden = self._run(x, self.attention_mask(query_len, x.device))[:, -query_len:]
         bos = hidden[:, 0]
-        logits, chunk = self.logits_of(hidden).float(), self.chunk_of(bos, ctx)
+        logits, chunk = self.logits_of(hidden).float(), self.chunk_of(bos, ctx, features)
         return logits, chunk, self.aux_head(bos).float(), self.locate_items(features)
 
     def locate_items(self, features: torch.Tensor) -> torch.Tensor:
@@ -354,9 +381,29 @@ class RiclTransformer(nn.Module):
 
     @torch.no_grad()
     def predict_chunk(self, ctx: Context) -> torch.Tensor:
-        """The chunk head alone: one pass over the context with just BOS as the query's actions."""
-        x = self.embed(ctx)
-        return self.chunk_of(self._run(x, self.attention_mask(1, x.device))[:, -1], ctx)
+        """The chunk head alone: one pass over the context with just BOS as the query's
+        actions (a relative head needs no pass of the transformer)."""
+        if self.relative_head is not None:
+            return self.relative_chunk(ctx, self.query_features(ctx))
+        x, features = self._embed(ctx)
+        return self.chunk_of(self._run(x, self.attention_mask(1, x.device))[:, -1], ctx, features)
+
+    def query_features(self, ctx: Context) -> torch.Tensor:
+        """(B, cameras, feature_dim): the query's front-end features, given or computed."""
+        if ctx.query_features is None:
+            return self.front_end(ctx.query_images)
+        return ctx.query_features.float()
+
+    def relative_chunk(self, ctx: Context, query_features: torch.Tensor) -> torch.Tensor:
+        """The relative head's (B, horizon, action_dim) chunk (model.relative)."""
+        assert self.relative_head is not None, "this network's chunk head is not relative"
+        camera = self.config.relative_camera
+        query_state = ctx.states[:, -1:].float()
+        return self.relative_head(
+            ctx.neighbour_chunks,
+            query_state - ctx.states[:, :-1].float(),
+            query_features[:, None, camera] - ctx.neighbour_features[:, :, camera].float(),
+        )
 
     @torch.no_grad()
     def generate(

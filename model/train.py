@@ -112,6 +112,8 @@ def compute_loss(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Token NLL (interpolated when the model has the layer) + weighted chunk L1."""
     mc = model.config
+    if relative_head_only(model, cfg):
+        return _relative_loss(model, batch, d_max, cfg)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
         logits, chunk, aux, slots = model.forward_with_aux(batch.context)
     interpolate = mc.interpolation and mc.num_neighbours > 0
@@ -143,6 +145,26 @@ def compute_loss(
         parts["aux_cm"] = rms_cm(task_loss)
         parts["slots_cm"] = rms_cm(slots_loss)
     return loss, parts
+
+
+def relative_head_only(model: RiclTransformer, cfg: TrainConfig) -> bool:
+    """Whether a step trains the relative chunk head alone: its chunk needs no pass of the
+    transformer, so nothing else would get a gradient from the chunk loss."""
+    return model.relative_head is not None and cfg.heads == "chunk"
+
+
+def _relative_loss(
+    model: RiclTransformer, batch: Batch, d_max: float, cfg: TrainConfig
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """compute_loss for relative_head_only: the interpolated chunk's L1, as served."""
+    ctx = batch.context
+    chunk = model.relative_chunk(ctx, model.query_features(ctx))
+    weight = interpolation_weight_torch(batch.distance, d_max, model.config.interpolation_lambda)
+    if not model.config.interpolation:
+        weight = torch.zeros_like(weight)
+    mixed = interpolated_chunk(chunk, ctx.neighbour_chunks[:, 0], weight)
+    chunk_loss = (mixed - batch.target_chunks).abs().mean()
+    return cfg.chunk_loss_weight * chunk_loss, {"chunk_l1": float(chunk_loss.detach())}
 
 
 def slot_loss(
@@ -240,6 +262,9 @@ def train(
         data.cache_query_features(model, views, cfg.seed, progress, cache_dir)
         if model.config.num_neighbours:  # a fixed front end: the neighbours' never change
             data.features = data.query_features[:, 0].copy()  # type: ignore[index]
+    if relative_head_only(model, cfg):
+        model.requires_grad_(False)
+        model.relative_head.requires_grad_(True)  # type: ignore[union-attr]
     optimizer = torch.optim.AdamW(
         [p for p in model.parameters() if p.requires_grad],
         lr=cfg.lr, weight_decay=cfg.weight_decay, betas=(0.9, 0.95),

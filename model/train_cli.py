@@ -11,7 +11,7 @@ import torch
 
 from model.checkpoint import read_config
 from model.data import load_demos
-from model.model import RiclConfig
+from model.model import CHUNK_HEADS, RiclConfig
 from model.train import (
     DEFAULT_CACHE_DIR,
     HEADS,
@@ -139,6 +139,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-residual", action="store_true",
                    help="the chunk head regresses a correction to the nearest "
                         "neighbour's chunk")  # fmt: skip
+    p.add_argument("--chunk-head", choices=CHUNK_HEADS, default="hidden",
+                   help="relative: the chunk head reads only the neighbours and how the query "
+                        "differs from them (model.relative); with --heads chunk it trains "
+                        "alone")  # fmt: skip
     p.add_argument("--interpolation-lambda", type=float, default=10.0,
                    help="w = exp(-lambda d / d_max) in training; serving uses it too")  # fmt: skip
     p.add_argument("--encoder", default="efficientnet-lite0@160", help="retrieval encoder spec")
@@ -234,11 +238,15 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "prime":
         if args.base and args.chunk_residual:
             raise SystemExit("--chunk-residual corrects a retrieved chunk: the --base VLA has none")
+        if args.base and args.chunk_head == "relative":
+            raise SystemExit("--chunk-head relative compares the query with neighbours: the "
+                             "--base VLA retrieves none")  # fmt: skip
         config = RiclConfig(
             num_neighbours=0 if args.base else args.num_neighbours,
             interpolation=not (args.base or args.no_interpolation),
             interpolation_lambda=args.interpolation_lambda,
             chunk_residual=args.chunk_residual,
+            chunk_head=args.chunk_head,
             prompt_encoder=args.prompt_encoder,
             image_size=args.image_size,
             d_model=args.d_model,

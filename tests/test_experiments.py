@@ -291,6 +291,18 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     out = commands[0][commands[0].index("--out") + 1]
     assert out == str(tmp_path / "ckpts" / "ricl-x-lam1-res")  # beside the plain run, not over it
     commands.clear()
+    relative = [*args, "--stages", "ricl", "--ricl-lambda", "1", "--ricl-chunk-head", "relative"]
+    with pytest.raises(SystemExit, match="not a finished RICL run"):
+        mastery.main(relative)  # it trains onto the plain run, which is not finished
+    finished.add("ricl-x-lam1")
+    mastery.main(relative)
+    (head,) = commands
+    assert head[head.index("--init-from") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
+    assert head[head.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1-rel")
+    assert head[head.index("--chunk-head") + 1] == "relative"
+    assert head[head.index("--heads") + 1] == "chunk"  # the head alone
+    assert "--wrong-prompt" not in head and "--unrelated-neighbours" not in head
+    commands.clear()
     with pytest.raises(SystemExit, match="not unseen"):
         mastery.main([*args, "--stages", "in-context", "--unseen", trained_on[0]])
 

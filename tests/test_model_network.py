@@ -14,6 +14,7 @@ from model.interpolation import (
     interpolation_weight_torch,
 )
 from model.model import BOS_SLOT, RiclConfig, RiclTransformer
+from model.relative import NEAREST_BIAS
 from model.train import TrainConfig, compute_loss, transfer_weights
 from model.vision import SHIFT_PIXELS, SpatialSoftmax, random_shift, resize_frames
 
@@ -293,3 +294,50 @@ def test_a_zeroed_residual_head_replays_the_nearest_neighbour_whatever_else_it_r
 def test_a_residual_head_needs_retrieved_neighbours() -> None:
     with pytest.raises(ValueError, match="needs neighbours"):
         RiclTransformer(RiclConfig(**{**RESIDUAL.__dict__, "num_neighbours": 0}))
+
+
+RELATIVE = RiclConfig(**{**CONFIG.__dict__, "chunk_head": "relative"})
+
+
+def test_a_relative_head_starts_near_the_nearest_neighbours_chunk_and_forward_serves_it() -> None:
+    torch.manual_seed(0)
+    relative = RiclTransformer(RELATIVE).eval()
+    batch = just_bos(random_batch(np.random.default_rng(10), [1, 1]))
+    with torch.no_grad():
+        chunk = relative.predict_chunk(batch.context)
+        _, from_forward = relative(batch.context)
+    torch.testing.assert_close(from_forward, chunk)
+    chunks = batch.context.neighbour_chunks.float()
+    logits = torch.zeros(K)
+    logits[0] = NEAREST_BIAS
+    mix = logits.softmax(0)
+    expected = (mix[None, :, None, None] * chunks).sum(1)  # zero correction: the biased mix
+    torch.testing.assert_close(chunk, expected)
+
+
+def test_a_relative_head_reads_differences_not_the_prompt_or_the_scene_itself() -> None:
+    torch.manual_seed(0)
+    relative = RiclTransformer(RELATIVE).eval()
+    for p in relative.relative_head.out[-1].parameters():  # a trained head is not zero
+        torch.nn.init.normal_(p, std=0.5)
+    batch = just_bos(random_batch(np.random.default_rng(11), [1, 1]))
+    ctx = batch.context
+    ctx.query_features = relative.encode_images(ctx.query_images).detach()
+    with torch.no_grad():
+        before = relative.predict_chunk(ctx)
+        ctx.prompts = torch.randn_like(ctx.prompts)  # another task's words
+        ctx.states = ctx.states + 0.4  # every state moved alike
+        ctx.neighbour_features = ctx.neighbour_features + 2.0  # the scene shifted alike
+        ctx.query_features = ctx.query_features + 2.0
+        unchanged = relative.predict_chunk(ctx)
+        ctx.query_features[:, RELATIVE.relative_camera] += 1.0  # the query alone differs
+        changed = relative.predict_chunk(ctx)
+    torch.testing.assert_close(unchanged, before)
+    assert (changed - before).abs().max() > 1e-3
+
+
+def test_a_relative_head_needs_neighbours_and_a_known_head_name() -> None:
+    with pytest.raises(ValueError, match="compares the query with neighbours"):
+        RiclTransformer(RiclConfig(**{**RELATIVE.__dict__, "num_neighbours": 0}))
+    with pytest.raises(ValueError, match="chunk_head must be one of"):
+        RiclTransformer(RiclConfig(**{**CONFIG.__dict__, "chunk_head": "mystery"}))

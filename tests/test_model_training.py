@@ -895,3 +895,18 @@ def test_the_served_chunk_is_the_interpolation_of_the_network_and_the_neighbour(
         np.testing.assert_allclose(result.actions, ckpt.norm.actions.unnormalize(mixed), atol=1e-6)
         assert result.differs_from_neighbour == pytest.approx(np.abs(network[i] - nearest).mean())
         assert 0.0 < w < 1.0
+
+
+def test_a_relative_head_trains_alone_onto_a_ricl_vla(demos_dir: Path, tmp_path: Path) -> None:
+    quick(tmp_path / "ricl", demos_dir, tmp_path / "cache", steps=2)
+    relative = RiclConfig(**{**TINY.__dict__, "chunk_head": "relative"})
+    trained = quick(tmp_path / "rel", demos_dir, tmp_path / "cache", steps=4, config=relative,
+                    init_from=tmp_path / "ricl", heads="chunk")  # fmt: skip
+    assert load_checkpoint(tmp_path / "rel").config.chunk_head == "relative"
+    before, after = weights(tmp_path / "ricl"), weights(tmp_path / "rel")
+    learned = {name for name in after if name.startswith("relative_head.")}
+    assert learned and all(name not in before for name in learned)
+    for name, value in before.items():  # the transformer, token head and front end as they were
+        torch.testing.assert_close(after[name], value, msg=name)
+    assert trained.model.relative_head.out[-1].weight.abs().max() > 0  # it moved off replay
+    assert trained.meta.training["last_50"]["chunk_l1"] > 0
