@@ -11,9 +11,9 @@ Why no prompt, no absolute image and no hidden state of the transformer: a head 
 sees what the task is can learn each priming task's motion and ignore its neighbours.
 That is what the v3 networks did, and on tasks outside priming their own chunks were worse
 than replay. This one can only learn how a demo's actions change when the scene, seen
-from the hand, and the arm differ from the demo's. That holds across tasks. Measured
-teacher-forced: on priming tasks held out of its training it cuts replay's chunk L1 by
-~25 %, and on the suite's held-out tasks by ~15 % (docs/RESULTS.md, "v3v").
+from the hand, and the arm differ from the demo's, which is not specific to a task. It
+predicts held-out demos' chunks better than replay does, teacher-forced, but in closed loop
+it still succeeds less often than replay (docs/RESULTS.md, "A relative chunk head").
 """
 
 from __future__ import annotations
