@@ -117,11 +117,7 @@ def compute_loss(
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
         logits, chunk, aux, slots = model.forward_with_aux(batch.context)
     interpolate = mc.interpolation and mc.num_neighbours > 0
-    weight = (
-        interpolation_weight_torch(batch.distance, d_max, mc.interpolation_lambda)
-        if interpolate
-        else torch.zeros_like(batch.distance)
-    )
+    weight = layer_weight(model, batch, d_max)
     parts: dict[str, float] = {}
     loss = torch.zeros(())
     if cfg.heads in ("both", "tokens"):
@@ -133,9 +129,7 @@ def compute_loss(
         loss = loss + cfg.token_loss_weight * token_loss
         parts["token_nll"] = float(token_loss.detach())
     if cfg.heads in ("both", "chunk"):
-        nearest = batch.context.neighbour_chunks[:, 0] if mc.num_neighbours else 0.0
-        mixed = interpolated_chunk(chunk, nearest, weight)
-        chunk_loss = (mixed - batch.target_chunks).abs().mean()
+        chunk_loss = served_chunk_l1(model, chunk, batch, weight)
         loss = loss + cfg.chunk_loss_weight * chunk_loss
         parts["chunk_l1"] = float(chunk_loss.detach())
     if cfg.aux_loss_weight > 0 and batch.aux is not None and bool(batch.has_aux.any()):
@@ -159,12 +153,26 @@ def _relative_loss(
     """compute_loss for relative_head_only: the interpolated chunk's L1, as served."""
     ctx = batch.context
     chunk = model.relative_chunk(ctx, model.query_features(ctx))
-    weight = interpolation_weight_torch(batch.distance, d_max, model.config.interpolation_lambda)
-    if not model.config.interpolation:
-        weight = torch.zeros_like(weight)
-    mixed = interpolated_chunk(chunk, ctx.neighbour_chunks[:, 0], weight)
-    chunk_loss = (mixed - batch.target_chunks).abs().mean()
+    chunk_loss = served_chunk_l1(model, chunk, batch, layer_weight(model, batch, d_max))
     return cfg.chunk_loss_weight * chunk_loss, {"chunk_l1": float(chunk_loss.detach())}
+
+
+def layer_weight(model: RiclTransformer, batch: Batch, d_max: float) -> torch.Tensor:
+    """(B,) the interpolation layer's weight on the nearest neighbour; 0 without the layer."""
+    mc = model.config
+    if not (mc.interpolation and mc.num_neighbours > 0):
+        return torch.zeros_like(batch.distance)
+    return interpolation_weight_torch(batch.distance, d_max, mc.interpolation_lambda)
+
+
+def served_chunk_l1(
+    model: RiclTransformer, chunk: torch.Tensor, batch: Batch, weight: torch.Tensor
+) -> torch.Tensor:
+    """L1 to the target of the chunk as served: the network's, mixed with the nearest
+    neighbour's by ``weight``."""
+    nearest = batch.context.neighbour_chunks[:, 0] if model.config.num_neighbours else 0.0
+    mixed = interpolated_chunk(chunk, nearest, weight)
+    return (mixed - batch.target_chunks).abs().mean()
 
 
 def slot_loss(
