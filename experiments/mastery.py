@@ -197,47 +197,41 @@ def stage_evaluate(a: argparse.Namespace) -> None:
 
 
 def stage_ricl(a: argparse.Namespace) -> None:
-    if a.ricl_chunk_head == "relative":
-        stage_relative_head(a)
-        return
-    base, out = checkpoint(a.name), checkpoint(ricl_name(a), "ricl")
-    if not trained(base):
-        raise SystemExit(f"{base} is not a finished training run; run the train stage")
-    if trained(out):
-        return
-    folders = [str(demo_set.folder) for demo_set in sets(a)]
-    run([PYTHON, "-m", "model.train", "prime", "--demos", *folders, "--init-from", str(base),
-         "--encoder", retrieval_encoder(a), "--cache-dir", str(CACHE), "--out", str(out),
-         "--epochs", str(a.ricl_epochs), "--lr", "3e-4", "--warmup", "200", *RICL_AUGMENT,
-         "--interpolation-lambda", str(a.ricl_lambda),
-         *(["--chunk-residual"] if a.ricl_residual else []),
-         "--checkpoint-every", "250", "--threads", str(a.threads), "--heads", a.heads,
-         *(["--freeze-front-end"] if a.freeze_front_end else []),
-         *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
-        f"train-ricl-{ricl_name(a)}")  # fmt: skip
-
-
-def stage_relative_head(a: argparse.Namespace) -> None:
-    """A relative chunk head trained alone on the priming demos, onto the RICL-VLA of the
-    same recipe (ricl-NAME-..., its transformer and token head kept as they are). No
-    wrong-prompt or unrelated-neighbour contexts: the head reads no prompt, and it learns
-    to adapt a neighbour, which an unrelated one does not show."""
-    plain = argparse.Namespace(**{**vars(a), "ricl_chunk_head": "hidden"})
-    source, out = checkpoint(ricl_name(plain), "ricl"), checkpoint(ricl_name(a), "ricl")
-    if not trained(source):
-        raise SystemExit(f"{source} is not a finished RICL run; run the ricl stage without "
-                         "--ricl-chunk-head first")  # fmt: skip
+    source, recipe = _ricl_source(a)
+    out = checkpoint(ricl_name(a), "ricl")
     if trained(out):
         return
     folders = [str(demo_set.folder) for demo_set in sets(a)]
     run([PYTHON, "-m", "model.train", "prime", "--demos", *folders, "--init-from", str(source),
          "--encoder", retrieval_encoder(a), "--cache-dir", str(CACHE), "--out", str(out),
-         "--epochs", str(a.ricl_epochs), *RELATIVE_HEAD_TRAINING,
-         "--interpolation-lambda", str(a.ricl_lambda), "--chunk-head", "relative",
-         "--checkpoint-every", "250", "--threads", str(a.threads), "--heads", "chunk",
+         "--epochs", str(a.ricl_epochs), *recipe,
+         "--interpolation-lambda", str(a.ricl_lambda),
+         "--checkpoint-every", "250", "--threads", str(a.threads),
          *(["--freeze-front-end"] if a.freeze_front_end else []),
          *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
         f"train-ricl-{ricl_name(a)}")  # fmt: skip
+
+
+def _ricl_source(a: argparse.Namespace) -> tuple[Path, list[str]]:
+    """The finished checkpoint the ricl stage starts from, and its own training flags.
+
+    RICL primes the base with RICL's contexts. A relative chunk head trains alone onto the
+    RICL-VLA of the same recipe (ricl-NAME-..., its transformer and token head kept as they
+    are), without wrong-prompt or unrelated-neighbour contexts: the head reads no prompt,
+    and it learns to adapt a neighbour, which an unrelated one does not show."""
+    if a.ricl_chunk_head != "relative":
+        base = checkpoint(a.name)
+        if not trained(base):
+            raise SystemExit(f"{base} is not a finished training run; run the train stage")
+        residual = ["--chunk-residual"] if a.ricl_residual else []
+        return base, ["--lr", "3e-4", "--warmup", "200", *RICL_AUGMENT, *residual,
+                      "--heads", a.heads]  # fmt: skip
+    plain = argparse.Namespace(**{**vars(a), "ricl_chunk_head": "hidden"})
+    source = checkpoint(ricl_name(plain), "ricl")
+    if not trained(source):
+        raise SystemExit(f"{source} is not a finished RICL run; run the ricl stage without "
+                         "--ricl-chunk-head first")  # fmt: skip
+    return source, [*RELATIVE_HEAD_TRAINING, "--chunk-head", "relative", "--heads", "chunk"]
 
 
 def calibration_demos(a: argparse.Namespace) -> Path:
