@@ -350,7 +350,7 @@ class RiclTransformer(nn.Module):
         head reads the context and the query's (B, cameras, F) features instead."""
         cfg = self.config
         if self.relative_head is not None:
-            return self.relative_chunk(ctx, query_features)
+            return self.relative_chunk(ctx, query_features[:, cfg.relative_camera])
         chunk = self.chunk_head(bos_hidden).float().view(-1, cfg.horizon, cfg.action_dim)
         if cfg.chunk_residual:
             chunk = chunk + ctx.neighbour_chunks[:, 0].float()
@@ -384,7 +384,7 @@ class RiclTransformer(nn.Module):
         """The chunk head alone: one pass over the context with just BOS as the query's
         actions (a relative head needs no pass of the transformer)."""
         if self.relative_head is not None:
-            return self.relative_chunk(ctx, self.query_features(ctx))
+            return self.relative_chunk(ctx, self.relative_query_features(ctx))
         x, features = self._embed(ctx)
         return self.chunk_of(self._run(x, self.attention_mask(1, x.device))[:, -1], ctx, features)
 
@@ -394,15 +394,24 @@ class RiclTransformer(nn.Module):
             return self.front_end(ctx.query_images)
         return ctx.query_features.float()
 
+    def relative_query_features(self, ctx: Context) -> torch.Tensor:
+        """(B, feature_dim): the query's features of the camera the relative head compares,
+        given or computed (the front end runs on that camera alone)."""
+        camera = self.config.relative_camera
+        if ctx.query_features is None:
+            return self.front_end.camera(ctx.query_images, camera)
+        return ctx.query_features[:, camera].float()
+
     def relative_chunk(self, ctx: Context, query_features: torch.Tensor) -> torch.Tensor:
-        """The relative head's (B, horizon, action_dim) chunk (model.relative)."""
+        """The relative head's (B, horizon, action_dim) chunk (model.relative), from the
+        query's (B, feature_dim) features of its camera."""
         assert self.relative_head is not None, "this network's chunk head is not relative"
         camera = self.config.relative_camera
         query_state = ctx.states[:, -1:].float()
         return self.relative_head(
             ctx.neighbour_chunks,
             query_state - ctx.states[:, :-1].float(),
-            query_features[:, None, camera] - ctx.neighbour_features[:, :, camera].float(),
+            query_features[:, None] - ctx.neighbour_features[:, :, camera].float(),
         )
 
     @torch.no_grad()

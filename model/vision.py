@@ -77,12 +77,12 @@ class VisualFrontEnd(nn.Module):
         self.feature_dim = 2 * keypoints + 2 * width
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = images.permute(0, 1, 4, 2, 3).float() / 255.0 - 0.5  # (N, cams, 3, S, S)
-        out = [
-            encoder(x[:, c].contiguous(memory_format=torch.channels_last))
-            for c, encoder in enumerate(self.encoders)
-        ]
-        return torch.stack(out, dim=1)
+        return torch.stack([self.camera(images, c) for c in range(len(self.encoders))], dim=1)
+
+    def camera(self, images: torch.Tensor, camera: int) -> torch.Tensor:
+        """(N, cameras, S, S, 3) uint8 -> (N, feature_dim): one camera's features alone."""
+        x = images[:, camera].permute(0, 3, 1, 2).float() / 255.0 - 0.5  # (N, 3, S, S)
+        return self.encoders[camera](x.contiguous(memory_format=torch.channels_last))
 
 
 def random_shift(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
