@@ -129,8 +129,9 @@ def checkpoint(name: str, kind: str = "base") -> Path:
 
 def ricl_name(a: argparse.Namespace) -> str:
     """NAME for RICL's lambda (10) and retrieval camera (top); NAME-lamL, NAME-wrist,
-    NAME-lamL-wrist otherwise, then -res for a residual chunk head and -rel for a relative
-    one: the RICL checkpoint's and the evaluations' name."""
+    NAME-lamL-wrist otherwise, then -res for a residual chunk head, -rel for a relative
+    one and -noint without the interpolation layer: the RICL checkpoint's and the
+    evaluations' name."""
     parts = [a.name]
     if a.ricl_lambda != RICL_LAMBDA:
         parts.append(f"lam{a.ricl_lambda:g}")
@@ -140,6 +141,8 @@ def ricl_name(a: argparse.Namespace) -> str:
         parts.append("res")
     if a.ricl_chunk_head == "relative":
         parts.append("rel")
+    if a.ricl_no_interpolation:
+        parts.append("noint")
     return "-".join(parts)
 
 
@@ -206,6 +209,7 @@ def stage_ricl(a: argparse.Namespace) -> None:
          "--encoder", retrieval_encoder(a), "--cache-dir", str(CACHE), "--out", str(out),
          "--epochs", str(a.ricl_epochs), *recipe,
          "--interpolation-lambda", str(a.ricl_lambda),
+         *(["--no-interpolation"] if a.ricl_no_interpolation else []),
          "--checkpoint-every", "250", "--threads", str(a.threads),
          *(["--freeze-front-end"] if a.freeze_front_end else []),
          *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
@@ -217,8 +221,9 @@ def _ricl_source(a: argparse.Namespace) -> tuple[Path, list[str]]:
 
     RICL primes the base with RICL's contexts. A relative chunk head trains alone onto the
     RICL-VLA of the same recipe (ricl-NAME-..., its transformer and token head kept as they
-    are), without wrong-prompt or unrelated-neighbour contexts: the head reads no prompt,
-    and it learns to adapt a neighbour, which an unrelated one does not show."""
+    are, with the interpolation layer), without wrong-prompt or unrelated-neighbour
+    contexts: the head reads no prompt, and it learns to adapt a neighbour, which an
+    unrelated one does not show."""
     if a.ricl_chunk_head != "relative":
         base = checkpoint(a.name)
         if not trained(base):
@@ -226,7 +231,9 @@ def _ricl_source(a: argparse.Namespace) -> tuple[Path, list[str]]:
         residual = ["--chunk-residual"] if a.ricl_residual else []
         return base, ["--lr", "3e-4", "--warmup", "200", *RICL_AUGMENT, *residual,
                       "--heads", a.heads]  # fmt: skip
-    plain = argparse.Namespace(**{**vars(a), "ricl_chunk_head": "hidden"})
+    plain = argparse.Namespace(
+        **{**vars(a), "ricl_chunk_head": "hidden", "ricl_no_interpolation": False}
+    )
     source = checkpoint(ricl_name(plain), "ricl")
     if not trained(source):
         raise SystemExit(f"{source} is not a finished RICL run; run the ricl stage without "
@@ -461,6 +468,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ricl-chunk-head", choices=("hidden", "relative"), default="hidden",
                    help="relative: the ricl stage trains a relative chunk head alone onto "
                         "the same recipe's RICL-VLA (ricl-NAME-...-rel)")  # fmt: skip
+    p.add_argument("--ricl-no-interpolation", action="store_true",
+                   help="the ricl stage trains and serves without the interpolation layer: "
+                        "the network's chunk is served as it is (ricl-NAME-...-noint)")  # fmt: skip
     p.add_argument("--retrieval-camera", choices=("top", "wrist"), default=RETRIEVAL_CAMERA,
                    help="the camera RICL and retrieve-and-play retrieve by (RICL's: top; "
                         "another: ricl-NAME-CAMERA and evaluations *-NAME-CAMERA)")  # fmt: skip

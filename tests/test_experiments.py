@@ -302,6 +302,13 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert head[head.index("--chunk-head") + 1] == "relative"
     assert head[head.index("--heads") + 1] == "chunk"  # the head alone
     assert "--wrong-prompt" not in head and "--unrelated-neighbours" not in head
+    assert "--no-interpolation" not in head
+    commands.clear()
+    mastery.main([*relative, "--ricl-no-interpolation"])  # still onto the plain run, with its layer
+    (head,) = commands
+    assert head[head.index("--init-from") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
+    assert head[head.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1-rel-noint")
+    assert "--no-interpolation" in head
     commands.clear()
     with pytest.raises(SystemExit, match="not unseen"):
         mastery.main([*args, "--stages", "in-context", "--unseen", trained_on[0]])
