@@ -191,13 +191,14 @@ def retrieval_figure(
     condition `seed`, episode 0), then its 4 nearest demo steps in the server's buffer, with
     the L2 distance."""
     from model.encoders import make_encoder
-    from retrieval_store.encoder import retrieval_camera, retrieval_embedding
+    from retrieval_store.encoder import embed_frames, retrieval_cameras, retrieval_embedding
     from retrieval_store.images import resize_batch_with_pad
     from retrieval_store.store import RetrievalStore
     from sim_client.episode import make_env, reset_episode
 
     encoder = make_encoder(encoder_spec)
-    camera = retrieval_camera(encoder)
+    cameras = retrieval_cameras(encoder)
+    camera = cameras[0]  # the one shown
     store = RetrievalStore(data_dir, encoder)
     store.load()
     fig, axes = plt.subplots(len(tasks), 5, figsize=(10, 2.2 * len(tasks)), squeeze=False)
@@ -207,7 +208,11 @@ def retrieval_figure(
         obs, _ = reset_episode(env, task, seed, 0)
         env.close()
         query = obs[f"observation/{camera}_image"]
-        features = encoder.encode(resize_batch_with_pad(query[None], encoder.image_size))
+        views = {
+            c: resize_batch_with_pad(obs[f"observation/{c}_image"][None], encoder.image_size)
+            for c in cameras
+        }
+        features = embed_frames(encoder, views)
         neighbours = store.get(task_name).query(retrieval_embedding(features), 4)[0]
         row[0].imshow(query)
         row[0].set_title(f"query: {task_name} ({camera})", fontsize=7)

@@ -84,6 +84,7 @@ from sim_client import tasks as task_lib
 from sim_client.collect import exit_on_sigterm
 
 ENCODER = "efficientnet-lite0@160"
+WRIST_SCENE = "wrist-scene"  # --retrieval-camera: WRIST_SCENE_ENCODER
 NOISE = 0.08
 STAGES = ("demos", "train", "evaluate", "ricl", "calibrate", "in-context", "finetune", "ablation",
           "no-loss")  # fmt: skip
@@ -147,7 +148,12 @@ def ricl_name(a: argparse.Namespace) -> str:
 
 
 def retrieval_encoder(a: argparse.Namespace) -> str:
-    """The retrieval encoder's spec: ENCODER on the top camera, or on --retrieval-camera."""
+    """The retrieval encoder's spec: ENCODER on the top camera, or on --retrieval-camera;
+    for wrist-scene, ENCODER on the wrist with thumbnails of the fixed cameras."""
+    if a.retrieval_camera == WRIST_SCENE:
+        from model.encoders import WRIST_SCENE_ENCODER  # here: the driver imports no torch
+
+        return WRIST_SCENE_ENCODER
     return ENCODER if a.retrieval_camera == RETRIEVAL_CAMERA else f"{ENCODER}/{a.retrieval_camera}"
 
 
@@ -234,7 +240,7 @@ def _ricl_source(a: argparse.Namespace) -> tuple[Path, list[str]]:
     plain = argparse.Namespace(
         **{**vars(a), "ricl_chunk_head": "hidden", "ricl_no_interpolation": False}
     )
-    source = checkpoint(ricl_name(plain), "ricl")
+    source = CKPTS / a.ricl_source if a.ricl_source else checkpoint(ricl_name(plain), "ricl")
     if not trained(source):
         raise SystemExit(f"{source} is not a finished RICL run; run the ricl stage without "
                          "--ricl-chunk-head first")  # fmt: skip
@@ -468,12 +474,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ricl-chunk-head", choices=("hidden", "relative"), default="hidden",
                    help="relative: the ricl stage trains a relative chunk head alone onto "
                         "the same recipe's RICL-VLA (ricl-NAME-...-rel)")  # fmt: skip
+    p.add_argument("--ricl-source", default=None,
+                   help="with --ricl-chunk-head relative: the finished RICL-VLA (a folder in "
+                        "checkpoints/) the head trains onto, instead of the same recipe's; "
+                        "its transformer and front end are kept, so its retrieval need not "
+                        "be this one's")  # fmt: skip
     p.add_argument("--ricl-no-interpolation", action="store_true",
                    help="the ricl stage trains and serves without the interpolation layer: "
                         "the network's chunk is served as it is (ricl-NAME-...-noint)")  # fmt: skip
-    p.add_argument("--retrieval-camera", choices=("top", "wrist"), default=RETRIEVAL_CAMERA,
+    p.add_argument("--retrieval-camera", choices=("top", "wrist", WRIST_SCENE),
+                   default=RETRIEVAL_CAMERA,
                    help="the camera RICL and retrieve-and-play retrieve by (RICL's: top; "
-                        "another: ricl-NAME-CAMERA and evaluations *-NAME-CAMERA)")  # fmt: skip
+                        "another: ricl-NAME-CAMERA and evaluations *-NAME-CAMERA); "
+                        "wrist-scene: the wrist's features with thumbnails of the fixed "
+                        "cameras (model.encoders.WRIST_SCENE_ENCODER)")  # fmt: skip
     p.add_argument("--calibration-tasks", nargs="+", default=[],
                    help="calibrate stage: priming tasks whose fresh demos pick lambda")  # fmt: skip
     p.add_argument("--unseen", nargs="+", default=[],

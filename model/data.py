@@ -38,7 +38,12 @@ from client import schema
 from client.demos import aux_labels_path
 from model.vision import prepare_images
 from retrieval_store.demo import action_chunk, validate_demo
-from retrieval_store.encoder import ImageEncoder, retrieval_embedding, retrieval_frames
+from retrieval_store.encoder import (
+    ImageEncoder,
+    embed_frames,
+    retrieval_embedding,
+    retrieval_frames,
+)
 from retrieval_store.images import resize_batch_with_pad
 
 IMAGE_KEYS = schema.IMAGE_KEYS
@@ -113,12 +118,19 @@ def _save_atomic(path: Path, array: np.ndarray) -> None:
     os.replace(temporary, path)
 
 
-def encode_retrieval(frames: np.ndarray, encoder: ImageEncoder) -> np.ndarray:
-    """(T, H, W, 3) frames of one camera -> (T, E) float16 retrieval embeddings (as the
-    store computes them)."""
+def encode_retrieval(frames: dict[str, np.ndarray], encoder: ImageEncoder) -> np.ndarray:
+    """(T, H, W, 3) frames of each retrieval camera -> (T, E) float16 retrieval embeddings
+    (as the store computes them)."""
+    steps = len(next(iter(frames.values())))
     chunks = [
-        encoder.encode(resize_batch_with_pad(frames[i : i + ENCODE_BATCH], encoder.image_size))
-        for i in range(0, len(frames), ENCODE_BATCH)
+        embed_frames(
+            encoder,
+            {
+                camera: resize_batch_with_pad(f[i : i + ENCODE_BATCH], encoder.image_size)
+                for camera, f in frames.items()
+            },
+        )
+        for i in range(0, steps, ENCODE_BATCH)
     ]
     return retrieval_embedding(np.concatenate(chunks)).astype(np.float16)
 
@@ -147,7 +159,7 @@ def load_demo(
                 _save_atomic(images_file, prepare_images(frames, image_size))
             if retrieval_file and not retrieval_file.is_file():
                 assert encoder is not None
-                embedded = retrieval_frames(encoder, frames)  # the top's, unless it names another
+                embedded = retrieval_frames(encoder, frames)  # the top's, unless it names others
                 _save_atomic(retrieval_file, encode_retrieval(embedded, encoder))
     images = np.load(images_file, mmap_mode="r", allow_pickle=False)
     retrieval = np.load(retrieval_file, allow_pickle=False) if retrieval_file else None

@@ -1,8 +1,10 @@
-"""Frozen pretrained image encoders that install offline.
+"""Frozen image encoders that install offline, for retrieval.
 
 Each turns (N, S, S, 3) uint8 images into (N, tokens, dim) float32 feature tokens:
 the last feature map, average-pooled to a small grid (spatial layout kept for
-retrieval, as RICL pools DINOv2 patches). See ``retrieval_store.encoder.ImageEncoder``.
+retrieval, as RICL pools DINOv2 patches), or a thumbnail's colours. A composite encoder
+joins several cameras' embeddings into one vector. See
+``retrieval_store.encoder.ImageEncoder``.
 """
 
 from __future__ import annotations
@@ -16,8 +18,17 @@ import torch.nn.functional as F
 
 from client.schema import CAMERAS
 from retrieval_store.encoder import RETRIEVAL_CAMERA
+from retrieval_store.images import resize_batch_with_pad
 
 DEFAULT_ENCODER = "efficientnet-lite0"
+# The wrist camera's EfficientNet features (which find the phase of a demo), and 8x8
+# thumbnails of the two fixed cameras (which say where the objects are), each weighted by
+# 53.4 / its median distance between two steps of a task on the priming demos (53.4: the
+# EfficientNet part's), measured on r-clean (docs/RESULTS.md, "Retrieval by the wrist and
+# the scene").
+WRIST_SCENE_ENCODER = (
+    "efficientnet-lite0@160/pool2x2/wrist+thumbnail@160/pool8x8*61+thumbnail@160/pool8x8/side*84"
+)
 
 
 class EfficientNetLite0Encoder:
@@ -109,6 +120,74 @@ class Dinov2Encoder:
         return out
 
 
+class ThumbnailEncoder:
+    """A frame average-pooled to grid x grid colours in [0, 1]. Of a fixed camera, it says
+    where things are on the table, which EfficientNet's pooled features blur: a neighbour
+    retrieved by the wrist camera's features has its object 7-17 cm from the query's, on
+    the held-out demos (docs/RESULTS.md, "Retrieval by the wrist and the scene")."""
+
+    token_dim = 3
+    runtime = "torch"
+
+    def __init__(self, image_size: int = 160, grid: int = 8) -> None:
+        if image_size % grid:
+            raise ValueError(f"a thumbnail's grid ({grid}) must divide its size ({image_size})")
+        self.image_size = image_size
+        self.grid = grid
+        self.tokens_per_image = grid * grid
+        self.encoder_id = f"thumbnail@{image_size}/pool{grid}x{grid}"
+
+    def encode(self, images: np.ndarray) -> np.ndarray:
+        check_batch(images, self.image_size)
+        cell = self.image_size // self.grid
+        x = np.asarray(images, dtype=np.float32).reshape(
+            len(images), self.grid, cell, self.grid, cell, 3
+        )
+        return x.mean(axis=(2, 4)).reshape(len(images), self.tokens_per_image, 3) / 255.0
+
+
+class CompositeEncoder:
+    """Several cameras' retrieval embeddings, each flattened and scaled by its weight, side
+    by side in one vector (one token): L2 between two steps is then the weighted sum of
+    each part's squared distance. The weights put the parts on one scale (each part's
+    typical distance between two steps of a task). ``cameras`` names what it reads, in
+    order; ``encode_cameras`` takes each camera's frames at ``image_size``."""
+
+    tokens_per_image = 1
+
+    def __init__(self, parts: list[tuple[Encoder, str, float]]) -> None:
+        if len(parts) < 2:
+            raise ValueError("a composite retrieval encoder needs at least two parts")
+        self.parts = parts
+        self.image_size = max(encoder.image_size for encoder, _, _ in parts)
+        self.token_dim = sum(e.tokens_per_image * e.token_dim for e, _, _ in parts)
+        self.cameras = tuple(dict.fromkeys(camera for _, camera, _ in parts))
+        self.runtime = getattr(parts[0][0], "runtime", "torch")
+        self.encoder_id = "+".join(
+            _with_camera(encoder.encoder_id, camera) + (f"*{weight:g}" if weight != 1 else "")
+            for encoder, camera, weight in parts
+        )
+
+    def encode_cameras(self, frames: dict[str, np.ndarray]) -> np.ndarray:
+        blocks = []
+        for encoder, camera, weight in self.parts:
+            images = frames[camera]
+            if images.shape[1] != encoder.image_size:
+                images = resize_batch_with_pad(images, encoder.image_size)
+            blocks.append(weight * encoder.encode(images).reshape(len(images), -1))
+        return np.concatenate(blocks, axis=1)[:, None, :].astype(np.float32)
+
+    def encode(self, images: np.ndarray) -> np.ndarray:
+        raise TypeError(
+            f"{self.encoder_id} embeds the cameras {self.cameras} together: call "
+            "retrieval_store.encoder.embed_frames with each camera's frames"
+        )
+
+
+def _with_camera(encoder_id: str, camera: str) -> str:
+    return encoder_id if camera == RETRIEVAL_CAMERA else f"{encoder_id}/{camera}"
+
+
 def check_batch(images: np.ndarray, size: int) -> None:
     if images.ndim != 4 or images.shape[1:] != (size, size, 3):
         raise ValueError(f"expected (N, {size}, {size}, 3) uint8 images, got {images.shape}")
@@ -161,7 +240,7 @@ class OnCamera:
         return self.inner.encode(images)
 
 
-Encoder = EfficientNetLite0Encoder | Dinov2Encoder  # or model.onnx_encoder's, same interface
+Encoder = EfficientNetLite0Encoder | Dinov2Encoder | ThumbnailEncoder  # or model.onnx_encoder's
 
 
 RUNTIMES = ("auto", "torch", "onnxruntime")
@@ -171,30 +250,50 @@ def make_encoder(spec: str = DEFAULT_ENCODER, runtime: str = "torch") -> Encoder
     """Build an encoder from its spec; every encoder_id is itself a valid spec.
 
     ``efficientnet-lite0``, ``efficientnet-lite0@160/pool2x2``,
-    ``dinov2:/models/dinov2-base@224/pool8x8``; a trailing ``/wrist`` (or ``/side``)
-    embeds that camera's frames for retrieval instead of the top one's. ``runtime``:
+    ``dinov2:/models/dinov2-base@224/pool8x8``, ``thumbnail@160/pool8x8``; a trailing
+    ``/wrist`` (or ``/side``) embeds that camera's frames for retrieval instead of the top
+    one's. Parts joined by ``+``, each with an optional ``*WEIGHT``, make a
+    ``CompositeEncoder`` (``WRIST_SCENE_ENCODER``). ``runtime``:
     ``torch`` (training, and the fallback), ``onnxruntime`` (EfficientNet-Lite0 only: the
     same features, faster; model/onnx_encoder.py) or ``auto`` (onnxruntime where it is
     installed and applies).
     """
     if runtime not in RUNTIMES:
         raise ValueError(f"unknown encoder runtime {runtime!r}; choose one of {RUNTIMES}")
+    if "+" in spec:
+        return CompositeEncoder([_composite_part(part, runtime) for part in spec.split("+")])  # type: ignore[return-value]
     inner_spec, camera = split_camera(spec)
     encoder = _make_encoder(inner_spec, runtime)
     return encoder if camera == RETRIEVAL_CAMERA else OnCamera(encoder, camera)  # type: ignore[return-value]
+
+
+def _composite_part(part: str, runtime: str) -> tuple[Encoder, str, float]:
+    spec, star, weight_text = part.rpartition("*")
+    if not star:
+        spec, weight_text = part, "1"
+    try:
+        weight = float(weight_text)
+    except ValueError:
+        raise ValueError(f"bad weight {weight_text!r} in the encoder part {part!r}") from None
+    if not weight > 0:
+        raise ValueError(f"the composite encoder part {part!r} needs a positive weight")
+    inner_spec, camera = split_camera(spec)
+    return _make_encoder(inner_spec, runtime), camera, weight
 
 
 def _make_encoder(spec: str, runtime: str) -> Encoder:
     name, path, size, grid = parse_encoder_spec(spec)
     if name == "efficientnet-lite0" and path is None:
         return _efficientnet(size, grid, runtime)
+    if name == "thumbnail" and path is None:
+        return ThumbnailEncoder(size, grid)
     if name == "dinov2" and path:
         if runtime == "onnxruntime":
             raise ValueError("the onnxruntime encoder runtime has EfficientNet-Lite0 only")
         return Dinov2Encoder(path, image_size=size, grid=grid)
     raise ValueError(
         f"unknown image encoder {spec!r}; available: efficientnet-lite0[@SIZE], "
-        "dinov2:LOCAL_DIR[@SIZE]"
+        "dinov2:LOCAL_DIR[@SIZE], thumbnail[@SIZE]"
     )
 
 

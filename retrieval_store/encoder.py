@@ -17,7 +17,8 @@ class ImageEncoder(Protocol):
     (N, tokens_per_image, token_dim) float32 features. The retrieval embedding of a
     step is its features of one camera flattened (see ``retrieval_embedding``): the top
     camera's, as RICL's, unless the encoder names another in a ``camera`` attribute
-    (``retrieval_camera``).
+    (``retrieval_camera``), or of several cameras where it names them in ``cameras`` and
+    embeds them with ``encode_cameras`` (``embed_frames``).
     """
 
     encoder_id: str
@@ -50,9 +51,27 @@ def retrieval_camera(encoder: ImageEncoder) -> str:
     return getattr(encoder, "camera", RETRIEVAL_CAMERA)
 
 
-def retrieval_frames(encoder: ImageEncoder, frames: list[np.ndarray] | tuple) -> np.ndarray:
-    """Of a step's (or demo's) frames in CAMERAS order, the ones ``encoder`` embeds."""
-    return frames[CAMERAS.index(retrieval_camera(encoder))]
+def retrieval_cameras(encoder: ImageEncoder) -> tuple[str, ...]:
+    """Every camera whose frames ``encoder`` embeds: one, or a composite encoder's
+    ``cameras`` (model.encoders.CompositeEncoder)."""
+    return tuple(getattr(encoder, "cameras", ())) or (retrieval_camera(encoder),)
+
+
+def retrieval_frames(
+    encoder: ImageEncoder, frames: list[np.ndarray] | tuple
+) -> dict[str, np.ndarray]:
+    """Of a step's (or demo's) frames in CAMERAS order, the ones ``encoder`` embeds, by
+    camera."""
+    return {camera: frames[CAMERAS.index(camera)] for camera in retrieval_cameras(encoder)}
+
+
+def embed_frames(encoder: ImageEncoder, frames: dict[str, np.ndarray]) -> np.ndarray:
+    """(N, tokens, dim) retrieval features of N steps; ``frames`` maps each of
+    ``retrieval_cameras(encoder)`` to its (N, image_size, image_size, 3) uint8 frames."""
+    encode_cameras = getattr(encoder, "encode_cameras", None)
+    if encode_cameras is not None:
+        return encode_cameras(frames)
+    return encoder.encode(frames[retrieval_camera(encoder)])
 
 
 def retrieval_embedding(features: np.ndarray) -> np.ndarray:

@@ -28,7 +28,7 @@ import numpy as np
 from client.contract import task_id_problem
 from client.schema import CAMERAS, DEMO_ID_RE, HORIZON, is_demo_id, is_task_id
 from retrieval_store.demo import Demo, action_chunk
-from retrieval_store.encoder import ImageEncoder, StepEncoder, retrieval_camera
+from retrieval_store.encoder import ImageEncoder, StepEncoder, embed_frames, retrieval_cameras
 from retrieval_store.images import resize_batch_with_pad
 from retrieval_store.index import StepIndex
 
@@ -364,8 +364,10 @@ class RetrievalStore:
             state, actions = npz["state"], npz["actions"]
             if meta.get("encoder_id") != self.encoder.encoder_id:
                 log.info("re-embedding %s for encoder %s", demo_dir, self.encoder.encoder_id)
-                camera = retrieval_camera(self.encoder)
-                frames = resize_batch_with_pad(npz[f"{camera}_image"], self.encoder.image_size)
+                frames = {
+                    camera: resize_batch_with_pad(npz[f"{camera}_image"], self.encoder.image_size)
+                    for camera in retrieval_cameras(self.encoder)
+                }
                 features = self._embed(frames, demo_dir.name)
                 meta = self._replace(demo_dir, "features", features, meta, "encoder_id")
             policy_id = self.policy_encoder.encoder_id if self.policy_encoder else None
@@ -573,11 +575,11 @@ class RetrievalStore:
         staging.mkdir()
         with ThreadPoolExecutor(max_workers=3, thread_name_prefix="ricl-stage") as pool:
             policy_job = pool.submit(self._policy_features, [demo.images(c) for c in CAMERAS])
-            camera = retrieval_camera(self.encoder)
-            embedded = resize_batch_with_pad(demo.images(camera), size)
+            cameras = retrieval_cameras(self.encoder)
+            embedded = {c: resize_batch_with_pad(demo.images(c), size) for c in cameras}
             features_job = pool.submit(self._embed, embedded, f"{task_id} (new demo)")
-            images = {camera: embedded} | {
-                c: resize_batch_with_pad(demo.images(c), size) for c in CAMERAS if c != camera
+            images = embedded | {
+                c: resize_batch_with_pad(demo.images(c), size) for c in CAMERAS if c not in cameras
             }
             images_job = pool.submit(_write_demo_arrays, staging / "demo.npz", images, demo)
             features, policy = features_job.result(), policy_job.result()
@@ -629,18 +631,18 @@ class RetrievalStore:
 
     # ---- helpers -------------------------------------------------------------------------
 
-    def _embed(self, images: np.ndarray, label: str) -> np.ndarray:
-        """(T, tokens, dim) float16 retrieval features of the retrieval camera's resized
+    def _embed(self, images: dict[str, np.ndarray], label: str) -> np.ndarray:
+        """(T, tokens, dim) float16 retrieval features of the retrieval cameras' resized
         frames, batched, logged."""
-        steps = len(images)
+        steps = len(next(iter(images.values())))
         out = np.empty(
             (steps, self.encoder.tokens_per_image, self.encoder.token_dim), dtype=np.float16
         )
         last_log = time.monotonic()
         for start in range(0, steps, self.encode_batch):
-            batch = images[start : start + self.encode_batch]
-            out[start : start + len(batch)] = self.encoder.encode(batch)
-            done = start + len(batch)
+            batch = {c: frames[start : start + self.encode_batch] for c, frames in images.items()}
+            done = min(start + self.encode_batch, steps)
+            out[start:done] = embed_frames(self.encoder, batch)
             if time.monotonic() - last_log > 2.0 or done == steps:
                 log.info("embedding %s: %d/%d images", label, done, steps)
                 last_log = time.monotonic()

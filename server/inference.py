@@ -10,7 +10,12 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from retrieval_store.encoder import ImageEncoder, retrieval_embedding, retrieval_frames
+from retrieval_store.encoder import (
+    ImageEncoder,
+    embed_frames,
+    retrieval_embedding,
+    retrieval_frames,
+)
 from retrieval_store.images import resize_with_pad
 from retrieval_store.store import RetrievalStore, TaskBuffer
 from server.adapters import RICL_STYLE, Observation
@@ -162,20 +167,22 @@ class InferenceEngine:
             images=job.obs.images(),
         )
 
-    def _resized_for_retrieval(self, job: Job) -> np.ndarray | None:
-        """The retrieval camera's image (the top one's unless the encoder names another) at
+    def _resized_for_retrieval(self, job: Job) -> dict[str, np.ndarray] | None:
+        """The retrieval cameras' images (the top one's unless the encoder names others) at
         the encoder's size; none for a policy that retrieves nothing (the base VLA reads
         pixels through its own front end)."""
         if self.policy.num_neighbours <= 0:
             return None
-        image = retrieval_frames(self.encoder, job.obs.images())
-        return resize_with_pad(image, self.encoder.image_size)
+        images = retrieval_frames(self.encoder, job.obs.images())
+        return {c: resize_with_pad(image, self.encoder.image_size) for c, image in images.items()}
 
-    def _retrieval_features(self, images: list[np.ndarray | None]) -> np.ndarray:
+    def _retrieval_features(self, views: list[dict[str, np.ndarray] | None]) -> np.ndarray:
         """(jobs, tokens, dim) frozen features of the resized retrieval-camera images."""
         if self.policy.num_neighbours <= 0:
-            return np.zeros((len(images), 0, 0), dtype=np.float32)
-        return self.encoder.encode(np.stack(images))
+            return np.zeros((len(views), 0, 0), dtype=np.float32)
+        cameras = views[0].keys()  # type: ignore[union-attr]
+        batch = {c: np.stack([view[c] for view in views]) for c in cameras}  # type: ignore[index]
+        return embed_frames(self.encoder, batch)
 
     def _retrieve(self, buffer: TaskBuffer, features: np.ndarray) -> list[Neighbour]:
         if self.policy.num_neighbours <= 0:

@@ -7,8 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from client.schema import CAMERAS
 from model.encoders import Dinov2Encoder, make_encoder, parse_encoder_spec, split_camera
-from retrieval_store.encoder import ImageEncoder, retrieval_camera, retrieval_frames
+from retrieval_store.encoder import (
+    ImageEncoder,
+    embed_frames,
+    retrieval_camera,
+    retrieval_cameras,
+    retrieval_frames,
+)
+from retrieval_store.images import resize_batch_with_pad
 
 
 def test_efficientnet_tokens_and_spec_round_trip() -> None:
@@ -50,8 +58,48 @@ def test_an_encoder_on_another_camera_is_the_same_features_under_its_own_id() ->
     images = np.random.default_rng(2).integers(0, 255, (2, 64, 64, 3), dtype=np.uint8)
     np.testing.assert_array_equal(wrist.encode(images), top.encode(images))
     frames = ("top frames", "side frames", "wrist frames")
-    assert retrieval_frames(wrist, frames) == "wrist frames"
-    assert retrieval_frames(top, frames) == "top frames"
+    assert retrieval_frames(wrist, frames) == {"wrist": "wrist frames"}
+    assert retrieval_frames(top, frames) == {"top": "top frames"}
+
+
+def test_a_thumbnail_is_the_mean_colour_of_each_cell() -> None:
+    thumbnail = make_encoder("thumbnail@8/pool2x2")
+    images = np.zeros((1, 8, 8, 3), dtype=np.uint8)
+    images[0, :4, 4:] = (255, 0, 51)  # the top right cell
+    images[0, 4:, :4, 1] = 102  # the bottom left cell, green
+    cells = thumbnail.encode(images)[0]
+    assert cells.shape == (4, 3) and isinstance(thumbnail, ImageEncoder)
+    np.testing.assert_allclose(cells, [[0, 0, 0], [1, 0, 0.2], [0, 0.4, 0], [0, 0, 0]], atol=1e-6)
+    with pytest.raises(ValueError, match="must divide"):
+        make_encoder("thumbnail@10/pool4x4")
+
+
+def test_a_composite_encoder_joins_its_cameras_weighted_in_one_vector() -> None:
+    """Each part embeds its own camera's frames, scaled by its weight; the id is a spec that
+    makes the same encoder; the store and the server see one token of every part's values."""
+    spec = "thumbnail@8/pool2x2/wrist+thumbnail@8/pool1x1*3+thumbnail@4/pool1x1/side*0.5"
+    composite = make_encoder(spec)
+    assert composite.encoder_id == spec and make_encoder(spec).encoder_id == spec
+    assert retrieval_cameras(composite) == ("wrist", "top", "side")
+    assert (composite.tokens_per_image, composite.token_dim, composite.image_size) == (1, 18, 8)
+    rng = np.random.default_rng(3)
+    frames = {c: rng.integers(0, 255, (2, 8, 8, 3), dtype=np.uint8) for c in CAMERAS}
+    features = embed_frames(composite, retrieval_frames(composite, [frames[c] for c in CAMERAS]))
+    assert features.shape == (2, 1, 18)
+    np.testing.assert_allclose(features[:, 0, :12], frames["wrist"].reshape(2, 2, 4, 2, 4, 3)
+                               .mean((2, 4)).reshape(2, 12) / 255, rtol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(
+        features[:, 0, 12:15], 3 * frames["top"].mean((1, 2)) / 255, rtol=1e-5
+    )
+    # a part of another size gets its frames resized (padded) to its own
+    side = make_encoder("thumbnail@4/pool1x1").encode(resize_batch_with_pad(frames["side"], 4))
+    np.testing.assert_allclose(features[:, 0, 15:], 0.5 * side[:, 0], rtol=1e-5)
+    with pytest.raises(TypeError, match="embed_frames"):
+        composite.encode(frames["top"])
+    for bad, message in (("thumbnail@8+thumbnail@8*x", "bad weight"),
+                         ("thumbnail@8+thumbnail@8*-1", "positive weight")):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            make_encoder(bad)
 
 
 def test_dinov2_from_a_local_directory(tmp_path: Path) -> None:

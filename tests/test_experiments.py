@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from experiments import figures, reproduce, workdir
+from model.encoders import WRIST_SCENE_ENCODER
 
 
 def cell(episodes: int, successes: int, **waypoints: int) -> dict:
@@ -309,6 +310,14 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert head[head.index("--init-from") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
     assert head[head.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1-rel-noint")
     assert "--no-interpolation" in head
+    commands.clear()
+    finished.add("elsewhere")  # --ricl-source: onto another finished RICL-VLA, by its folder
+    scene = ["--retrieval-camera", "wrist-scene", "--ricl-source", "elsewhere"]
+    mastery.main([*relative, *scene])
+    (head,) = commands
+    assert head[head.index("--init-from") + 1] == str(tmp_path / "ckpts" / "elsewhere")
+    assert head[head.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1-wrist-scene-rel")
+    assert head[head.index("--encoder") + 1] == WRIST_SCENE_ENCODER
     commands.clear()
     with pytest.raises(SystemExit, match="not unseen"):
         mastery.main([*args, "--stages", "in-context", "--unseen", trained_on[0]])

@@ -829,8 +829,9 @@ def test_training_embeds_the_camera_the_retrieval_encoder_names(
     by_wrist = load_demos(demos_dir, wrist, SIDE, tmp_path / "cache")
     with np.load(by_wrist[0].path, allow_pickle=False) as npz:
         frames = [npz[key] for key in schema.IMAGE_KEYS]
-    np.testing.assert_array_equal(by_wrist[0].retrieval, encode_retrieval(frames[2], top))
-    np.testing.assert_array_equal(by_top[0].retrieval, encode_retrieval(frames[0], top))
+    by_wrist_expected = encode_retrieval({"top": frames[2]}, top)
+    np.testing.assert_array_equal(by_wrist[0].retrieval, by_wrist_expected)
+    np.testing.assert_array_equal(by_top[0].retrieval, encode_retrieval({"top": frames[0]}, top))
     assert not np.array_equal(by_top[0].retrieval, by_wrist[0].retrieval)
 
 

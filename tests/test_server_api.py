@@ -214,3 +214,27 @@ def test_a_server_retrieving_by_the_wrist_camera_finds_the_step_whose_wrist_view
         nearest = infer_http(client, "pick-cube", query)["neighbours"][0]
     assert (nearest["demo_id"], nearest["step"]) == ("demo-000003", 3)
     assert nearest["distance"] == pytest.approx(0.0, abs=0.05)
+
+
+def test_a_server_retrieving_by_a_composite_encoder_matches_every_camera_it_names(
+    tmp_path: Path,
+) -> None:
+    """RICL_ENCODER=A/wrist+B*W: uploads and queries are embedded from the wrist and the top
+    frames together, so a query matches a stored step only where both views do; the side
+    camera, which it does not name, does not count."""
+    demos = [make_demo(steps=6, seed=seed) for seed in range(3)]
+    spec = f"{TEST_ENCODER}/wrist+thumbnail@64/pool8x8*60"
+    settings = Settings(data_dir=tmp_path / "data", policy="retrieve-and-play", encoder=spec)
+    with TestClient(create_app(settings)) as client:
+        assert client.get("/v1/info").json()["encoder"] == spec.replace("/wrist", "/pool2x2/wrist")
+        assert client.put("/v1/tasks/pick-cube", json={"prompt": PROMPT}).status_code == 200
+        for demo in demos:
+            upload(client, "pick-cube", demo)
+        query = observation_from(demos[2], 3)
+        query[schema.SIDE_IMAGE] = observation_from(demos[0], 0)[schema.SIDE_IMAGE]
+        same = infer_http(client, "pick-cube", query)["neighbours"][0]
+        query[schema.TOP_IMAGE] = observation_from(demos[0], 0)[schema.TOP_IMAGE]
+        other_top = infer_http(client, "pick-cube", query)["neighbours"][0]
+    assert (same["demo_id"], same["step"]) == ("demo-000003", 3)
+    assert same["distance"] < 0.25  # float16 features: not exactly 0
+    assert other_top["distance"] > 2.0, other_top  # the top view no longer matches
