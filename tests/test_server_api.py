@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -195,20 +197,25 @@ def test_task_changes_while_a_robot_is_connected(taught: TestClient, demos: list
         assert "unknown task 'pick-cube'" in ws.receive_text()
 
 
+@contextlib.contextmanager
+def replaying_server(tmp_path: Path, encoder: str, demos: list[dict]) -> Iterator[TestClient]:
+    """A retrieve-and-play server on ``encoder`` with ``demos`` uploaded to pick-cube."""
+    settings = Settings(data_dir=tmp_path / "data", policy="retrieve-and-play", encoder=encoder)
+    with TestClient(create_app(settings)) as client:
+        assert client.put("/v1/tasks/pick-cube", json={"prompt": PROMPT}).status_code == 200
+        for demo in demos:
+            upload(client, "pick-cube", demo)
+        yield client
+
+
 def test_a_server_retrieving_by_the_wrist_camera_finds_the_step_whose_wrist_view_matches(
     tmp_path: Path,
 ) -> None:
     """RICL_ENCODER=...@SIZE/wrist: uploads embed the wrist frames and a query is matched by
     its wrist image, whatever its top image shows (and the reply says which encoder)."""
     demos = [make_demo(steps=6, seed=seed) for seed in range(3)]
-    settings = Settings(
-        data_dir=tmp_path / "data", policy="retrieve-and-play", encoder=f"{TEST_ENCODER}/wrist"
-    )
-    with TestClient(create_app(settings)) as client:
+    with replaying_server(tmp_path, f"{TEST_ENCODER}/wrist", demos) as client:
         assert client.get("/v1/info").json()["encoder"].endswith("/wrist")
-        assert client.put("/v1/tasks/pick-cube", json={"prompt": PROMPT}).status_code == 200
-        for demo in demos:
-            upload(client, "pick-cube", demo)
         query = observation_from(demos[2], 3)
         query[schema.TOP_IMAGE] = observation_from(demos[0], 0)[schema.TOP_IMAGE]
         nearest = infer_http(client, "pick-cube", query)["neighbours"][0]
@@ -224,12 +231,8 @@ def test_a_server_retrieving_by_a_composite_encoder_matches_every_camera_it_name
     camera, which it does not name, does not count."""
     demos = [make_demo(steps=6, seed=seed) for seed in range(3)]
     spec = f"{TEST_ENCODER}/wrist+thumbnail@64/pool8x8*60"
-    settings = Settings(data_dir=tmp_path / "data", policy="retrieve-and-play", encoder=spec)
-    with TestClient(create_app(settings)) as client:
+    with replaying_server(tmp_path, spec, demos) as client:
         assert client.get("/v1/info").json()["encoder"] == spec.replace("/wrist", "/pool2x2/wrist")
-        assert client.put("/v1/tasks/pick-cube", json={"prompt": PROMPT}).status_code == 200
-        for demo in demos:
-            upload(client, "pick-cube", demo)
         query = observation_from(demos[2], 3)
         query[schema.SIDE_IMAGE] = observation_from(demos[0], 0)[schema.SIDE_IMAGE]
         same = infer_http(client, "pick-cube", query)["neighbours"][0]
