@@ -12,11 +12,15 @@ its task (leave one demo out), by each feature set:
   front end, top      the checkpoint's own learned front end, top camera only
   front end, wrist    the same front end, wrist camera only (what the policy computes anyway)
   front end, all      the same front end, every camera's features side by side
+  wrist + scene       model.encoders.WRIST_SCENE_ENCODER: the wrist embedding with 8x8
+                      thumbnails of the top and side cameras
 
 and the L1 between the two steps' normalised action chunks (the checkpoint's statistics):
 what retrieve-and-play would execute against what the expert did. "same step" scores the
 other demos' mean chunk at the same step index, a neighbour that knows only the time.
-The lower, the more a neighbour found this way tells the policy. Prints a table per task
+Where the demos have aux labels (sim_client.labels), also how far (x, y) the neighbour's
+primary object is from the query's: what a copied reach would miss the object by. The
+lower, the more a neighbour found this way tells the policy. Prints a table per task
 (median and mean over all steps); --out writes the figures as JSON.
 """
 
@@ -33,7 +37,7 @@ import torch
 from client import schema
 from model.checkpoint import load_checkpoint
 from model.data import DemoRecord, PoolRows, load_demos, step_chunks
-from model.encoders import make_encoder
+from model.encoders import WRIST_SCENE_ENCODER, make_encoder
 from model.inference import Predictor
 from model.train import DEFAULT_CACHE_DIR
 
@@ -41,16 +45,24 @@ SAME_STEP = "same step, mean of the other demos"
 TOP, WRIST = schema.CAMERAS.index("top"), schema.CAMERAS.index("wrist")
 
 
-def nearest_chunk_error(features: list[np.ndarray], chunks: list[np.ndarray]) -> np.ndarray:
-    """Per step of every demo (in order), the mean |chunk - nearest other demo's step's
-    chunk|; ``features[i]`` (T_i, D) and ``chunks[i]`` (T_i, H, A) of demo i. The nearest
-    step is found as training finds its neighbours (model.data.PoolRows)."""
+def nearest_rows(features: list[np.ndarray]) -> list[np.ndarray]:
+    """Per demo i, for each of its steps, the row (in all demos' steps, in order) of the
+    nearest step of another demo; ``features[i]`` (T_i, D). Found as training finds its
+    neighbours (model.data.PoolRows)."""
     pool = PoolRows(features)
-    pool_chunks = np.concatenate(chunks)
+    return [pool.nearest_outside(i, 1)[0][:, 0] for i in range(len(features))]
+
+
+def copied_error(values: list[np.ndarray], near: list[np.ndarray], norm: str) -> np.ndarray:
+    """Per step of every demo, how far the nearest step's value is from its own: ``mean``
+    |difference| (chunks) or the L2 ``distance`` (positions)."""
+    pool = np.concatenate(values)
     errors = []
-    for i, own in enumerate(chunks):
-        near, _ = pool.nearest_outside(i, 1)
-        errors.append(np.abs(own - pool_chunks[near[:, 0]]).mean(axis=(1, 2)))
+    for own, rows in zip(values, near, strict=True):
+        difference = (own - pool[rows]).reshape(len(own), -1)
+        errors.append(
+            np.abs(difference).mean(1) if norm == "mean" else np.linalg.norm(difference, axis=1)
+        )
     return np.concatenate(errors)
 
 
@@ -66,10 +78,13 @@ def same_step_error(chunks: list[np.ndarray]) -> np.ndarray:
 
 
 def feature_sets(
-    predictor: Predictor, demos: list[DemoRecord], wrist: list[DemoRecord]
+    predictor: Predictor,
+    demos: list[DemoRecord],
+    wrist: list[DemoRecord],
+    wrist_scene: list[DemoRecord],
 ) -> dict[str, list[np.ndarray]]:
     """``demos`` loaded with the top-camera retrieval encoder, ``wrist`` the same demos
-    with it on the wrist camera."""
+    with it on the wrist camera, ``wrist_scene`` with WRIST_SCENE_ENCODER."""
     front_end = [
         predictor.encode_steps([d.images[:, c] for c in range(d.images.shape[1])]) for d in demos
     ]
@@ -84,6 +99,7 @@ def feature_sets(
         "front end, top": [f[:, TOP] for f in front_end],
         "front end, wrist": [f[:, WRIST] for f in front_end],
         "front end, all": [f.reshape(len(f), -1) for f in front_end],
+        "wrist + scene": [d.retrieval for d in wrist_scene],
     }
 
 
@@ -94,11 +110,14 @@ def score(ckpt_path: Path, demos_dir: Path, encoder: str, cache_dir: Path) -> di
     size = ckpt.config.image_size
     demos = load_demos(demos_dir, make_encoder(encoder, "auto"), size, cache_dir)
     wrist = load_demos(demos_dir, make_encoder(f"{encoder}/wrist", "auto"), size, cache_dir)
+    scene = load_demos(demos_dir, make_encoder(WRIST_SCENE_ENCODER, "auto"), size, cache_dir)
     by_task: dict[str, list[DemoRecord]] = defaultdict(list)
     wrist_by_task: dict[str, list[DemoRecord]] = defaultdict(list)
-    for demo, on_wrist in zip(demos, wrist, strict=True):
+    scene_by_task: dict[str, list[DemoRecord]] = defaultdict(list)
+    for demo, on_wrist, with_scene in zip(demos, wrist, scene, strict=True):
         by_task[demo.task_id].append(demo)
         wrist_by_task[demo.task_id].append(on_wrist)
+        scene_by_task[demo.task_id].append(with_scene)
     results = {}
     for task, task_demos in sorted(by_task.items()):
         if len(task_demos) < 2:
@@ -106,15 +125,19 @@ def score(ckpt_path: Path, demos_dir: Path, encoder: str, cache_dir: Path) -> di
         chunks = [
             ckpt.norm.actions.normalize(c) for c in step_chunks(task_demos, ckpt.meta.horizon)
         ]
-        errors = {
-            name: nearest_chunk_error(features, chunks)
-            for name, features in feature_sets(predictor, task_demos, wrist_by_task[task]).items()
-        }
+        sets = feature_sets(predictor, task_demos, wrist_by_task[task], scene_by_task[task])
+        near = {name: nearest_rows(features) for name, features in sets.items()}
+        errors = {name: copied_error(chunks, rows, "mean") for name, rows in near.items()}
         errors[SAME_STEP] = same_step_error(chunks)
         results[task] = {
             name: {"median": float(np.median(e)), "mean": float(e.mean()), "steps": len(e)}
             for name, e in errors.items()
         }
+        if all(d.aux is not None for d in task_demos):
+            objects = [d.aux[:, :2] for d in task_demos]  # type: ignore[index]
+            for name, rows in near.items():
+                missed = copied_error(objects, rows, "distance")
+                results[task][name]["object_cm_median"] = float(100 * np.median(missed))
     return results
 
 
@@ -122,9 +145,20 @@ def table(results: dict) -> str:
     names = list(next(iter(results.values())))
     rows = ["| task | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for task, figures in results.items():
-        cells = [f"{figures[n]['median']:.3f} / {figures[n]['mean']:.3f}" for n in names]
+        cells = [cell(figures[n]) for n in names]
         rows.append(f"| {task} | " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n\nCells: chunk L1 to the neighbour's, median / mean over steps.\n"
+    return "\n".join(rows) + (
+        "\n\nCells: chunk L1 to the neighbour's, median / mean over steps; then, where the "
+        "demos have aux labels, the median (x, y) distance from the query's object to the "
+        "neighbour's.\n"
+    )
+
+
+def cell(figures: dict) -> str:
+    text = f"{figures['median']:.3f} / {figures['mean']:.3f}"
+    if "object_cm_median" in figures:
+        text += f"; {figures['object_cm_median']:.1f} cm"
+    return text
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -779,7 +779,7 @@ def test_perception_scores_each_cameras_read_out_of_the_primary_object(
 def test_the_neighbour_probe_scores_informative_features_below_uninformative_ones() -> None:
     """experiments.neighbours: a feature that says which chunk a step has finds a neighbour
     with that chunk (error 0); one that says nothing finds an arbitrary one."""
-    from experiments.neighbours import nearest_chunk_error, same_step_error
+    from experiments.neighbours import copied_error, nearest_rows, same_step_error
 
     rng = np.random.default_rng(0)
     kinds = [rng.integers(0, 4, 12) for _ in range(3)]  # each step is one of 4 situations
@@ -787,8 +787,13 @@ def test_the_neighbour_probe_scores_informative_features_below_uninformative_one
     chunks = [chunk_of[k] for k in kinds]
     telling = [np.eye(4, dtype=np.float32)[k] * 10 for k in kinds]
     blind = [rng.normal(size=(12, 4)).astype(np.float32) for _ in kinds]
-    assert np.all(nearest_chunk_error(telling, chunks) == 0)
-    assert nearest_chunk_error(blind, chunks).mean() > 0.5
+    assert np.all(copied_error(chunks, nearest_rows(telling), "mean") == 0)
+    assert copied_error(chunks, nearest_rows(blind), "mean").mean() > 0.5
+    # the object's distance: demo 0's steps sit at (0, 0), the others' at (3, 4)
+    positions = [np.zeros((12, 2), np.float32), *(np.full((12, 2), (3.0, 4.0), np.float32),) * 2]
+    missed = copied_error(positions, nearest_rows(telling), "distance")
+    assert missed.shape == (36,) and set(np.round(missed, 5)) <= {0.0, 5.0}
+    np.testing.assert_allclose(missed[:12], 5.0)  # demo 0's neighbours are all elsewhere
     same = [np.ones((3, 5, 8), np.float32), 3 * np.ones((4, 5, 8), np.float32)]
     # demo 0 against demo 1's mean (3): 2 at every step; demo 1 against demo 0 held at its end
     np.testing.assert_allclose(same_step_error(same), [2.0] * 7)
@@ -809,7 +814,7 @@ def test_the_neighbour_probe_runs_on_a_checkpoint_and_demos(
     for task, figures in results.items():
         assert set(figures) == {"retrieval encoder", "retrieval encoder, wrist",
                                 "retrieval encoder, top + wrist", "front end, top",
-                                "front end, wrist", "front end, all",
+                                "front end, wrist", "front end, all", "wrist + scene",
                                 neighbours.SAME_STEP}  # fmt: skip
         steps = sum(len(np.load(p)["actions"]) for p in (demos_dir / task).glob("demo_*.npz"))
         assert all(f["steps"] == steps and f["median"] >= 0 for f in figures.values())
