@@ -24,8 +24,9 @@ DEFAULT_ENCODER = "efficientnet-lite0"
 # The wrist camera's EfficientNet features (which find the phase of a demo), and 8x8
 # thumbnails of the two fixed cameras (which say where the objects are), each weighted by
 # 53.4 / its median distance between two steps of a task on the priming demos (53.4: the
-# EfficientNet part's), measured on r-clean (docs/RESULTS.md, "Retrieval by the wrist and
-# the scene").
+# EfficientNet part's), measured on r-clean. Its neighbours' objects are 2.4x closer to the
+# query's on held-out demos, but in closed loop neither RICL nor replay grasps more precisely
+# with it (docs/RESULTS.md, "Retrieval by the wrist and the scene"): not a default.
 WRIST_SCENE_ENCODER = (
     "efficientnet-lite0@160/pool2x2/wrist+thumbnail@160/pool8x8*61+thumbnail@160/pool8x8/side*84"
 )
