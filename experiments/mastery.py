@@ -85,6 +85,7 @@ from sim_client.collect import exit_on_sigterm
 
 ENCODER = "efficientnet-lite0@160"
 WRIST_SCENE = "wrist-scene"  # --retrieval-camera: WRIST_SCENE_ENCODER
+TOP_WRIST = "top-wrist"  # --retrieval-camera: ENCODER on the wrist and on the top, side by side
 NOISE = 0.08
 STAGES = ("demos", "train", "evaluate", "ricl", "calibrate", "in-context", "finetune", "ablation",
           "no-loss")  # fmt: skip
@@ -149,11 +150,14 @@ def ricl_name(a: argparse.Namespace) -> str:
 
 def retrieval_encoder(a: argparse.Namespace) -> str:
     """The retrieval encoder's spec: ENCODER on the top camera, or on --retrieval-camera;
-    for wrist-scene, ENCODER on the wrist with thumbnails of the fixed cameras."""
+    for wrist-scene, ENCODER on the wrist with thumbnails of the fixed cameras; for
+    top-wrist, ENCODER on the wrist and on the top camera."""
     if a.retrieval_camera == WRIST_SCENE:
         from model.encoders import WRIST_SCENE_ENCODER  # here: the driver imports no torch
 
         return WRIST_SCENE_ENCODER
+    if a.retrieval_camera == TOP_WRIST:
+        return f"{ENCODER}/wrist+{ENCODER}"
     return ENCODER if a.retrieval_camera == RETRIEVAL_CAMERA else f"{ENCODER}/{a.retrieval_camera}"
 
 
@@ -482,12 +486,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ricl-no-interpolation", action="store_true",
                    help="the ricl stage trains and serves without the interpolation layer: "
                         "the network's chunk is served as it is (ricl-NAME-...-noint)")  # fmt: skip
-    p.add_argument("--retrieval-camera", choices=("top", "wrist", WRIST_SCENE),
+    p.add_argument("--retrieval-camera", choices=("top", "wrist", WRIST_SCENE, TOP_WRIST),
                    default=RETRIEVAL_CAMERA,
                    help="the camera RICL and retrieve-and-play retrieve by (RICL's: top; "
                         "another: ricl-NAME-CAMERA and evaluations *-NAME-CAMERA); "
                         "wrist-scene: the wrist's features with thumbnails of the fixed "
-                        "cameras (model.encoders.WRIST_SCENE_ENCODER)")  # fmt: skip
+                        "cameras (model.encoders.WRIST_SCENE_ENCODER); top-wrist: the "
+                        "wrist's and the top's features side by side")  # fmt: skip
     p.add_argument("--calibration-tasks", nargs="+", default=[],
                    help="calibrate stage: priming tasks whose fresh demos pick lambda")  # fmt: skip
     p.add_argument("--unseen", nargs="+", default=[],
