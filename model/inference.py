@@ -129,7 +129,7 @@ class Predictor:
 
     @property
     def interpolates(self) -> bool:
-        return bool(self.config.interpolation and self.config.num_neighbours)
+        return self.config.interpolates
 
     # --- the store's per-step features ----------------------------------------------
 

@@ -81,6 +81,11 @@ class RiclConfig:
     aux_slots: int = 12  # scene-item slots the per-camera aux heads locate (training only)
 
     @property
+    def interpolates(self) -> bool:
+        """Whether the action interpolation layer mixes in a neighbour (it needs some)."""
+        return self.interpolation and self.num_neighbours > 0
+
+    @property
     def pad_id(self) -> int:
         return self.action_vocab
 

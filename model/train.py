@@ -116,14 +116,13 @@ def compute_loss(
         return _relative_loss(model, batch, d_max, cfg)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
         logits, chunk, aux, slots = model.forward_with_aux(batch.context)
-    interpolate = mc.interpolation and mc.num_neighbours > 0
     weight = layer_weight(model, batch, d_max)
     parts: dict[str, float] = {}
     loss = torch.zeros(())
     if cfg.heads in ("both", "tokens"):
         token_loss = (
             interpolated_nll(logits, batch.targets, batch.copy_tokens, weight, batch.ignore)
-            if interpolate
+            if mc.interpolates
             else plain_nll(logits, batch.targets, batch.ignore)
         )
         loss = loss + cfg.token_loss_weight * token_loss
@@ -160,7 +159,7 @@ def _relative_loss(
 def layer_weight(model: RiclTransformer, batch: Batch, d_max: float) -> torch.Tensor:
     """(B,) the interpolation layer's weight on the nearest neighbour; 0 without the layer."""
     mc = model.config
-    if not (mc.interpolation and mc.num_neighbours > 0):
+    if not mc.interpolates:
         return torch.zeros_like(batch.distance)
     return interpolation_weight_torch(batch.distance, d_max, mc.interpolation_lambda)
 
@@ -508,7 +507,7 @@ def training_set(
         ckpt.norm,
         ckpt.tokenizer,
         dict(zip(prompts, inputs, strict=True)),
-        copies=bool(k) and config.interpolation and cfg.heads != "chunk",
+        copies=config.interpolates and cfg.heads != "chunk",
     )
 
 
