@@ -111,21 +111,18 @@ def score(ckpt_path: Path, demos_dir: Path, encoder: str, cache_dir: Path) -> di
     demos = load_demos(demos_dir, make_encoder(encoder, "auto"), size, cache_dir)
     wrist = load_demos(demos_dir, make_encoder(f"{encoder}/wrist", "auto"), size, cache_dir)
     scene = load_demos(demos_dir, make_encoder(WRIST_SCENE_ENCODER, "auto"), size, cache_dir)
-    by_task: dict[str, list[DemoRecord]] = defaultdict(list)
-    wrist_by_task: dict[str, list[DemoRecord]] = defaultdict(list)
-    scene_by_task: dict[str, list[DemoRecord]] = defaultdict(list)
-    for demo, on_wrist, with_scene in zip(demos, wrist, scene, strict=True):
-        by_task[demo.task_id].append(demo)
-        wrist_by_task[demo.task_id].append(on_wrist)
-        scene_by_task[demo.task_id].append(with_scene)
+    by_task: dict[str, list[tuple[DemoRecord, DemoRecord, DemoRecord]]] = defaultdict(list)
+    for versions in zip(demos, wrist, scene, strict=True):  # one demo, by each encoder
+        by_task[versions[0].task_id].append(versions)
     results = {}
-    for task, task_demos in sorted(by_task.items()):
+    for task, loaded in sorted(by_task.items()):
+        task_demos, on_wrist, with_scene = (list(group) for group in zip(*loaded, strict=True))
         if len(task_demos) < 2:
             raise SystemExit(f"{task} has {len(task_demos)} demo; leaving one out needs >= 2")
         chunks = [
             ckpt.norm.actions.normalize(c) for c in step_chunks(task_demos, ckpt.meta.horizon)
         ]
-        sets = feature_sets(predictor, task_demos, wrist_by_task[task], scene_by_task[task])
+        sets = feature_sets(predictor, task_demos, on_wrist, with_scene)
         near = {name: nearest_rows(features) for name, features in sets.items()}
         errors = {name: copied_error(chunks, rows, "mean") for name, rows in near.items()}
         errors[SAME_STEP] = same_step_error(chunks)
