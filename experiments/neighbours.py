@@ -169,10 +169,15 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     results = score(a.checkpoint, a.demos, a.encoder, a.cache_dir)
-    print(table(results))
-    if a.out:
-        a.out.write_text(json.dumps(results, indent=2) + "\n")
+    report(table(results), results, a.out)
     return 0
+
+
+def report(text: str, results: dict, out: Path | None) -> None:
+    """Print the table; with ``out``, write the figures there as JSON."""
+    print(text)
+    if out:
+        out.write_text(json.dumps(results, indent=2) + "\n")
 
 
 if __name__ == "__main__":
