@@ -36,7 +36,10 @@ suite is spent on it:
   finetune  the base and the RICL-VLA each finetuned on every unseen task's context demos
             (model.train finetune, FINETUNE_TRAINING), evaluated on it as the
             in-context stage evaluates (RICL-finetuned retrieving from the same demos), the
-            cells added to its results: base-finetuned, ricl-finetuned
+            cells added to its results: base-finetuned, ricl-finetuned. --methods picks the
+            networks (base, ricl); --finetune-front-end trains their front ends too, even
+            after --freeze-front-end (checkpoints *-ft-fe, cells base-finetuned-fe, ...): is a
+            frozen front end what keeps a network from an unseen task's objects?
   ablation  RICL with only the first 5 and 10 of those context demos in its buffer, same
             initial conditions, cells added to the in-context results: ricl-5demos, ricl-10demos
   no-loss   RICL on the priming tasks with unrelated demos in each buffer (--context-demos clean
@@ -353,7 +356,13 @@ def unseen_demos(a: argparse.Namespace) -> Path:
 def finetuned(a: argparse.Namespace, kind: str, task: str) -> Path:
     """The base's or the RICL-VLA's checkpoint finetuned on ``task``'s context demos."""
     source = checkpoint(a.name) if kind == "base" else checkpoint(ricl_name(a), "ricl")
-    return source.with_name(f"{source.name}-ft") / task
+    suffix = "ft-fe" if a.finetune_front_end else "ft"
+    return source.with_name(f"{source.name}-{suffix}") / task
+
+
+def finetuned_method(a: argparse.Namespace, kind: str) -> str:
+    """The results' method: base-finetuned, or base-finetuned-fe with the front end trained."""
+    return f"{kind}-finetuned" + ("-fe" if a.finetune_front_end else "")
 
 
 def stage_finetune(a: argparse.Namespace) -> None:
@@ -361,7 +370,12 @@ def stage_finetune(a: argparse.Namespace) -> None:
     RICL-finetuned and base-finetuned), then evaluated on it from the in-context stage's
     initial conditions, into its results (RICL-finetuned retrieves from the same demos)."""
     demos = unseen_demos(a)
-    kinds = {"base": checkpoint(a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
+    networks = {"base": checkpoint(a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
+    kinds = {kind: source for kind, source in networks.items() if kind in a.methods}
+    if not kinds:
+        raise SystemExit("the finetune stage finetunes the --methods base and ricl: name one")
+    frozen = a.freeze_front_end and not a.finetune_front_end
+    fe = "-fe" if a.finetune_front_end else ""
     for source in kinds.values():
         if not trained(source):
             raise SystemExit(f"{source} is not a finished training run")
@@ -372,9 +386,9 @@ def stage_finetune(a: argparse.Namespace) -> None:
                 run([PYTHON, "-m", "model.train", "finetune", "--task-demos", str(demos / task),
                      "--from", str(source), "--out", str(out), "--cache-dir", str(CACHE),
                      "--threads", str(a.threads), "--heads", a.heads, *FINETUNE_TRAINING,
-                     *(["--freeze-front-end"] if a.freeze_front_end else []),
+                     *(["--freeze-front-end"] if frozen else []),
                      *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
-                    f"finetune-{kind}-{ricl_name(a)}-{task}")  # fmt: skip
+                    f"finetune{fe}-{kind}-{ricl_name(a)}-{task}")  # fmt: skip
     out = EVAL / f"in-context-{ricl_name(a)}"
     for task in a.unseen:
         with contextlib.ExitStack() as stack:
@@ -385,13 +399,13 @@ def stage_finetune(a: argparse.Namespace) -> None:
                     "checkpoint": str(finetuned(a, kind, task)),
                 }
                 buffers = {task: None if kind == "base" else demos / task}
-                name = f"finetuned-{ricl_name(a)}-{kind}-{task}"
+                name = f"finetuned{fe}-{ricl_name(a)}-{kind}-{task}"
                 url = stack.enter_context(taught_server(name, settings, buffers, a.context_demos))
-                methods += ["--method", f"{kind}-finetuned={url}"]
+                methods += ["--method", f"{finetuned_method(a, kind)}={url}"]
             run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", task,
                  "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
                  "--trace", "--merge", "--out", str(out)],
-                f"evaluate-finetuned-{ricl_name(a)}")  # fmt: skip
+                f"evaluate-finetuned{fe}-{ricl_name(a)}")  # fmt: skip
     print((out / "results.md").read_text())
 
 
@@ -468,6 +482,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the wrist camera locates items relative to the hand")  # fmt: skip
     p.add_argument("--freeze-front-end", action="store_true",
                    help="then keep it fixed: the policy trains on its cached features")  # fmt: skip
+    p.add_argument("--finetune-front-end", action="store_true",
+                   help="finetune stage: train the front end too "
+                        "(checkpoints *-ft-fe, cells *-finetuned-fe)")  # fmt: skip
     p.add_argument("--ricl-epochs", type=float, default=3.0, help="of the ricl stage")
     p.add_argument("--ricl-lambda", type=float, default=RICL_LAMBDA,
                    help="the interpolation layer's lambda, trained and served (not 10: "
@@ -501,7 +518,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="in-context stage: demos uploaded per unseen task")  # fmt: skip
     p.add_argument("--methods", nargs="+", choices=IN_CONTEXT_METHODS,
                    default=list(IN_CONTEXT_METHODS),
-                   help="in-context stage: the methods evaluated")  # fmt: skip
+                   help="in-context stage: the methods evaluated; finetune stage: the "
+                        "networks finetuned (base, ricl)")  # fmt: skip
     p.add_argument("--video", choices=("none", "gif"), default="none",
                    help="in-context stage: each episode's video too (for gifs)")  # fmt: skip
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES[:3]))

@@ -518,6 +518,32 @@ def test_mastery_finetunes_both_networks_on_each_unseen_task_and_adds_their_cell
         mastery.main(args)
 
 
+def test_mastery_finetunes_the_front_end_too_when_asked_and_only_the_named_networks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    mastery, commands = mastery_without_runs(tmp_path, monkeypatch, {"base-x", "ricl-x-lam1"})
+    started = fake_servers(mastery, monkeypatch)
+    trained_on, unseen = reproduce.priming()[:2], reproduce.priming()[2:4]
+    collected(tmp_path / "demos" / "x-unseen", unseen, 4)
+    evaluated(tmp_path / "eval" / "in-context-x-lam1")
+    args = ["--name", "x", "--tasks", *trained_on, "--unseen", *unseen, "--context-demos", "4",
+            "--ricl-lambda", "1", "--heads", "chunk", "--freeze-front-end",
+            "--finetune-front-end", "--methods", "base", "--stages", "finetune"]  # fmt: skip
+    mastery.main(args)
+    tunes, evaluations = commands[:2], commands[2:]
+    assert [c[c.index("--from") + 1] for c in tunes] == [str(tmp_path / "ckpts" / "base-x")] * 2
+    outs = [c[c.index("--out") + 1] for c in tunes]
+    assert outs == [str(tmp_path / "ckpts" / "base-x-ft-fe" / t) for t in unseen]
+    assert not any("--freeze-front-end" in c for c in tunes)  # the front end trains too
+    for task, evaluate in zip(unseen, evaluations, strict=True):
+        methods = [evaluate[i + 1].split("=")[0] for i, a in enumerate(evaluate) if a == "--method"]
+        assert methods == ["base-finetuned-fe"]
+        served = started[f"finetuned-fe-x-lam1-base-{task}"]
+        assert served["checkpoint"] == str(tmp_path / "ckpts" / "base-x-ft-fe" / task)
+    with pytest.raises(SystemExit, match="name one"):
+        mastery.main([*args[:-4], "--methods", "retrieve-and-play", "--stages", "finetune"])
+
+
 def test_mastery_ablation_serves_ricl_with_the_first_5_and_10_context_demos(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
