@@ -470,10 +470,11 @@ def test_mastery_no_loss_fills_each_buffer_with_another_trained_tasks_demos(
     assert evaluate[evaluate.index("--tasks") + 1 : evaluate.index("--tasks") + 4] == tasks
 
 
-def test_mastery_finetunes_both_networks_on_each_unseen_task_and_adds_their_cells(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    finished = {"base-x", "ricl-x-lam1"}
+def finetune_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, finished: set[str], flags: list[str]
+) -> tuple[ModuleType, list, dict, list[str], list[str]]:
+    """mastery's finetune stage run once (nothing really trained or served) on two unseen
+    tasks with 4 context demos each: (mastery, commands, servers started, unseen, args)."""
     mastery, commands = mastery_without_runs(tmp_path, monkeypatch, finished)
     started = fake_servers(mastery, monkeypatch)
     trained_on, unseen = reproduce.priming()[:2], reproduce.priming()[2:4]
@@ -481,8 +482,16 @@ def test_mastery_finetunes_both_networks_on_each_unseen_task_and_adds_their_cell
     evaluated(tmp_path / "eval" / "in-context-x-lam1")
     args = ["--name", "x", "--tasks", *trained_on, "--unseen", *unseen, "--context-demos", "4",
             "--ricl-lambda", "1", "--heads", "chunk", "--freeze-front-end",
-            "--stages", "finetune"]  # fmt: skip
+            "--stages", "finetune", *flags]  # fmt: skip
     mastery.main(args)
+    return mastery, commands, started, unseen, args
+
+
+def test_mastery_finetunes_both_networks_on_each_unseen_task_and_adds_their_cells(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    finished = {"base-x", "ricl-x-lam1"}
+    mastery, commands, started, unseen, args = finetune_run(tmp_path, monkeypatch, finished, [])
     tunes, evaluations = commands[:4], commands[4:]
     assert [c[2:4] for c in tunes] == [["model.train", "finetune"]] * 4
     sources = [(c[c.index("--task-demos") + 1], c[c.index("--from") + 1]) for c in tunes]
@@ -521,15 +530,9 @@ def test_mastery_finetunes_both_networks_on_each_unseen_task_and_adds_their_cell
 def test_mastery_finetunes_the_front_end_too_when_asked_and_only_the_named_networks(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    mastery, commands = mastery_without_runs(tmp_path, monkeypatch, {"base-x", "ricl-x-lam1"})
-    started = fake_servers(mastery, monkeypatch)
-    trained_on, unseen = reproduce.priming()[:2], reproduce.priming()[2:4]
-    collected(tmp_path / "demos" / "x-unseen", unseen, 4)
-    evaluated(tmp_path / "eval" / "in-context-x-lam1")
-    args = ["--name", "x", "--tasks", *trained_on, "--unseen", *unseen, "--context-demos", "4",
-            "--ricl-lambda", "1", "--heads", "chunk", "--freeze-front-end",
-            "--finetune-front-end", "--methods", "base", "--stages", "finetune"]  # fmt: skip
-    mastery.main(args)
+    flags = ["--finetune-front-end", "--methods", "base"]
+    finished = {"base-x", "ricl-x-lam1"}
+    mastery, commands, started, unseen, args = finetune_run(tmp_path, monkeypatch, finished, flags)
     tunes, evaluations = commands[:2], commands[2:]
     assert [c[c.index("--from") + 1] for c in tunes] == [str(tmp_path / "ckpts" / "base-x")] * 2
     outs = [c[c.index("--out") + 1] for c in tunes]
@@ -541,7 +544,7 @@ def test_mastery_finetunes_the_front_end_too_when_asked_and_only_the_named_netwo
         served = started[f"finetuned-fe-x-lam1-base-{task}"]
         assert served["checkpoint"] == str(tmp_path / "ckpts" / "base-x-ft-fe" / task)
     with pytest.raises(SystemExit, match="name one"):
-        mastery.main([*args[:-4], "--methods", "retrieve-and-play", "--stages", "finetune"])
+        mastery.main([*args, "--methods", "retrieve-and-play"])
 
 
 def test_mastery_ablation_serves_ricl_with_the_first_5_and_10_context_demos(
