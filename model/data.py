@@ -40,7 +40,7 @@ from model.vision import prepare_images
 from retrieval_store.demo import action_chunk, validate_demo
 from retrieval_store.encoder import (
     ImageEncoder,
-    embed_frames,
+    embed_in_batches,
     retrieval_embedding,
     retrieval_frames,
 )
@@ -121,18 +121,8 @@ def _save_atomic(path: Path, array: np.ndarray) -> None:
 def encode_retrieval(frames: dict[str, np.ndarray], encoder: ImageEncoder) -> np.ndarray:
     """(T, H, W, 3) frames of each retrieval camera -> (T, E) float16 retrieval embeddings
     (as the store computes them)."""
-    steps = len(next(iter(frames.values())))
-    chunks = [
-        embed_frames(
-            encoder,
-            {
-                camera: resize_batch_with_pad(f[i : i + ENCODE_BATCH], encoder.image_size)
-                for camera, f in frames.items()
-            },
-        )
-        for i in range(0, steps, ENCODE_BATCH)
-    ]
-    return retrieval_embedding(np.concatenate(chunks)).astype(np.float16)
+    resized = {c: resize_batch_with_pad(f, encoder.image_size) for c, f in frames.items()}
+    return retrieval_embedding(embed_in_batches(encoder, resized, ENCODE_BATCH)).astype(np.float16)
 
 
 def load_demo(

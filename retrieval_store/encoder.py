@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -72,6 +73,24 @@ def embed_frames(encoder: ImageEncoder, frames: dict[str, np.ndarray]) -> np.nda
     if encode_cameras is not None:
         return encode_cameras(frames)
     return encoder.encode(frames[retrieval_camera(encoder)])
+
+
+def embed_in_batches(
+    encoder: ImageEncoder,
+    frames: dict[str, np.ndarray],
+    batch: int,
+    done: Callable[[int, int], None] | None = None,
+) -> np.ndarray:
+    """``embed_frames`` over ``batch`` steps at a time -> (T, tokens, dim) float16, as the
+    store keeps them; ``done(steps_embedded, steps)`` after each batch."""
+    steps = len(next(iter(frames.values())))
+    out = np.empty((steps, encoder.tokens_per_image, encoder.token_dim), dtype=np.float16)
+    for start in range(0, steps, batch):
+        end = min(start + batch, steps)
+        out[start:end] = embed_frames(encoder, {c: f[start:end] for c, f in frames.items()})
+        if done is not None:
+            done(end, steps)
+    return out
 
 
 def retrieval_embedding(features: np.ndarray) -> np.ndarray:

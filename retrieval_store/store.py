@@ -28,7 +28,12 @@ import numpy as np
 from client.contract import task_id_problem
 from client.schema import CAMERAS, DEMO_ID_RE, HORIZON, is_demo_id, is_task_id
 from retrieval_store.demo import Demo, action_chunk
-from retrieval_store.encoder import ImageEncoder, StepEncoder, embed_frames, retrieval_cameras
+from retrieval_store.encoder import (
+    ImageEncoder,
+    StepEncoder,
+    embed_in_batches,
+    retrieval_cameras,
+)
 from retrieval_store.images import resize_batch_with_pad
 from retrieval_store.index import StepIndex
 
@@ -634,19 +639,15 @@ class RetrievalStore:
     def _embed(self, images: dict[str, np.ndarray], label: str) -> np.ndarray:
         """(T, tokens, dim) float16 retrieval features of the retrieval cameras' resized
         frames, batched, logged."""
-        steps = len(next(iter(images.values())))
-        out = np.empty(
-            (steps, self.encoder.tokens_per_image, self.encoder.token_dim), dtype=np.float16
-        )
         last_log = time.monotonic()
-        for start in range(0, steps, self.encode_batch):
-            batch = {c: frames[start : start + self.encode_batch] for c, frames in images.items()}
-            done = min(start + self.encode_batch, steps)
-            out[start:done] = embed_frames(self.encoder, batch)
+
+        def logged(done: int, steps: int) -> None:
+            nonlocal last_log
             if time.monotonic() - last_log > 2.0 or done == steps:
                 log.info("embedding %s: %d/%d images", label, done, steps)
                 last_log = time.monotonic()
-        return out
+
+        return embed_in_batches(self.encoder, images, self.encode_batch, logged)
 
     def _policy_features(self, images: list[np.ndarray]) -> np.ndarray | None:
         if self.policy_encoder is None:

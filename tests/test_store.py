@@ -327,3 +327,21 @@ def test_an_encoder_on_the_wrist_camera_is_given_the_wrist_frames(tmp_path: Path
         nearest = reloaded.get("t").query(query, k=1)[0][0]
         assert (nearest.demo_id, nearest.step) == ("demo-000002", 4)
         assert nearest.distance == pytest.approx(0.0, abs=0.01)
+
+
+def test_training_embeds_a_demo_exactly_as_the_store_does(tmp_path: Path) -> None:
+    """model.data.encode_retrieval (what training retrieves by) and the store's upload share
+    one batched embedding: the same float16 features for the same frames, across batches."""
+    from model.data import encode_retrieval
+    from retrieval_store.encoder import retrieval_embedding
+
+    raw = make_demo(steps=11, size=32, seed=3)
+    store = RetrievalStore(tmp_path, CountingEncoder(), encode_batch=4)  # 3 batches
+    store.load()
+    store.put_task("t", "p")
+    store.add_demo("t", as_demo(raw))
+    stored = store.get("t").demos[0].features
+    assert store.encoder.calls == 3
+    trained = encode_retrieval({"top": raw[schema.TOP_IMAGE]}, CountingEncoder())
+    assert trained.dtype == np.float16 and trained.shape == (11, QUERY_DIM)
+    np.testing.assert_array_equal(retrieval_embedding(stored).astype(np.float16), trained)
