@@ -535,6 +535,9 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{outside}: not among --tasks; lambda is chosen on priming tasks")
     if overlap := sorted(set(a.unseen) & set(a.tasks)):
         raise SystemExit(f"{overlap}: trained on, so not unseen; pick tasks outside --tasks")
+    if a.ricl_source and a.ricl_chunk_head != "relative":
+        raise SystemExit("--ricl-source names what a relative head trains onto: add "
+                         "--ricl-chunk-head relative, or drop --ricl-source")  # fmt: skip
     os.environ.setdefault("MUJOCO_GL", "egl")
     runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate,
                "ricl": stage_ricl, "calibrate": stage_calibrate,

@@ -324,6 +324,9 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert head[head.index("--encoder") + 1] == f"{mastery.ENCODER}/wrist+{mastery.ENCODER}"
     assert head[head.index("--out") + 1].endswith("ricl-x-lam1-top-wrist-rel")
     commands.clear()
+    with pytest.raises(SystemExit, match="--ricl-chunk-head relative"):  # not silently ignored
+        mastery.main([*args, "--stages", "ricl", "--ricl-source", "elsewhere"])
+    assert commands == []
     with pytest.raises(SystemExit, match="not unseen"):
         mastery.main([*args, "--stages", "in-context", "--unseen", trained_on[0]])
 
