@@ -101,6 +101,7 @@ FINETUNE_TRAINING = ("--epochs", "20", "--lr", "1e-4", "--warmup", "50")
 ABLATION_DEMOS = (5, 10)  # and the in-context stage's --context-demos
 IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
 RICL_LAMBDA = 10.0  # the paper's
+CHUNK_HEADS = ("hidden", "relative")  # model.model's, written out: the driver imports no torch
 # initial conditions that neither the training demos (seeds 0, 2, 3) nor the evaluations (1) use
 CALIBRATION_SEED = 5
 CALIBRATION_LAMBDAS = ("0.25", "0.5", "1", "2", "3", "5", "7", "10", "20")
@@ -492,7 +493,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ricl-residual", action="store_true",
                    help="the ricl stage's chunk head regresses a correction to the "
                         "nearest neighbour's chunk, from zero (ricl-NAME-...-res)")  # fmt: skip
-    p.add_argument("--ricl-chunk-head", choices=("hidden", "relative"), default="hidden",
+    p.add_argument("--ricl-chunk-head", choices=CHUNK_HEADS, default="hidden",
                    help="relative: the ricl stage trains a relative chunk head alone onto "
                         "the same recipe's RICL-VLA (ricl-NAME-...-rel)")  # fmt: skip
     p.add_argument("--ricl-source", default=None,

@@ -698,3 +698,10 @@ def test_keep_copies_the_finished_networks_into_the_repo_and_a_new_machine_resto
     (base / "model.safetensors").write_bytes(b"trained again")
     reproduce.restore_kept()  # a finished run in the work folder is never overwritten
     assert (base / "model.safetensors").read_bytes() == b"trained again"
+
+
+def test_the_drivers_chunk_heads_are_the_models() -> None:
+    from experiments import mastery
+    from model.model import CHUNK_HEADS
+
+    assert mastery.CHUNK_HEADS == CHUNK_HEADS
