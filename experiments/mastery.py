@@ -357,13 +357,13 @@ def unseen_demos(a: argparse.Namespace) -> Path:
 def finetuned(a: argparse.Namespace, kind: str, task: str) -> Path:
     """The base's or the RICL-VLA's checkpoint finetuned on ``task``'s context demos."""
     source = checkpoint(a.name) if kind == "base" else checkpoint(ricl_name(a), "ricl")
-    suffix = "ft-fe" if a.finetune_front_end else "ft"
-    return source.with_name(f"{source.name}-{suffix}") / task
+    return source.with_name(f"{source.name}-ft{front_end_tag(a)}") / task
 
 
-def finetuned_method(a: argparse.Namespace, kind: str) -> str:
-    """The results' method: base-finetuned, or base-finetuned-fe with the front end trained."""
-    return f"{kind}-finetuned" + ("-fe" if a.finetune_front_end else "")
+def front_end_tag(a: argparse.Namespace) -> str:
+    """-fe in the finetuned checkpoints', cells' and logs' names where the finetuning trains
+    the front end too (--finetune-front-end)."""
+    return "-fe" if a.finetune_front_end else ""
 
 
 def stage_finetune(a: argparse.Namespace) -> None:
@@ -376,7 +376,7 @@ def stage_finetune(a: argparse.Namespace) -> None:
     if not kinds:
         raise SystemExit("the finetune stage finetunes the --methods base and ricl: name one")
     frozen = a.freeze_front_end and not a.finetune_front_end
-    fe = "-fe" if a.finetune_front_end else ""
+    fe = front_end_tag(a)
     for source in kinds.values():
         if not trained(source):
             raise SystemExit(f"{source} is not a finished training run")
@@ -402,7 +402,7 @@ def stage_finetune(a: argparse.Namespace) -> None:
                 buffers = {task: None if kind == "base" else demos / task}
                 name = f"finetuned{fe}-{ricl_name(a)}-{kind}-{task}"
                 url = stack.enter_context(taught_server(name, settings, buffers, a.context_demos))
-                methods += ["--method", f"{finetuned_method(a, kind)}={url}"]
+                methods += ["--method", f"{kind}-finetuned{fe}={url}"]
             run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", task,
                  "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
                  "--trace", "--merge", "--out", str(out)],
