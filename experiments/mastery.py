@@ -504,10 +504,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ricl-no-interpolation", action="store_true",
                    help="the ricl stage trains and serves without the interpolation layer: "
                         "the network's chunk is served as it is (ricl-NAME-...-noint)")  # fmt: skip
-    p.add_argument("--retrieval-camera", choices=("top", "wrist", WRIST_SCENE, TOP_WRIST),
+    p.add_argument("--retrieval", "--retrieval-camera", dest="retrieval_camera",
+                   choices=("top", "wrist", WRIST_SCENE, TOP_WRIST),
                    default=RETRIEVAL_CAMERA,
-                   help="the camera RICL and retrieve-and-play retrieve by (RICL's: top; "
-                        "another: ricl-NAME-CAMERA and evaluations *-NAME-CAMERA); "
+                   help="what RICL and retrieve-and-play retrieve by (--retrieval-camera, "
+                        "its older name, still works): a camera (RICL's: top; another: "
+                        "ricl-NAME-CAMERA and evaluations *-NAME-CAMERA) or a composite; "
                         "wrist-scene: the wrist's features with thumbnails of the fixed "
                         "cameras (model.encoders.WRIST_SCENE_ENCODER); top-wrist: the "
                         "wrist's and the top's features side by side")  # fmt: skip

@@ -319,11 +319,12 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert head[head.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1-wrist-scene-rel")
     assert head[head.index("--encoder") + 1] == WRIST_SCENE_ENCODER
     commands.clear()
-    mastery.main([*relative, "--retrieval-camera", "top-wrist", "--ricl-source", "elsewhere"])
-    (head,) = commands
-    assert head[head.index("--encoder") + 1] == f"{mastery.ENCODER}/wrist+{mastery.ENCODER}"
-    assert head[head.index("--out") + 1].endswith("ricl-x-lam1-top-wrist-rel")
-    commands.clear()
+    for option in ("--retrieval-camera", "--retrieval"):  # the older name and the newer
+        mastery.main([*relative, option, "top-wrist", "--ricl-source", "elsewhere"])
+        (head,) = commands
+        assert head[head.index("--encoder") + 1] == f"{mastery.ENCODER}/wrist+{mastery.ENCODER}"
+        assert head[head.index("--out") + 1].endswith("ricl-x-lam1-top-wrist-rel")
+        commands.clear()
     with pytest.raises(SystemExit, match="--ricl-chunk-head relative"):  # not silently ignored
         mastery.main([*args, "--stages", "ricl", "--ricl-source", "elsewhere"])
     assert commands == []
