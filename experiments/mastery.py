@@ -284,14 +284,20 @@ def stage_calibrate(a: argparse.Namespace) -> None:
         f"calibrate-{ricl_name(a)}")  # fmt: skip
 
 
+def networks(a: argparse.Namespace) -> dict[str, Path]:
+    """The two networks this recipe trains, by method: the base and the RICL-VLA."""
+    return {"base": checkpoint(a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
+
+
 def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
     """Per method, the server's settings: RICL and the base as trained here, and
     retrieve-and-play with the retrieval encoder RICL was trained with."""
     common = {"action_head": a.head}
+    trained_here = networks(a)
     return {
-        "ricl": {"checkpoint": str(checkpoint(ricl_name(a), "ricl")), "policy": "ricl", **common},
+        "ricl": {"checkpoint": str(trained_here["ricl"]), "policy": "ricl", **common},
         "retrieve-and-play": {"policy": "retrieve-and-play", "encoder": retrieval_encoder(a)},
-        "base": {"checkpoint": str(checkpoint(a.name)), "policy": "base", **common},
+        "base": {"checkpoint": str(trained_here["base"]), "policy": "base", **common},
     }
 
 
@@ -313,7 +319,7 @@ def taught_server(
 
 
 def stage_in_context(a: argparse.Namespace) -> None:
-    needed = {"base": checkpoint(a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
+    needed = networks(a)
     for ckpt in (needed[m] for m in a.methods if m in needed):  # retrieve-and-play needs none
         if not trained(ckpt):
             raise SystemExit(f"{ckpt} is not a finished training run")
@@ -356,7 +362,7 @@ def unseen_demos(a: argparse.Namespace) -> Path:
 
 def finetuned(a: argparse.Namespace, kind: str, task: str) -> Path:
     """The base's or the RICL-VLA's checkpoint finetuned on ``task``'s context demos."""
-    source = checkpoint(a.name) if kind == "base" else checkpoint(ricl_name(a), "ricl")
+    source = networks(a)[kind]
     return source.with_name(f"{source.name}-ft{front_end_tag(a)}") / task
 
 
@@ -371,8 +377,7 @@ def stage_finetune(a: argparse.Namespace) -> None:
     RICL-finetuned and base-finetuned), then evaluated on it from the in-context stage's
     initial conditions, into its results (RICL-finetuned retrieves from the same demos)."""
     demos = unseen_demos(a)
-    networks = {"base": checkpoint(a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
-    kinds = {kind: source for kind, source in networks.items() if kind in a.methods}
+    kinds = {kind: source for kind, source in networks(a).items() if kind in a.methods}
     if not kinds:
         raise SystemExit("the finetune stage finetunes the --methods base and ricl: name one")
     frozen = a.freeze_front_end and not a.finetune_front_end
