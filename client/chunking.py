@@ -40,6 +40,7 @@ from client.schema import ACTION_DIM, CONTROL_HZ, GRIPPER_INDEX, STATE
 ACTION_KEYS = ("actions", "query_actions")
 SCHEDULES = ("chunk", "state")
 HOLDING_CLOSURE = 0.3  # observed gripper closure above which the hand holds something
+GRIPPER_THRESHOLD = 0.5  # a gripper command above it closes the gripper
 
 
 class Policy(Protocol):
@@ -80,11 +81,20 @@ def chunk_from_result(result: dict) -> np.ndarray:
     return chunk
 
 
-def postprocess_action(action: np.ndarray, gripper_threshold: float = 0.5) -> np.ndarray:
+def postprocess_action(
+    action: np.ndarray, gripper_threshold: float = GRIPPER_THRESHOLD
+) -> np.ndarray:
     """Clip every dimension to [-1, 1] and binarise the gripper (1 closed, 0 open)."""
     action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
     action[GRIPPER_INDEX] = 1.0 if action[GRIPPER_INDEX] > gripper_threshold else 0.0
     return action
+
+
+def first_close(gripper: np.ndarray, threshold: float = GRIPPER_THRESHOLD) -> int:
+    """Index of the first gripper command in ``gripper`` (T,) that closes it, as
+    postprocess_action binarises; len(gripper) if none does."""
+    closes = np.flatnonzero(np.asarray(gripper) > threshold)
+    return int(closes[0]) if len(closes) else len(gripper)
 
 
 class ChunkExecutor:
@@ -96,7 +106,7 @@ class ChunkExecutor:
         steps_before_grasp: int = 3,
         steps_after_grasp: int = 8,
         grasp_threshold: float = 0.9,
-        gripper_threshold: float = 0.5,
+        gripper_threshold: float = GRIPPER_THRESHOLD,
         schedule: str = "chunk",
     ) -> None:
         if steps_before_grasp < 1 or steps_after_grasp < 1:

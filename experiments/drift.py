@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from client.chunking import first_close
 from client.demos import aux_labels_path, demo_paths
 from client.schema import GRIPPER_INDEX
 from experiments.neighbours import nearest_rows, report
@@ -42,18 +43,11 @@ from model.train import DEFAULT_CACHE_DIR
 
 OBJECT_XY = slice(0, 2)  # aux labels: the task's primary object (sim_client.tasks.aux_labels)
 TCP_XY = slice(41, 43)  # ... and the TCP, after the 12 scene-item slots
-CLOSED_ABOVE = 0.5  # a gripper command above it closes (client.chunking.postprocess_action)
 
 
 def hand_to_object(aux: np.ndarray) -> np.ndarray:
     """(T, aux) labels -> (T, 2) object minus TCP, metres."""
     return aux[:, OBJECT_XY] - aux[:, TCP_XY]
-
-
-def first_close(gripper: np.ndarray) -> int:
-    """Index of the first closing gripper command, len(gripper) if it never closes."""
-    closed = np.nonzero(gripper > CLOSED_ABOVE)[0]
-    return int(closed[0]) if len(closed) else len(gripper)
 
 
 def demo_offsets(task_demos: Path) -> dict[str, np.ndarray]:

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from client import schema
+from client.chunking import first_close
 from client.demos import aux_labels_path, demo_paths, load_demo
 from model.checkpoint import load_checkpoint
 from model.dataset import HAND_COLUMNS
@@ -67,8 +68,7 @@ def demo_errors(model, path: Path, relative: bool) -> tuple[np.ndarray, np.ndarr
     errors = 100 * np.linalg.norm(
         located - targets(aux, cfg.aux_dim, cfg.aux_slots, slot, relative), axis=-1
     )
-    closes = np.flatnonzero(demo[schema.ACTIONS][:, schema.GRIPPER_INDEX] > 0.5)
-    first = int(closes[0]) if len(closes) else len(errors)
+    first = first_close(demo[schema.ACTIONS][:, schema.GRIPPER_INDEX])
     approach = np.zeros(len(errors), bool)
     approach[max(0, first - APPROACH_STEPS) : first] = True
     return errors, approach

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from conftest import make_demo
 
+from client.chunking import first_close
 from client.demos import aux_labels_path
 from experiments import drift
 
@@ -101,5 +102,6 @@ def test_an_episode_without_a_trace_or_a_demo_without_aux_is_refused(
 
 
 def test_a_task_done_with_a_closed_gripper_has_no_window_before_its_close() -> None:
-    assert drift.first_close(np.array([1.0, 1.0])) == 0
-    assert drift.first_close(np.array([0.0, 0.2])) == 2
+    assert first_close(np.array([1.0, 1.0])) == 0
+    assert first_close(np.array([0.0, 0.2])) == 2
+    assert first_close(np.array([0.0, 0.5, 0.51])) == 2  # above 0.5 closes, as executed
