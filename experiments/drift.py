@@ -36,13 +36,18 @@ import numpy as np
 from client.chunking import first_close
 from client.demos import aux_labels_path, demo_paths
 from client.schema import GRIPPER_INDEX
-from experiments.neighbours import nearest_rows, report
+from experiments.neighbours import copied_error, nearest_rows, report
 from model.data import load_demos
 from model.encoders import make_encoder
 from model.train import DEFAULT_CACHE_DIR
+from sim_client.goals import AUX_DIM
+from sim_client.tasks import SCENE_ITEMS
 
-OBJECT_XY = slice(0, 2)  # aux labels: the task's primary object (sim_client.tasks.aux_labels)
-TCP_XY = slice(41, 43)  # ... and the TCP, after the 12 scene-item slots
+# sim_client.tasks.aux_labels: the goal's aux target (the task's primary object first), the
+# scene items' slots, then the TCP
+OBJECT_XY = slice(0, 2)
+TCP_COLUMN = AUX_DIM + 3 * len(SCENE_ITEMS)
+TCP_XY = slice(TCP_COLUMN, TCP_COLUMN + 2)
 
 
 def hand_to_object(aux: np.ndarray) -> np.ndarray:
@@ -114,13 +119,11 @@ def teacher_forced(task_demos: Path, encoder_spec: str, cache_dir: Path) -> floa
         raise SystemExit(f"{task_demos}: leaving one demo out needs >= 2 demos with aux labels")
     near = nearest_rows([d.retrieval for d in demos])
     offsets = [hand_to_object(d.aux) for d in demos]  # type: ignore[arg-type]
-    pool = np.concatenate(offsets)
-    mismatches = []
-    for demo, own, rows in zip(demos, offsets, near, strict=True):
-        before = first_close(demo.actions[:, GRIPPER_INDEX])
-        mismatches.append(np.linalg.norm(own - pool[rows], axis=1)[:before])
-    before_close = np.concatenate(mismatches)
-    return 100 * float(np.median(before_close)) if len(before_close) else None
+    mismatches = copied_error(offsets, near, "distance")
+    before = np.concatenate(
+        [np.arange(len(d.actions)) < first_close(d.actions[:, GRIPPER_INDEX]) for d in demos]
+    )
+    return 100 * float(np.median(mismatches[before])) if before.any() else None
 
 
 def score(eval_dir: Path, demos_dir: Path, encoder: str | None, cache_dir: Path) -> dict:
