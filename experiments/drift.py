@@ -90,8 +90,8 @@ def episode_figures(
     return mismatches, at_close
 
 
-def closed_loop(episodes: Path, task_demos: Path) -> dict:
-    offsets = demo_offsets(task_demos)
+def closed_loop(episodes: Path, offsets: dict[str, np.ndarray]) -> dict:
+    """The figures of one method's episodes on one task; ``offsets`` its demo_offsets."""
     mismatches: list[float] = []
     at_close: list[float] = []
     files = sorted(episodes.glob("episode_*.json"))
@@ -129,10 +129,13 @@ def teacher_forced(task_demos: Path, encoder_spec: str, cache_dir: Path) -> floa
 def score(eval_dir: Path, demos_dir: Path, encoder: str | None, cache_dir: Path) -> dict:
     """method -> task -> figures (and "teacher-forced" -> task -> cm with an encoder)."""
     results: dict = {}
+    offsets: dict[str, dict[str, np.ndarray]] = {}  # per task, read once for every method
     for method_dir in sorted(p for p in (eval_dir / "episodes").iterdir() if p.is_dir()):
         for task_dir in sorted(p for p in method_dir.iterdir() if p.is_dir()):
-            figures = closed_loop(task_dir, demos_dir / task_dir.name)
-            results.setdefault(method_dir.name, {})[task_dir.name] = figures
+            task = task_dir.name
+            if task not in offsets:
+                offsets[task] = demo_offsets(demos_dir / task)
+            results.setdefault(method_dir.name, {})[task] = closed_loop(task_dir, offsets[task])
     if encoder:
         tasks = sorted({t for by_task in results.values() for t in by_task})
         results["teacher-forced"] = {
