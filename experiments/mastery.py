@@ -136,8 +136,8 @@ def checkpoint(name: str, kind: str = "base") -> Path:
 def ricl_name(a: argparse.Namespace) -> str:
     """NAME for RICL's lambda (10) and retrieval camera (top); NAME-lamL, NAME-wrist,
     NAME-lamL-wrist otherwise, then -res for a residual chunk head, -rel for a relative
-    one and -noint without the interpolation layer: the RICL checkpoint's and the
-    evaluations' name."""
+    one (-rel-cue when it reads the object cue) and -noint without the interpolation layer:
+    the RICL checkpoint's and the evaluations' name."""
     parts = [a.name]
     if a.ricl_lambda != RICL_LAMBDA:
         parts.append(f"lam{a.ricl_lambda:g}")
@@ -147,6 +147,8 @@ def ricl_name(a: argparse.Namespace) -> str:
         parts.append("res")
     if a.ricl_chunk_head == "relative":
         parts.append("rel")
+    if a.object_cue:
+        parts.append("cue")
     if a.ricl_no_interpolation:
         parts.append("noint")
     return "-".join(parts)
@@ -246,13 +248,15 @@ def _ricl_source(a: argparse.Namespace) -> tuple[Path, list[str]]:
         return base, ["--lr", "3e-4", "--warmup", "200", *RICL_AUGMENT, *residual,
                       "--heads", a.heads]  # fmt: skip
     plain = argparse.Namespace(
-        **{**vars(a), "ricl_chunk_head": "hidden", "ricl_no_interpolation": False}
-    )
+        **{**vars(a), "ricl_chunk_head": "hidden", "ricl_no_interpolation": False,
+           "object_cue": False}
+    )  # fmt: skip
     source = CKPTS / a.ricl_source if a.ricl_source else checkpoint(ricl_name(plain), "ricl")
     if not trained(source):
         raise SystemExit(f"{source} is not a finished RICL run; run the ricl stage without "
                          "--ricl-chunk-head first")  # fmt: skip
-    return source, [*RELATIVE_HEAD_TRAINING, "--chunk-head", "relative", "--heads", "chunk"]
+    cue = ["--object-cue"] if a.object_cue else []
+    return source, [*RELATIVE_HEAD_TRAINING, "--chunk-head", "relative", *cue, "--heads", "chunk"]
 
 
 def calibration_demos(a: argparse.Namespace) -> Path:
@@ -506,6 +510,10 @@ def main(argv: list[str] | None = None) -> int:
                         "checkpoints/) the head trains onto, instead of the same recipe's; "
                         "its transformer and front end are kept, so its retrieval need not "
                         "be this one's")  # fmt: skip
+    p.add_argument("--object-cue", action="store_true",
+                   help="with --ricl-chunk-head relative: the head also reads where each "
+                        "neighbour's grasped object is in the query's frames (model.cue; "
+                        "ricl-NAME-...-rel-cue)")  # fmt: skip
     p.add_argument("--ricl-no-interpolation", action="store_true",
                    help="the ricl stage trains and serves without the interpolation layer: "
                         "the network's chunk is served as it is (ricl-NAME-...-noint)")  # fmt: skip
@@ -543,6 +551,9 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{outside}: not among --tasks; lambda is chosen on priming tasks")
     if overlap := sorted(set(a.unseen) & set(a.tasks)):
         raise SystemExit(f"{overlap}: trained on, so not unseen; pick tasks outside --tasks")
+    if a.object_cue and a.ricl_chunk_head != "relative":
+        raise SystemExit("--object-cue is read by the relative chunk head: add "
+                         "--ricl-chunk-head relative")  # fmt: skip
     if a.ricl_source and a.ricl_chunk_head != "relative":
         raise SystemExit("--ricl-source names what a relative head trains onto: add "
                          "--ricl-chunk-head relative, or drop --ricl-source")  # fmt: skip

@@ -85,8 +85,12 @@ def feature_sets(
 ) -> dict[str, list[np.ndarray]]:
     """``demos`` loaded with the top-camera retrieval encoder, ``wrist`` the same demos
     with it on the wrist camera, ``wrist_scene`` with WRIST_SCENE_ENCODER."""
+    width = predictor.config.feature_dim  # the front end's columns, not the object cue's
     front_end = [
-        predictor.encode_steps([d.images[:, c] for c in range(d.images.shape[1])]) for d in demos
+        predictor.encode_steps([d.images[:, c] for c in range(d.images.shape[1])], d.actions)[
+            ..., :width
+        ]
+        for d in demos
     ]
     top = [d.retrieval for d in demos]
     by_wrist = [d.retrieval for d in wrist]

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from model import cue
 from model.batch import Batch, hide_joints, pad_tokens
 from model.data import DemoRecord, Neighbours, step_chunks
 from model.decoding import copy_table
@@ -95,6 +96,8 @@ class TrainingSet:
         task_of_demo = np.array([tasks.index(d.task_id) for d in demos])
         self.task_of_row = task_of_demo[self.demo_of_row]
         self.prompt_of_task = np.stack([prompt_inputs[prompt_of_task[t]] for t in tasks])
+        # (N, cameras, cue.STEP_WIDTH): each step's grasp colour and own object cue
+        self.step_cues = self._step_cues() if (k and config.object_cue) else None
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
@@ -113,6 +116,18 @@ class TrainingSet:
         for row in tqdm(nearest, desc="copy tables", unit="chunk"):
             tables[row] = copy_table(self.tokenizer, self.tokens[row], eos)
         return tables
+
+    def _step_cues(self) -> np.ndarray:
+        demos = tqdm(self.demos, desc="object cues", unit="demo")
+        return np.concatenate(
+            [cue.step_cues(np.asarray(d.images), d.actions[:, -1]) for d in demos]
+        )
+
+    def _cues(self, rows: np.ndarray, near: np.ndarray) -> torch.Tensor | None:
+        """(B, K, cue.INPUT_WIDTH) object cue inputs of ``rows`` against neighbours ``near``."""
+        if self.step_cues is None:
+            return None
+        return torch.from_numpy(cue.cue_inputs(self.images(rows), self.step_cues[near]))
 
     def images(self, rows: np.ndarray) -> np.ndarray:
         return np.stack([self.demos[self.demo_of_row[r]].images[self.step_of_row[r]] for r in rows])
@@ -302,11 +317,13 @@ class TrainingSet:
             distance = self.distance[rows].copy()
             self._unrelated(rows, near, distance, augment.unrelated_neighbours, generator)
             features = torch.from_numpy(self.features[near])
+            cues = self._cues(rows, near)
             groups = np.concatenate([near, rows[:, None]], axis=1)
             neighbour_chunks = torch.from_numpy(self.chunks[near])
             distance = torch.from_numpy(distance)
         else:
             features = torch.zeros(len(rows), 0, cfg.cameras, cfg.feature_dim)
+            cues = None
             groups = rows[:, None]
             neighbour_chunks = torch.zeros(len(rows), 0, cfg.horizon, cfg.action_dim)
             distance = torch.zeros(len(rows))
@@ -347,6 +364,7 @@ class TrainingSet:
             neighbour_chunks=neighbour_chunks,
             query_actions=query_actions,
             query_features=query_features,
+            cues=cues,
         )
         return Batch(
             context,

@@ -24,6 +24,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from model import cue
 from model.batch import hide_joints, pad_tokens
 from model.checkpoint import Checkpoint, checkpoint_id, load_checkpoint
 from model.decoding import ActionGrammar, copy_table
@@ -54,7 +55,7 @@ class NeighbourLike(Protocol):
     distance: float
     actions: np.ndarray  # (horizon, 8) raw chunk from the neighbour's step
     state: np.ndarray  # (8,)
-    policy_features: np.ndarray | None  # (cameras, feature_dim), from encode_steps
+    policy_features: np.ndarray | None  # (cameras, config.stored_feature_dim), from encode_steps
     prompt: str
 
 
@@ -134,14 +135,22 @@ class Predictor:
     # --- the store's per-step features ----------------------------------------------
 
     @torch.inference_mode()
-    def encode_steps(self, images: list[np.ndarray]) -> np.ndarray:
-        """Per camera (T, H, W, 3) frames -> (T, cameras, feature_dim) float16 (StepEncoder)."""
+    def encode_steps(self, images: list[np.ndarray], actions: np.ndarray) -> np.ndarray:
+        """A demo's per camera (T, H, W, 3) frames and (T, 8) actions -> (T, cameras,
+        config.stored_feature_dim) float16 (StepEncoder): the front end's features, then,
+        for a network that reads the object cue, the step's cue columns (model.cue)."""
         prepared = prepare_images(images, self.config.image_size)
         out = [
             self.model.encode_images(torch.from_numpy(prepared[i : i + ENCODE_BATCH]))
             for i in range(0, len(prepared), ENCODE_BATCH)
         ]
-        return torch.cat(out).numpy().astype(np.float16)
+        features = torch.cat(out).numpy()
+        if self.config.object_cue:
+            gripper = np.asarray(actions, np.float32)[:, -1]
+            if len(gripper) != len(prepared):
+                raise ValueError(f"{len(prepared)} frames but {len(gripper)} actions")
+            features = np.concatenate([features, cue.step_cues(prepared, gripper)], -1)
+        return features.astype(np.float16)
 
     # --- one batch of queries -----------------------------------------------------------
 
@@ -167,7 +176,7 @@ class Predictor:
 
     def _neighbour_features(self, neighbour: NeighbourLike) -> np.ndarray:
         cfg = self.config
-        wanted = (cfg.cameras, cfg.feature_dim)
+        wanted = (cfg.cameras, cfg.stored_feature_dim)
         features = neighbour.policy_features
         if features is None or np.shape(features) != wanted:
             raise ValueError(
@@ -195,9 +204,15 @@ class Predictor:
             [self.ckpt.norm.state.normalize(np.stack([g.state for g in grp])) for grp in groups]
         )
         shape = (len(queries), k)
-        features = np.stack([[self._neighbour_features(n) for n in u] for u in used]) if k else (
-            np.zeros((*shape, cfg.cameras, cfg.feature_dim), np.float32)
+        stored = np.stack([[self._neighbour_features(n) for n in u] for u in used]) if k else (
+            np.zeros((*shape, cfg.cameras, cfg.stored_feature_dim), np.float32)
         )  # fmt: skip
+        features = np.ascontiguousarray(stored[..., : cfg.feature_dim])
+        cues = (
+            torch.from_numpy(cue.cue_inputs(images, stored[..., cfg.feature_dim :]))
+            if cfg.object_cue
+            else None
+        )
         chunks = np.stack([[self._neighbour_chunk(n) for n in u] for u in used]) if k else (
             np.zeros((*shape, cfg.horizon, cfg.action_dim), np.float32)
         )  # fmt: skip
@@ -208,6 +223,7 @@ class Predictor:
             states=self._states(states),
             neighbour_chunks=torch.from_numpy(chunks.astype(np.float32)),
             query_actions=torch.full((len(queries), 1), cfg.bos_id, dtype=torch.long),
+            cues=cues,
         )
         return context, used
 

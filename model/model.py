@@ -36,6 +36,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from model import cue
 from model.interpolation import interpolated_probs
 from model.relative import RelativeChunkHead
 from model.vision import VisualFrontEnd
@@ -77,6 +78,9 @@ class RiclConfig:
     # reads only the neighbours and how the query differs from them (needs neighbours)
     chunk_head: str = "hidden"
     relative_camera: int = 2  # the camera whose features the relative head compares (wrist)
+    # the relative head also reads the object cue (model.cue): where each neighbour's grasped
+    # object is in the query's frames; a stored step's features then carry its cue columns
+    object_cue: bool = False
     aux_dim: int = 5  # the training-only aux head's output (where the task's object is)
     aux_slots: int = 12  # scene-item slots the per-camera aux heads locate (training only)
 
@@ -103,8 +107,14 @@ class RiclConfig:
 
     @property
     def feature_dim(self) -> int:
-        """Width of one camera's front-end features (what a store caches per image)."""
+        """Width of one camera's front-end features."""
         return 2 * self.keypoints + 2 * self.conv_width
+
+    @property
+    def stored_feature_dim(self) -> int:
+        """Width of one camera's row in what a store caches per step: the front end's
+        features, then the object cue's columns when the network reads the cue."""
+        return self.feature_dim + (cue.STEP_WIDTH if self.object_cue else 0)
 
 
 @dataclass
@@ -131,6 +141,8 @@ class Context:
     # (B, cameras, feature_dim): the query's front-end features, computed beforehand (training
     # on a frozen front end); None: the front end reads query_images
     query_features: torch.Tensor | None = None
+    # (B, K, cue.INPUT_WIDTH): the object cue's inputs (config.object_cue only)
+    cues: torch.Tensor | None = None
 
 
 class LayerCache:
@@ -205,6 +217,9 @@ class RiclTransformer(nn.Module):
             raise ValueError(
                 "the relative chunk head compares the query with neighbours: needs some"
             )
+        if config.object_cue and config.chunk_head != "relative":
+            raise ValueError("the object cue is read by the relative chunk head: needs "
+                             "chunk_head='relative'")  # fmt: skip
         self.config = config
         d = config.d_model
         self.front_end = VisualFrontEnd(config.cameras, config.conv_width, config.keypoints)
@@ -246,6 +261,7 @@ class RiclTransformer(nn.Module):
                 config.action_dim,
                 config.state_dim,
                 config.feature_dim,
+                cue_dim=cue.INPUT_WIDTH if config.object_cue else 0,
             )
             if config.chunk_head == "relative"
             else None
@@ -417,6 +433,7 @@ class RiclTransformer(nn.Module):
             ctx.neighbour_chunks,
             query_state - ctx.states[:, :-1].float(),
             query_features[:, None] - ctx.neighbour_features[:, :, camera].float(),
+            ctx.cues,
         )
 
     @torch.no_grad()

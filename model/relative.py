@@ -34,12 +34,15 @@ class RelativeChunkHead(nn.Module):
         feature_dim: int,
         hidden: int = 512,
         dropout: float = 0.1,
+        cue_dim: int = 0,
     ) -> None:
+        """``cue_dim``: width of each neighbour's object cue inputs (model.cue; 0: none)."""
         super().__init__()
         self.horizon, self.action_dim = horizon, action_dim
+        self.cue_dim = cue_dim
         chunk_values = horizon * action_dim
         self.per_neighbour = nn.Sequential(
-            nn.Linear(chunk_values + state_dim + feature_dim, hidden),
+            nn.Linear(chunk_values + state_dim + feature_dim + cue_dim, hidden),
             nn.GELU(),
             nn.Dropout(dropout),
         )
@@ -64,11 +67,20 @@ class RelativeChunkHead(nn.Module):
         neighbour_chunks: torch.Tensor,
         state_offsets: torch.Tensor,
         feature_offsets: torch.Tensor,
+        cues: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """(B, K, horizon, action_dim) chunks, (B, K, state_dim) query minus neighbour states,
-        (B, K, feature_dim) query minus neighbour features -> (B, horizon, action_dim)."""
+        (B, K, feature_dim) query minus neighbour features, (B, K, cue_dim) object cue
+        inputs when the head reads them -> (B, horizon, action_dim)."""
         chunks = neighbour_chunks.flatten(2).float()
-        inputs = torch.cat([chunks, state_offsets.float(), feature_offsets.float()], dim=-1)
+        parts = [chunks, state_offsets.float(), feature_offsets.float()]
+        if self.cue_dim:
+            if cues is None or cues.shape[-1] != self.cue_dim:
+                got = None if cues is None else tuple(cues.shape)
+                raise ValueError(f"this head reads {self.cue_dim} object cue inputs per "
+                                 f"neighbour (model.cue), got {got}")  # fmt: skip
+            parts.append(cues.float())
+        inputs = torch.cat(parts, dim=-1)
         hidden = self.per_neighbour(inputs) + self.rank_emb
         out = self.out(hidden.flatten(1))
         correction, logits = out[:, : chunks.shape[-1]], out[:, chunks.shape[-1] :]

@@ -143,6 +143,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="relative: the chunk head reads only the neighbours and how the query "
                         "differs from them (model.relative); with --heads chunk it trains "
                         "alone")  # fmt: skip
+    p.add_argument("--object-cue", action="store_true",
+                   help="with --chunk-head relative: the head also reads where each "
+                        "neighbour's grasped object is in the query's frames "
+                        "(model.cue)")  # fmt: skip
     p.add_argument("--interpolation-lambda", type=float, default=10.0,
                    help="w = exp(-lambda d / d_max) in training; serving uses it too")  # fmt: skip
     p.add_argument("--encoder", default="efficientnet-lite0@160", help="retrieval encoder spec")
@@ -238,6 +242,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "prime":
         if args.base and args.chunk_residual:
             raise SystemExit("--chunk-residual corrects a retrieved chunk: the --base VLA has none")
+        if args.object_cue and args.chunk_head != "relative":
+            raise SystemExit("--object-cue is read by the relative chunk head: add "
+                             "--chunk-head relative")  # fmt: skip
         if args.base and args.chunk_head == "relative":
             raise SystemExit("--chunk-head relative compares the query with neighbours: the "
                              "--base VLA retrieves none")  # fmt: skip
@@ -247,6 +254,7 @@ def main(argv: list[str] | None = None) -> None:
             interpolation_lambda=args.interpolation_lambda,
             chunk_residual=args.chunk_residual,
             chunk_head=args.chunk_head,
+            object_cue=args.object_cue,
             prompt_encoder=args.prompt_encoder,
             image_size=args.image_size,
             d_model=args.d_model,

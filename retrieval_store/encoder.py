@@ -35,13 +35,15 @@ class StepEncoder(Protocol):
     """A policy's own per-step image features, cached with each stored demo.
 
     ``encode_steps`` takes the frames of the three cameras (each (T, H, W, 3) uint8, any
-    size) and returns (T, cameras, dim) float16. Neighbours carry these, so a retrieved
-    group costs the policy no image work at query time.
+    size) and the demo's (T, 8) actions, and returns (T, cameras, dim) float16. Neighbours
+    carry these, so a retrieved group costs the policy no image work at query time. The
+    actions are there for features that depend on what the demo does (the object cue reads
+    what its gripper first closes on: model.cue).
     """
 
     encoder_id: str
 
-    def encode_steps(self, images: list[np.ndarray]) -> np.ndarray: ...
+    def encode_steps(self, images: list[np.ndarray], actions: np.ndarray) -> np.ndarray: ...
 
 
 RETRIEVAL_CAMERA = "top"  # RICL's: DINOv2 on the exterior camera

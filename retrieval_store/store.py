@@ -378,7 +378,7 @@ class RetrievalStore:
             policy_id = self.policy_encoder.encoder_id if self.policy_encoder else None
             if policy_id and meta.get("policy_encoder_id") != policy_id:
                 log.info("computing %s's policy features (%s)", demo_dir, policy_id)
-                policy = self._policy_features([npz[f"{c}_image"] for c in CAMERAS])
+                policy = self._policy_features([npz[f"{c}_image"] for c in CAMERAS], actions)
                 meta = self._replace(demo_dir, "policy_features", policy, meta, "policy_encoder_id")
         # Read into memory, not memory-mapped: a mapping holds a file descriptor per demo.
         features = np.load(demo_dir / "features.npy", allow_pickle=False)
@@ -579,7 +579,9 @@ class RetrievalStore:
         size = self.encoder.image_size
         staging.mkdir()
         with ThreadPoolExecutor(max_workers=3, thread_name_prefix="ricl-stage") as pool:
-            policy_job = pool.submit(self._policy_features, [demo.images(c) for c in CAMERAS])
+            policy_job = pool.submit(
+                self._policy_features, [demo.images(c) for c in CAMERAS], demo.actions
+            )
             cameras = retrieval_cameras(self.encoder)
             embedded = {c: resize_batch_with_pad(demo.images(c), size) for c in cameras}
             features_job = pool.submit(self._embed, embedded, f"{task_id} (new demo)")
@@ -649,10 +651,10 @@ class RetrievalStore:
 
         return embed_in_batches(self.encoder, images, self.encode_batch, logged)
 
-    def _policy_features(self, images: list[np.ndarray]) -> np.ndarray | None:
+    def _policy_features(self, images: list[np.ndarray], actions: np.ndarray) -> np.ndarray | None:
         if self.policy_encoder is None:
             return None
-        return np.asarray(self.policy_encoder.encode_steps(images), dtype=np.float16)
+        return np.asarray(self.policy_encoder.encode_steps(images, actions), dtype=np.float16)
 
     def _write_features(
         self,

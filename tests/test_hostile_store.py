@@ -203,7 +203,7 @@ class BrokenStepEncoder:
 
     encoder_id = "broken-step-encoder"
 
-    def encode_steps(self, images: list[np.ndarray]) -> np.ndarray:
+    def encode_steps(self, images: list[np.ndarray], actions: np.ndarray) -> np.ndarray:
         raise RuntimeError("the policy front end failed")
 
 

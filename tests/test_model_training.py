@@ -223,7 +223,7 @@ def _queries(demos, predictor: Predictor):
     """Queries from demo 0 with neighbours from demo 1 (duck-typed like the server's)."""
     query_demo, other = demos[0], demos[1]
     frames = [np.asarray(other.images[:, c]) for c in range(3)]
-    other_features = predictor.encode_steps(frames)
+    other_features = predictor.encode_steps(frames, other.actions)
     queries, neighbours = [], []
     for step in (0, 5):
         queries.append(

@@ -81,7 +81,7 @@ class MeanColourSteps:
         self.encoder_id = name
         self.calls = 0
 
-    def encode_steps(self, images: list[np.ndarray]) -> np.ndarray:
+    def encode_steps(self, images: list[np.ndarray], actions: np.ndarray) -> np.ndarray:
         self.calls += 1
         return np.stack([im.mean(axis=(1, 2)) for im in images], axis=1).astype(np.float16)
 

@@ -1,0 +1,100 @@
+"""The object cue: where the thing a demo's gripper closes on appears in another frame.
+
+A demo says which object its task is about: the one between the fingers when the gripper
+first closes. Its colour (the median of a patch between the fingers of the wrist camera at
+that step) is the demo's *grasp colour*. Any frame can then be searched for it: per camera,
+the similarity-weighted mean pixel position and the share of pixels that match. The query's
+cue, searched with a retrieved neighbour's grasp colour, against that neighbour's own cue
+tells a network where the demo's object is now compared to where it was in the demo, for an
+object no priming task showed, which the front end trained on priming objects cannot.
+
+Measured before this was built (20 held-out demos per task, a ridge from the top camera's
+cue to the object's table x, y, leave 4 demos out): the pink egg to 1.4 cm and the blue block
+to 3.2 cm, where a ridge on the base's front-end features gave the egg 8.3 cm. A white object
+on a white table (the kitchen cup: 17 cm) is not found, and a demo whose gripper is closed
+from its first steps (a push) has no grasp colour: its cue is marked absent.
+
+Everything here is numpy on the front end's input images (model.vision.prepare_images), the
+same in training and serving.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from client import schema
+from client.chunking import GRIPPER_THRESHOLD
+
+WRIST = schema.CAMERAS.index("wrist")
+# between the fingers in the wrist camera (fractions of its side; measured on the sim's frames)
+GRASP_ROWS = (0.49, 0.69)
+GRASP_COLS = (0.45, 0.56)
+MIN_CLOSE_STEP = 3  # a gripper closed from the demo's first steps closes on nothing yet
+SIGMA = 0.1  # colour distance (RGB in [0, 1]) at which a pixel's similarity is e^-0.5
+STRIDE = 2  # pixels searched: every second row and column of the front end's input
+MASS_FLOOR = 1e-3  # the matching share below which a cue reads "not seen"
+STEP_WIDTH = 6  # columns a stored step's cue adds per camera: grasp colour (3), x, y, mass
+INPUT_WIDTH = 19  # per neighbour: the query's cue (3 per camera), its offset (3), present
+
+
+def grasp_colour(wrist: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """(T, S, S, 3) uint8 wrist frames and (T,) gripper commands -> (3,) float32 RGB in
+    [0, 1] between the fingers at the first close; NaN where the demo has no such step."""
+    closes = np.flatnonzero(np.asarray(gripper) > GRIPPER_THRESHOLD)
+    if not len(closes) or closes[0] < MIN_CLOSE_STEP:
+        return np.full(3, np.nan, np.float32)
+    frame = wrist[closes[0]]
+    side_r, side_c = frame.shape[:2]
+    rows = slice(int(GRASP_ROWS[0] * side_r), int(GRASP_ROWS[1] * side_r))
+    cols = slice(int(GRASP_COLS[0] * side_c), int(GRASP_COLS[1] * side_c))
+    patch = frame[rows, cols].reshape(-1, 3).astype(np.float32) / 255.0
+    return np.median(patch, axis=0).astype(np.float32)
+
+
+def locate(images: np.ndarray, colours: np.ndarray) -> np.ndarray:
+    """(B, cameras, S, S, 3) uint8 frames and (B, K, 3) colours -> (B, K, cameras, 3):
+    per colour and camera the matching pixels' mean position (x, y in [-1, 1]) and how
+    many match (log share, 0 at MASS_FLOOR and below, 1 when every pixel does).
+    A NaN colour gives zeros."""
+    pixels = images[:, :, ::STRIDE, ::STRIDE].astype(np.float32) / 255.0  # (B, C, H, W, 3)
+    height, width = pixels.shape[2:4]
+    ys = (np.arange(height, dtype=np.float32) + 0.5) / height * 2 - 1
+    xs = (np.arange(width, dtype=np.float32) + 0.5) / width * 2 - 1
+    absent = ~np.isfinite(colours).all(-1)  # (B, K)
+    safe = np.where(absent[..., None], 0.0, colours).astype(np.float32)
+    diff = pixels[:, None] - safe[:, :, None, None, None, :]  # (B, K, C, H, W, 3)
+    similarity = np.exp(-(diff**2).sum(-1) / (2 * SIGMA**2))  # (B, K, C, H, W)
+    mass = similarity.sum((-2, -1)) + 1e-12
+    x = (similarity.sum(-2) * xs).sum(-1) / mass
+    y = (similarity.sum(-1) * ys).sum(-1) / mass
+    share = np.log(np.maximum(mass / (height * width), MASS_FLOOR)) / -np.log(MASS_FLOOR) + 1
+    out = np.stack([x, y, share], -1).astype(np.float32)
+    out[absent] = 0.0
+    return out
+
+
+def step_cues(images: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """A demo's (T, cameras, S, S, 3) frames and (T,) gripper -> (T, cameras, STEP_WIDTH):
+    per step and camera its grasp colour and its own cue searched with it (a store keeps
+    these beside the front end's features, so a retrieved step brings its colour along)."""
+    colour = grasp_colour(images[:, WRIST], gripper)
+    steps, cameras = images.shape[:2]
+    found = locate(images, np.broadcast_to(colour, (steps, 1, 3)))[:, 0]
+    colours = np.broadcast_to(colour, (steps, cameras, 3))
+    return np.concatenate([colours, found], -1).astype(np.float32)
+
+
+def cue_inputs(query_images: np.ndarray, neighbour_cues: np.ndarray) -> np.ndarray:
+    """The query's (B, cameras, S, S, 3) frames and its neighbours' stored (B, K, cameras,
+    STEP_WIDTH) cues -> (B, K, INPUT_WIDTH): per neighbour the query's cue searched with that
+    neighbour's grasp colour, its offset from the neighbour's own, and whether the colour
+    exists (all zeros where it does not)."""
+    colours = neighbour_cues[:, :, 0, :3].astype(np.float32)  # every camera row holds it
+    own = neighbour_cues[..., 3:].astype(np.float32)  # (B, K, C, 3)
+    found = locate(query_images, colours)  # (B, K, C, 3)
+    present = np.isfinite(colours).all(-1)  # (B, K)
+    offset = np.where(present[..., None, None], found - own, 0.0)
+    batch, k = present.shape
+    return np.concatenate(
+        [found.reshape(batch, k, -1), offset.reshape(batch, k, -1), present[..., None]], -1
+    ).astype(np.float32)

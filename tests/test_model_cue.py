@@ -1,0 +1,141 @@
+"""The object cue (model.cue): a demo's grasp colour, found again in other frames, and the
+relative head that reads it, trained and served."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from doubles import TinyEncoder, write_synthetic_demos
+from test_model_training import FAST, TINY, quick, train_config
+
+from model import cue
+from model.inference import Predictor
+from model.model import RiclConfig, RiclTransformer
+from model.train import prime
+from retrieval_store.demo import action_chunk
+
+SIDE = 48
+PINK = np.array([250, 140, 215], np.uint8)
+
+
+def frames_with_square(steps: int, top: int, left: int, colour: np.ndarray) -> np.ndarray:
+    """(steps, 3 cameras, SIDE, SIDE, 3): grey frames, an 8 px square of ``colour`` at
+    (top, left) in every camera."""
+    images = np.full((steps, 3, SIDE, SIDE, 3), 128, np.uint8)
+    images[:, :, top : top + 8, left : left + 8] = colour
+    return images
+
+
+def wrist_holding(colour: np.ndarray, steps: int = 10) -> np.ndarray:
+    """Wrist frames with ``colour`` filling the space between the fingers."""
+    wrist = np.full((steps, SIDE, SIDE, 3), 60, np.uint8)
+    rows = slice(int(cue.GRASP_ROWS[0] * SIDE), int(cue.GRASP_ROWS[1] * SIDE) + 1)
+    cols = slice(int(cue.GRASP_COLS[0] * SIDE), int(cue.GRASP_COLS[1] * SIDE) + 1)
+    wrist[:, rows, cols] = colour
+    return wrist
+
+
+def test_the_grasp_colour_is_what_is_between_the_fingers_at_the_first_close() -> None:
+    wrist = wrist_holding(PINK)
+    wrist[:5] = 0  # before the close the patch shows something else
+    gripper = np.r_[np.zeros(5), np.ones(5)]
+    np.testing.assert_allclose(cue.grasp_colour(wrist, gripper), PINK / 255, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "gripper",
+    [np.ones(10), np.zeros(10), np.r_[np.zeros(cue.MIN_CLOSE_STEP - 1), np.ones(8)]],
+    ids=["closed-from-the-start", "never-closes", "closes-too-early"],
+)
+def test_a_demo_that_closes_on_nothing_has_no_grasp_colour(gripper: np.ndarray) -> None:
+    assert np.isnan(cue.grasp_colour(wrist_holding(PINK), gripper)).all()
+
+
+def test_locate_finds_the_square_of_that_colour_and_says_when_it_is_absent() -> None:
+    images = frames_with_square(1, top=8, left=32, colour=PINK)
+    colours = np.stack([PINK / 255, [0.0, 0.0, 1.0], [np.nan] * 3])[None]
+    found = cue.locate(images, colours.astype(np.float32))  # (1, 3 colours, 3 cameras, 3)
+    x, y, share = found[0, 0, 0]
+    # the square's centre, column 36 and row 12 of 48, in [-1, 1]
+    assert x == pytest.approx(36 / SIDE * 2 - 1, abs=0.05)
+    assert y == pytest.approx(12 / SIDE * 2 - 1, abs=0.05)
+    assert share > 0.3
+    assert found[0, 1, 0, 2] == pytest.approx(0.0, abs=1e-6)  # blue is nowhere
+    np.testing.assert_array_equal(found[0, 2], 0.0)  # no colour: no cue
+
+
+def test_the_cue_inputs_are_the_query_cue_and_its_offset_from_the_neighbours() -> None:
+    gripper = np.r_[np.zeros(5), np.ones(5)]
+    demo = frames_with_square(10, top=8, left=8, colour=PINK)
+    demo[:, cue.WRIST] = wrist_holding(PINK)
+    stored = cue.step_cues(demo, gripper)  # (10, cameras, STEP_WIDTH)
+    assert stored.shape == (10, 3, cue.STEP_WIDTH)
+    np.testing.assert_allclose(stored[:, :, :3], np.broadcast_to(PINK / 255, (10, 3, 3)), atol=1e-6)
+    no_colour = cue.step_cues(demo, np.ones(10))
+    query = frames_with_square(1, top=8, left=32, colour=PINK)  # the object moved right
+    inputs = cue.cue_inputs(query, np.stack([stored[0], no_colour[0]])[None])
+    assert inputs.shape == (1, 2, cue.INPUT_WIDTH)
+    top = cue.locate(query, (PINK / 255).astype(np.float32)[None, None])[0, 0, 0]
+    np.testing.assert_allclose(inputs[0, 0, :3], top, atol=1e-6)
+    offset_x = inputs[0, 0, 9]
+    assert offset_x == pytest.approx(top[0] - stored[0, 0, 3], abs=1e-6)
+    assert offset_x > 0.5  # the query's object is right of where the demo had it
+    assert inputs[0, 0, -1] == 1.0
+    np.testing.assert_array_equal(inputs[0, 1], 0.0)  # a neighbour without a colour
+
+
+CUE = RiclConfig(**{**TINY.__dict__, "chunk_head": "relative", "object_cue": True})
+
+
+def test_the_object_cue_needs_the_relative_head() -> None:
+    with pytest.raises(ValueError, match="relative"):
+        RiclTransformer(RiclConfig(**{**TINY.__dict__, "object_cue": True}))
+
+
+def test_a_cue_reading_head_trains_alone_and_serves_what_it_reads(tmp_path: Path) -> None:
+    demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=2, demos_per_task=3, steps=14)
+    quick(tmp_path / "ricl", demos_dir, tmp_path / "cache", steps=2)
+    encoder = TinyEncoder()
+    ckpt = prime(
+        [demos_dir], tmp_path / "cue", encoder, encoder.encoder_id, CUE,
+        train_config(max_steps=6, seed=0, heads="chunk"), init_from=tmp_path / "ricl",
+        cache_dir=tmp_path / "cache", progress=False, **FAST,
+    )  # fmt: skip
+    assert ckpt.config.object_cue
+    first = ckpt.model.relative_head.per_neighbour[0]
+    cue_columns = first.weight[:, -cue.INPUT_WIDTH :]
+    assert cue_columns.abs().sum() > 0
+    predictor = Predictor(ckpt, head="chunk")
+    demo = np.load(next(demos_dir.glob("*/demo_0000.npz")), allow_pickle=False)
+    frames = [demo[f"observation/{c}_image"] for c in ("top", "side", "wrist")]
+    stored = predictor.encode_steps(frames, demo["actions"])
+    assert stored.shape == (len(demo["actions"]), 3, CUE.stored_feature_dim)
+    with pytest.raises(ValueError, match="actions"):
+        predictor.encode_steps(frames, demo["actions"][:-1])
+    query = SimpleNamespace(
+        images=[f[3] for f in frames], state=demo["observation/state"][3], prompt="p"
+    )
+
+    horizon = predictor.horizon
+
+    def neighbours(features: np.ndarray) -> list:
+        return [
+            SimpleNamespace(distance=1.0, actions=action_chunk(demo["actions"], j, horizon),
+                            prompt="p", state=demo["observation/state"][j],
+                            policy_features=features[j])
+            for j in range(CUE.num_neighbours)
+        ]  # fmt: skip
+
+    for p in ckpt.model.relative_head.out[-1].parameters():  # a head that has learnt a lot
+        torch.nn.init.normal_(p, std=0.5)
+    served = predictor.predict([query], [neighbours(stored)])[0].actions
+    other = stored.copy()
+    other[..., CUE.feature_dim : CUE.feature_dim + 3] = np.float16(np.nan)  # no grasp colour
+    assert not np.allclose(served, predictor.predict([query], [neighbours(other)])[0].actions)
+    short = stored[..., : CUE.feature_dim]  # features from a store without the cue columns
+    with pytest.raises(ValueError, match="policy features"):
+        predictor.predict([query], [neighbours(short)])
