@@ -1,18 +1,22 @@
 """The object cue: where the thing a demo's gripper closes on appears in another frame.
 
 A demo says which object its task is about: the one between the fingers when the gripper
-first closes. Its colour (the median of a patch between the fingers of the wrist camera at
-that step) is the demo's *grasp colour*. Any frame can then be searched for it: per camera,
+closes. Its colour (the median of a patch between the fingers of the wrist camera at that
+step, as chromaticity and a weak luminance) is the step's *grasp colour*: each step takes
+the grasp it is in, else the next one (so a demo of two objects names the second once the
+first is let go). Any frame can then be searched for it: per camera,
 the similarity-weighted mean pixel position and the share of pixels that match. The query's
 cue, searched with a retrieved neighbour's grasp colour, against that neighbour's own cue
 tells a network where the demo's object is now compared to where it was in the demo, for an
 object no priming task showed, which the front end trained on priming objects cannot.
 
-Measured before this was built (20 held-out demos per task, a ridge from the top camera's
-cue to the object's table x, y, leave 4 demos out): the pink egg to 1.4 cm and the blue block
-to 3.2 cm, where a ridge on the base's front-end features gave the egg 8.3 cm. A white object
-on a white table (the kitchen cup: 17 cm) is not found, and a demo whose gripper is closed
-from its first steps (a push) has no grasp colour: its cue is marked absent.
+Measured on the held-out demos (20 per task, the front end's 96 px frames; a ridge from the
+top camera's cue, searched with another demo's grasp colour, to the object's table x, y,
+leave 4 demos out, steps before the first close): the pink egg to 0.3 cm, the purple dish
+0.2, the squeegee 0.6, the blue block 0.7, where a ridge on the base's front-end features gave
+the egg 8.3 cm and the kitchen cup 12. A white object on a white table (the kitchen cup:
+17 cm) is not found, nor are objects of one or two pixels, and a demo whose gripper is
+closed from its first steps (a push) has no grasp colour: its cue is marked absent.
 
 Everything here is numpy on the front end's input images (model.vision.prepare_images), the
 same in training and serving.
@@ -30,40 +34,70 @@ WRIST = schema.CAMERAS.index("wrist")
 GRASP_ROWS = (0.49, 0.69)
 GRASP_COLS = (0.45, 0.56)
 MIN_CLOSE_STEP = 3  # a gripper closed from the demo's first steps closes on nothing yet
-SIGMA = 0.1  # colour distance (RGB in [0, 1]) at which a pixel's similarity is e^-0.5
+# Colours are compared as chromaticity (r, g of rgb / sum) and luminance, the latter weakly:
+# an object's lit and shaded faces differ ~2.5x in brightness but little in hue, and the
+# patch between the fingers often holds both (a median of rgb then flips between them).
+CHROMA_SIGMA = 0.03
+LUMINANCE_SIGMA = 0.3
+CUTOFF = 3.0  # sigmas
+DARK = 0.02  # added to each channel before the ratio, so near-black pixels have no hue
 STRIDE = 2  # pixels searched: every second row and column of the front end's input
 MASS_FLOOR = 1e-3  # the matching share below which a cue reads "not seen"
 STEP_WIDTH = 6  # columns a stored step's cue adds per camera: grasp colour (3), x, y, mass
 INPUT_WIDTH = 19  # per neighbour: the query's cue (3 per camera), its offset (3), present
 
 
-def grasp_colour(wrist: np.ndarray, gripper: np.ndarray) -> np.ndarray:
-    """(T, S, S, 3) uint8 wrist frames and (T,) gripper commands -> (3,) float32 RGB in
-    [0, 1] between the fingers at the first close; NaN where the demo has no such step."""
-    closes = np.flatnonzero(np.asarray(gripper) > GRIPPER_THRESHOLD)
-    if not len(closes) or closes[0] < MIN_CLOSE_STEP:
-        return np.full(3, np.nan, np.float32)
-    frame = wrist[closes[0]]
-    side_r, side_c = frame.shape[:2]
+def colour_space(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) RGB in [0, 1] -> (..., 3) chromaticity r, g and luminance, each divided by
+    its sigma, so that similarity is exp(-|a - b|^2 / 2)."""
+    shifted = rgb + DARK
+    total = shifted.sum(-1, keepdims=True)
+    chroma = shifted[..., :2] / total / CHROMA_SIGMA
+    luminance = rgb.mean(-1, keepdims=True) / LUMINANCE_SIGMA
+    return np.concatenate([chroma, luminance], -1).astype(np.float32)
+
+
+def grasp_colours(wrist: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """(T, S, S, 3) uint8 wrist frames and (T,) gripper commands -> (T, 3) float32: per step
+    the colour (colour_space) between the fingers when the gripper closes on the object the
+    step is about: the grasp it is in, else the next one, else the last. NaN rows in a demo
+    with no close at step MIN_CLOSE_STEP or later (one that pushes with a closed gripper)."""
+    closed = np.asarray(gripper) > GRIPPER_THRESHOLD
+    onsets = [t for t in range(MIN_CLOSE_STEP, len(closed)) if closed[t] and not closed[t - 1]]
+    out = np.full((len(closed), 3), np.nan, np.float32)
+    if not onsets:
+        return out
+    side_r, side_c = wrist.shape[1:3]
     rows = slice(int(GRASP_ROWS[0] * side_r), int(GRASP_ROWS[1] * side_r))
     cols = slice(int(GRASP_COLS[0] * side_c), int(GRASP_COLS[1] * side_c))
-    patch = frame[rows, cols].reshape(-1, 3).astype(np.float32) / 255.0
-    return np.median(patch, axis=0).astype(np.float32)
+    colours = [
+        np.median(colour_space(wrist[t][rows, cols].reshape(-1, 3) / 255.0), axis=0) for t in onsets
+    ]
+    for t in range(len(closed)):
+        started = [i for i, onset in enumerate(onsets) if onset <= t]
+        holding = closed[t] and started
+        upcoming = [i for i, onset in enumerate(onsets) if onset > t]
+        index = started[-1] if holding else (upcoming[0] if upcoming else len(onsets) - 1)
+        out[t] = colours[index]
+    return out
 
 
 def locate(images: np.ndarray, colours: np.ndarray) -> np.ndarray:
-    """(B, cameras, S, S, 3) uint8 frames and (B, K, 3) colours -> (B, K, cameras, 3):
-    per colour and camera the matching pixels' mean position (x, y in [-1, 1]) and how
-    many match (log share, 0 at MASS_FLOOR and below, 1 when every pixel does).
+    """(B, cameras, S, S, 3) uint8 frames and (B, K, 3) colours (colour_space) -> (B, K,
+    cameras, 3): per colour and camera the matching pixels' mean position (x, y in [-1, 1])
+    and how many match (log share, 0 at MASS_FLOOR and below, 1 when every pixel does).
     A NaN colour gives zeros."""
-    pixels = images[:, :, ::STRIDE, ::STRIDE].astype(np.float32) / 255.0  # (B, C, H, W, 3)
+    pixels = colour_space(images[:, :, ::STRIDE, ::STRIDE].astype(np.float32) / 255.0)
     height, width = pixels.shape[2:4]
     ys = (np.arange(height, dtype=np.float32) + 0.5) / height * 2 - 1
     xs = (np.arange(width, dtype=np.float32) + 0.5) / width * 2 - 1
     absent = ~np.isfinite(colours).all(-1)  # (B, K)
     safe = np.where(absent[..., None], 0.0, colours).astype(np.float32)
     diff = pixels[:, None] - safe[:, :, None, None, None, :]  # (B, K, C, H, W, 3)
-    similarity = np.exp(-(diff**2).sum(-1) / (2 * SIGMA**2))  # (B, K, C, H, W)
+    distance = (diff**2).sum(-1)
+    # beyond CUTOFF sigmas nothing matches: a large surface a little like the object (the
+    # table) would otherwise outweigh the object's few pixels
+    similarity = np.where(distance < CUTOFF**2, np.exp(-distance / 2), 0.0)  # (B, K, C, H, W)
     mass = similarity.sum((-2, -1)) + 1e-12
     x = (similarity.sum(-2) * xs).sum(-1) / mass
     y = (similarity.sum(-1) * ys).sum(-1) / mass
@@ -77,10 +111,10 @@ def step_cues(images: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     """A demo's (T, cameras, S, S, 3) frames and (T,) gripper -> (T, cameras, STEP_WIDTH):
     per step and camera its grasp colour and its own cue searched with it (a store keeps
     these beside the front end's features, so a retrieved step brings its colour along)."""
-    colour = grasp_colour(images[:, WRIST], gripper)
-    steps, cameras = images.shape[:2]
-    found = locate(images, np.broadcast_to(colour, (steps, 1, 3)))[:, 0]
-    colours = np.broadcast_to(colour, (steps, cameras, 3))
+    colour = grasp_colours(images[:, WRIST], gripper)  # (T, 3)
+    cameras = images.shape[1]
+    found = locate(images, colour[:, None])[:, 0]
+    colours = np.broadcast_to(colour[:, None], (len(colour), cameras, 3))
     return np.concatenate([colours, found], -1).astype(np.float32)
 
 

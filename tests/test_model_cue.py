@@ -39,11 +39,22 @@ def wrist_holding(colour: np.ndarray, steps: int = 10) -> np.ndarray:
     return wrist
 
 
-def test_the_grasp_colour_is_what_is_between_the_fingers_at_the_first_close() -> None:
-    wrist = wrist_holding(PINK)
-    wrist[:5] = 0  # before the close the patch shows something else
-    gripper = np.r_[np.zeros(5), np.ones(5)]
-    np.testing.assert_allclose(cue.grasp_colour(wrist, gripper), PINK / 255, atol=1e-6)
+def space(rgb: np.ndarray) -> np.ndarray:
+    return cue.colour_space(np.asarray(rgb, np.float32) / 255.0)
+
+
+def test_each_step_takes_the_colour_of_the_grasp_it_is_in_or_the_next_one() -> None:
+    blue = np.array([30, 60, 240], np.uint8)
+    wrist = np.concatenate([wrist_holding(PINK), wrist_holding(blue)])  # 20 steps
+    wrist[[0, 1, 2, 3, 9, 10, 11]] = 0  # between the grasps the patch shows something else
+    gripper = np.zeros(20)
+    gripper[4:8] = 1  # the pink one, steps 4-7
+    gripper[14:18] = 1  # the blue one, steps 14-17
+    colours = cue.grasp_colours(wrist, gripper)
+    pink_steps = [0, 3, 4, 7]  # before and during the first grasp
+    blue_steps = [8, 13, 14, 17, 19]  # after it, during the second, and after the last
+    np.testing.assert_allclose(colours[pink_steps], np.broadcast_to(space(PINK), (4, 3)), atol=1e-5)
+    np.testing.assert_allclose(colours[blue_steps], np.broadcast_to(space(blue), (5, 3)), atol=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -52,18 +63,21 @@ def test_the_grasp_colour_is_what_is_between_the_fingers_at_the_first_close() ->
     ids=["closed-from-the-start", "never-closes", "closes-too-early"],
 )
 def test_a_demo_that_closes_on_nothing_has_no_grasp_colour(gripper: np.ndarray) -> None:
-    assert np.isnan(cue.grasp_colour(wrist_holding(PINK), gripper)).all()
+    assert np.isnan(cue.grasp_colours(wrist_holding(PINK), gripper)).all()
 
 
-def test_locate_finds_the_square_of_that_colour_and_says_when_it_is_absent() -> None:
+def test_locate_finds_the_square_of_that_colour_lit_or_shaded_and_says_when_it_is_absent() -> None:
     images = frames_with_square(1, top=8, left=32, colour=PINK)
-    colours = np.stack([PINK / 255, [0.0, 0.0, 1.0], [np.nan] * 3])[None]
+    shaded = frames_with_square(1, top=8, left=32, colour=PINK // 2)
+    colours = np.stack([space(PINK), space([30, 60, 240]), [np.nan] * 3])[None]
     found = cue.locate(images, colours.astype(np.float32))  # (1, 3 colours, 3 cameras, 3)
     x, y, share = found[0, 0, 0]
     # the square's centre, column 36 and row 12 of 48, in [-1, 1]
     assert x == pytest.approx(36 / SIDE * 2 - 1, abs=0.05)
     assert y == pytest.approx(12 / SIDE * 2 - 1, abs=0.05)
     assert share > 0.3
+    shaded_x, _, shaded_share = cue.locate(shaded, colours[:, :1].astype(np.float32))[0, 0, 0]
+    assert shaded_x == pytest.approx(x, abs=0.05) and shaded_share > 0.3  # same hue, darker
     assert found[0, 1, 0, 2] == pytest.approx(0.0, abs=1e-6)  # blue is nowhere
     np.testing.assert_array_equal(found[0, 2], 0.0)  # no colour: no cue
 
@@ -74,12 +88,14 @@ def test_the_cue_inputs_are_the_query_cue_and_its_offset_from_the_neighbours() -
     demo[:, cue.WRIST] = wrist_holding(PINK)
     stored = cue.step_cues(demo, gripper)  # (10, cameras, STEP_WIDTH)
     assert stored.shape == (10, 3, cue.STEP_WIDTH)
-    np.testing.assert_allclose(stored[:, :, :3], np.broadcast_to(PINK / 255, (10, 3, 3)), atol=1e-6)
+    np.testing.assert_allclose(
+        stored[:, :, :3], np.broadcast_to(space(PINK), (10, 3, 3)), atol=1e-5
+    )
     no_colour = cue.step_cues(demo, np.ones(10))
     query = frames_with_square(1, top=8, left=32, colour=PINK)  # the object moved right
     inputs = cue.cue_inputs(query, np.stack([stored[0], no_colour[0]])[None])
     assert inputs.shape == (1, 2, cue.INPUT_WIDTH)
-    top = cue.locate(query, (PINK / 255).astype(np.float32)[None, None])[0, 0, 0]
+    top = cue.locate(query, space(PINK)[None, None])[0, 0, 0]
     np.testing.assert_allclose(inputs[0, 0, :3], top, atol=1e-6)
     offset_x = inputs[0, 0, 9]
     assert offset_x == pytest.approx(top[0] - stored[0, 0, 3], abs=1e-6)
