@@ -137,6 +137,7 @@ def ricl_name() -> str:
         retrieval_camera=RETRIEVAL_CAMERA,
         ricl_residual=False,
         ricl_chunk_head="hidden",
+        object_cue=False,
         ricl_no_interpolation=False,
     )
     return mastery.ricl_name(chosen)

@@ -310,7 +310,16 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert head[head.index("--init-from") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
     assert head[head.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1-rel-noint")
     assert "--no-interpolation" in head
+    assert "--object-cue" not in head
     commands.clear()
+    mastery.main([*relative, "--ricl-no-interpolation", "--object-cue"])  # the cue: its own run
+    (head,) = commands
+    assert head[head.index("--init-from") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
+    assert head[head.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1-rel-cue-noint")
+    assert "--object-cue" in head and head[head.index("--chunk-head") + 1] == "relative"
+    commands.clear()
+    with pytest.raises(SystemExit, match="--ricl-chunk-head relative"):  # read by that head only
+        mastery.main([*args, "--stages", "ricl", "--object-cue"])
     finished.add("elsewhere")  # --ricl-source: onto another finished RICL-VLA, by its folder
     scene = ["--retrieval-camera", "wrist-scene", "--ricl-source", "elsewhere"]
     mastery.main([*relative, *scene])
