@@ -47,17 +47,19 @@ STEP_WIDTH = 6  # columns a stored step's cue adds per camera: grasp colour (3),
 INPUT_WIDTH = 19  # per neighbour: the query's cue (3 per camera), its offset (3), present
 
 
-def colour_space(rgb: np.ndarray) -> np.ndarray:
+def colour_space(rgb: np.ndarray, chroma_sigma: float = CHROMA_SIGMA) -> np.ndarray:
     """(..., 3) RGB in [0, 1] -> (..., 3) chromaticity r, g and luminance, each divided by
     its sigma, so that similarity is exp(-|a - b|^2 / 2)."""
     shifted = rgb + DARK
     total = shifted.sum(-1, keepdims=True)
-    chroma = shifted[..., :2] / total / CHROMA_SIGMA
+    chroma = shifted[..., :2] / total / chroma_sigma
     luminance = rgb.mean(-1, keepdims=True) / LUMINANCE_SIGMA
     return np.concatenate([chroma, luminance], -1).astype(np.float32)
 
 
-def grasp_colours(wrist: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+def grasp_colours(
+    wrist: np.ndarray, gripper: np.ndarray, chroma_sigma: float = CHROMA_SIGMA
+) -> np.ndarray:
     """(T, S, S, 3) uint8 wrist frames and (T,) gripper commands -> (T, 3) float32: per step
     the colour (colour_space) between the fingers when the gripper closes on the object the
     step is about: the grasp it is in, else the next one, else the last. NaN rows in a demo
@@ -71,7 +73,8 @@ def grasp_colours(wrist: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     rows = slice(int(GRASP_ROWS[0] * side_r), int(GRASP_ROWS[1] * side_r))
     cols = slice(int(GRASP_COLS[0] * side_c), int(GRASP_COLS[1] * side_c))
     colours = [
-        np.median(colour_space(wrist[t][rows, cols].reshape(-1, 3) / 255.0), axis=0) for t in onsets
+        np.median(colour_space(wrist[t][rows, cols].reshape(-1, 3) / 255.0, chroma_sigma), 0)
+        for t in onsets
     ]
     for t in range(len(closed)):
         started = [i for i, onset in enumerate(onsets) if onset <= t]
@@ -82,12 +85,15 @@ def grasp_colours(wrist: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     return out
 
 
-def locate(images: np.ndarray, colours: np.ndarray) -> np.ndarray:
+def locate(
+    images: np.ndarray, colours: np.ndarray, chroma_sigma: float = CHROMA_SIGMA
+) -> np.ndarray:
     """(B, cameras, S, S, 3) uint8 frames and (B, K, 3) colours (colour_space) -> (B, K,
     cameras, 3): per colour and camera the matching pixels' mean position (x, y in [-1, 1])
     and how many match (log share, 0 at MASS_FLOOR and below, 1 when every pixel does).
     A NaN colour gives zeros."""
-    pixels = colour_space(images[:, :, ::STRIDE, ::STRIDE].astype(np.float32) / 255.0)
+    pixels = images[:, :, ::STRIDE, ::STRIDE].astype(np.float32) / 255.0
+    pixels = colour_space(pixels, chroma_sigma)
     height, width = pixels.shape[2:4]
     ys = (np.arange(height, dtype=np.float32) + 0.5) / height * 2 - 1
     xs = (np.arange(width, dtype=np.float32) + 0.5) / width * 2 - 1

@@ -3,6 +3,7 @@ relative head that reads it, trained and served."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -12,6 +13,8 @@ import torch
 from doubles import TinyEncoder, write_synthetic_demos
 from test_model_training import FAST, TINY, quick, train_config
 
+from client.demos import aux_labels_path
+from experiments import cue_probe
 from model import cue
 from model.inference import Predictor
 from model.model import RiclConfig, RiclTransformer
@@ -155,3 +158,40 @@ def test_a_cue_reading_head_trains_alone_and_serves_what_it_reads(tmp_path: Path
     short = stored[..., : CUE.feature_dim]  # features from a store without the cue columns
     with pytest.raises(ValueError, match="policy features"):
         predictor.predict([query], [neighbours(short)])
+
+
+def write_located_demos(folder: Path, demos: int, colour: np.ndarray, seed: int = 0) -> None:
+    """Demos whose object is a square of ``colour`` at a random place, its table (x, y)
+    recorded as the aux label, and whose gripper closes on it at step 4 (in the wrist view)."""
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True)
+    for i in range(demos):
+        top, left = (int(v) for v in rng.integers(4, SIDE - 12, 2))
+        frames = frames_with_square(8, top, left, colour)
+        frames[:, cue.WRIST] = wrist_holding(colour, 8)
+        actions = np.zeros((8, 8), np.float32)
+        actions[4:, -1] = 1.0
+        aux = np.zeros((8, 5), np.float32)
+        aux[:, :2] = [0.3 * (left + 4) / SIDE, 0.3 * (top + 4) / SIDE]
+        images = {f"observation/{c}_image": frames[:, i] for i, c in enumerate(cue_probe.CAMERAS)}
+        np.savez(folder / f"demo_{i:04d}.npz", actions=actions, **images)
+        np.save(aux_labels_path(folder / f"demo_{i:04d}.npz"), aux)
+
+
+def test_the_cue_probe_reads_the_object_off_the_cue_and_not_off_a_colour_that_is_absent(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    write_located_demos(tmp_path / "pink", 10, PINK)
+    write_located_demos(tmp_path / "grey", 10, np.array([128, 128, 128], np.uint8), seed=1)
+    out = tmp_path / "probe.json"
+    args = ["--group", f"pink={tmp_path / 'pink'}", "--group", f"grey={tmp_path / 'grey'}"]
+    assert cue_probe.main([*args, "--image-size", str(SIDE), "--out", str(out)]) == 0
+    results = json.loads(out.read_text())
+    pink, grey = results["pink"][f"{cue.CHROMA_SIGMA:g}"], results["grey"][f"{cue.CHROMA_SIGMA:g}"]
+    assert pink["demos"] == 10 and pink["steps"] == 40  # the 4 steps before each close
+    assert pink["top_cm"] < 0.1 * pink["spread_cm"]
+    # a square the colour of the background cannot be told from it: no better than the spread
+    assert grey["top_cm"] > 0.5 * grey["spread_cm"]
+    assert "| pink |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        cue_probe.main(["--group", "no-folders"])
