@@ -14,6 +14,11 @@ than replay. This one can only learn how a demo's actions change when the scene,
 from the hand, and the arm differ from the demo's, which is not specific to a task. It
 predicts held-out demos' chunks better than replay does, teacher-forced, but in closed loop
 it still succeeds less often than replay (docs/RESULTS.md, "A relative chunk head").
+
+With ``cue_dim`` it also reads, per neighbour, the object cue (model.cue): where the object
+that neighbour's demo grasps is in the query's frames, and how far that is from where it was
+in the neighbour's own. That is still no prompt and no absolute image of the scene, and it is
+what lifts it above replay on the held-out tasks (docs/RESULTS.md, "The object cue").
 """
 
 from __future__ import annotations
