@@ -65,24 +65,19 @@ def grasp_colours(
     step is about: the grasp it is in, else the next one, else the last. NaN rows in a demo
     with no close at step MIN_CLOSE_STEP or later (one that pushes with a closed gripper)."""
     closed = np.asarray(gripper) > GRIPPER_THRESHOLD
-    onsets = [t for t in range(MIN_CLOSE_STEP, len(closed)) if closed[t] and not closed[t - 1]]
-    out = np.full((len(closed), 3), np.nan, np.float32)
-    if not onsets:
-        return out
+    onsets = np.flatnonzero(closed[1:] & ~closed[:-1]) + 1
+    onsets = onsets[onsets >= MIN_CLOSE_STEP]
+    if not len(onsets):
+        return np.full((len(closed), 3), np.nan, np.float32)
     side_r, side_c = wrist.shape[1:3]
     rows = slice(int(GRASP_ROWS[0] * side_r), int(GRASP_ROWS[1] * side_r))
     cols = slice(int(GRASP_COLS[0] * side_c), int(GRASP_COLS[1] * side_c))
-    colours = [
-        np.median(colour_space(wrist[t][rows, cols].reshape(-1, 3) / 255.0, chroma_sigma), 0)
-        for t in onsets
-    ]
-    for t in range(len(closed)):
-        started = [i for i, onset in enumerate(onsets) if onset <= t]
-        holding = closed[t] and started
-        upcoming = [i for i, onset in enumerate(onsets) if onset > t]
-        index = started[-1] if holding else (upcoming[0] if upcoming else len(onsets) - 1)
-        out[t] = colours[index]
-    return out
+    patches = wrist[onsets][:, rows, cols].reshape(len(onsets), -1, 3) / 255.0
+    colours = np.median(colour_space(patches, chroma_sigma), axis=1)  # (onsets, 3)
+    begun = np.searchsorted(onsets, np.arange(len(closed)), side="right")  # onsets <= t
+    holding = closed & (begun > 0)
+    index = np.where(holding, begun - 1, np.minimum(begun, len(onsets) - 1))
+    return colours[index].astype(np.float32)
 
 
 def locate(
