@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from client.chunking import GRIPPER_THRESHOLD
+from client.chunking import first_close
 from client.demos import aux_labels_path
+from client.schema import GRIPPER_INDEX
 from model import cue
 from model.vision import prepare_images
 
@@ -52,7 +53,7 @@ def load_group(folders: list[Path], image_size: int) -> list[Demo]:
             continue
         with np.load(f, allow_pickle=False) as d:
             frames = prepare_images([d[f"observation/{c}_image"] for c in CAMERAS], image_size)
-            gripper = d["actions"][:, -1]
+            gripper = d["actions"][:, GRIPPER_INDEX]
         aux = np.load(labels, allow_pickle=False)
         demos.append(Demo(frames, gripper, aux[:, OBJECT_XY]))
     return demos
@@ -86,8 +87,8 @@ def probe(demos: list[Demo], chroma_sigma: float) -> dict[str, float | int]:
     cues, targets, groups = [], [], []
     for i, demo in enumerate(demos):
         colour = colours[(i + 1) % len(demos)][0]  # another demo's first grasp
-        before = int(np.argmax(demo.gripper > GRIPPER_THRESHOLD))  # 0: none, or at once
-        if before == 0 or not np.isfinite(colour).all():
+        before = first_close(demo.gripper)
+        if before in (0, len(demo.gripper)) or not np.isfinite(colour).all():
             continue
         found = cue.locate(
             demo.frames[:before], np.broadcast_to(colour, (before, 1, 3)), chroma_sigma

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from client.schema import GRIPPER_INDEX
 from model import cue
 from model.batch import Batch, hide_joints, pad_tokens
 from model.data import DemoRecord, Neighbours, step_chunks
@@ -120,7 +121,7 @@ class TrainingSet:
     def _step_cues(self) -> np.ndarray:
         demos = tqdm(self.demos, desc="object cues", unit="demo")
         return np.concatenate(
-            [cue.step_cues(np.asarray(d.images), d.actions[:, -1]) for d in demos]
+            [cue.step_cues(np.asarray(d.images), d.actions[:, GRIPPER_INDEX]) for d in demos]
         )
 
     def _cues(self, rows: np.ndarray, near: np.ndarray) -> torch.Tensor | None:

@@ -24,6 +24,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from client.schema import GRIPPER_INDEX
 from model import cue
 from model.batch import hide_joints, pad_tokens
 from model.checkpoint import Checkpoint, checkpoint_id, load_checkpoint
@@ -146,7 +147,7 @@ class Predictor:
         ]
         features = torch.cat(out).numpy()
         if self.config.object_cue:
-            gripper = np.asarray(actions, np.float32)[:, -1]
+            gripper = np.asarray(actions, np.float32)[:, GRIPPER_INDEX]
             if len(gripper) != len(prepared):
                 raise ValueError(f"{len(prepared)} frames but {len(gripper)} actions")
             features = np.concatenate([features, cue.step_cues(prepared, gripper)], -1)
