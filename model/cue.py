@@ -43,8 +43,10 @@ CUTOFF = 3.0  # sigmas
 DARK = 0.02  # added to each channel before the ratio, so near-black pixels have no hue
 STRIDE = 2  # pixels searched: every second row and column of the front end's input
 MASS_FLOOR = 1e-3  # the matching share below which a cue reads "not seen"
-STEP_WIDTH = 6  # columns a stored step's cue adds per camera: grasp colour (3), x, y, mass
-INPUT_WIDTH = 19  # per neighbour: the query's cue (3 per camera), its offset (3), present
+CUE_WIDTH = 3  # a cue, per camera: x, y, share
+STEP_WIDTH = 3 + CUE_WIDTH  # columns a stored step adds per camera: grasp colour, its cue
+# per neighbour: the query's cue and its offset from the neighbour's, per camera, and present
+INPUT_WIDTH = 2 * CUE_WIDTH * len(schema.CAMERAS) + 1
 
 
 def colour_space(rgb: np.ndarray, chroma_sigma: float = CHROMA_SIGMA) -> np.ndarray:
