@@ -99,6 +99,10 @@ class TrainingSet:
         self.prompt_of_task = np.stack([prompt_inputs[prompt_of_task[t]] for t in tasks])
         # (N, cameras, cue.STEP_WIDTH): each step's grasp colour and own object cue
         self.step_cues = self._step_cues() if (k and config.object_cue) else None
+        # (N, K, cue.INPUT_WIDTH): each row's cue inputs against its own retrieved neighbours,
+        # searched once: the colour search costs ~10x the head's step, and those neighbours
+        # are the same every epoch (only unrelated-neighbour augmentation departs from them)
+        self.retrieved_cues = self._retrieved_cues() if self.step_cues is not None else None
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
@@ -124,11 +128,29 @@ class TrainingSet:
             [cue.step_cues(np.asarray(d.images), d.actions[:, GRIPPER_INDEX]) for d in demos]
         )
 
+    def _retrieved_cues(self, batch: int = 64) -> np.ndarray:
+        assert self.step_cues is not None and self.neighbour_rows is not None
+        starts = tqdm(range(0, len(self), batch), desc="cue inputs", unit="batch")
+        return np.concatenate(
+            [self._search_cues(np.arange(s, min(s + batch, len(self)))) for s in starts]
+        )
+
+    def _search_cues(self, rows: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
+        assert self.step_cues is not None and self.neighbour_rows is not None
+        near = self.neighbour_rows[rows] if near is None else near
+        return cue.cue_inputs(self.images(rows), self.step_cues[near])
+
     def _cues(self, rows: np.ndarray, near: np.ndarray) -> torch.Tensor | None:
-        """(B, K, cue.INPUT_WIDTH) object cue inputs of ``rows`` against neighbours ``near``."""
+        """(B, K, cue.INPUT_WIDTH) object cue inputs of ``rows`` against neighbours ``near``:
+        the precomputed ones where ``near`` is the row's own retrieval, searched otherwise."""
         if self.step_cues is None:
             return None
-        return torch.from_numpy(cue.cue_inputs(self.images(rows), self.step_cues[near]))
+        assert self.retrieved_cues is not None and self.neighbour_rows is not None
+        cues = self.retrieved_cues[rows].copy()
+        changed = (near != self.neighbour_rows[rows]).any(1)
+        if changed.any():
+            cues[changed] = self._search_cues(rows[changed], near[changed])
+        return torch.from_numpy(cues)
 
     def images(self, rows: np.ndarray) -> np.ndarray:
         return np.stack([self.demos[self.demo_of_row[r]].images[self.step_of_row[r]] for r in rows])

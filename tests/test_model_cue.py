@@ -16,9 +16,11 @@ from test_model_training import FAST, TINY, quick, train_config
 from client.demos import aux_labels_path
 from experiments import cue_probe
 from model import cue
+from model.data import load_demos
+from model.dataset import Augment
 from model.inference import Predictor
 from model.model import RiclConfig, RiclTransformer
-from model.train import prime
+from model.train import prime, training_set
 from retrieval_store.demo import action_chunk
 
 SIDE = 48
@@ -125,6 +127,7 @@ def test_a_cue_reading_head_trains_alone_and_serves_what_it_reads(tmp_path: Path
         cache_dir=tmp_path / "cache", progress=False, **FAST,
     )  # fmt: skip
     assert ckpt.config.object_cue
+    assert_batches_carry_the_searched_cues(demos_dir, ckpt, tmp_path / "cache")
     first = ckpt.model.relative_head.per_neighbour[0]
     cue_columns = first.weight[:, -cue.INPUT_WIDTH :]
     assert cue_columns.abs().sum() > 0
@@ -158,6 +161,29 @@ def test_a_cue_reading_head_trains_alone_and_serves_what_it_reads(tmp_path: Path
     short = stored[..., : CUE.feature_dim]  # features from a store without the cue columns
     with pytest.raises(ValueError, match="policy features"):
         predictor.predict([query], [neighbours(short)])
+
+
+def assert_batches_carry_the_searched_cues(demos_dir: Path, ckpt, cache: Path) -> None:
+    """A batch's cue inputs, precomputed for each row's own neighbours or searched for
+    unrelated ones, are what cue.cue_inputs gives for those images and neighbours."""
+    encoder = TinyEncoder()
+    data = training_set(load_demos(demos_dir, encoder, SIDE, cache), ckpt, train_config())
+    data.refresh_features(ckpt.model, progress=False)
+    rows = np.arange(len(data))
+    for unrelated in (0.0, 1.0):
+        batch = data.batch(rows, torch.Generator().manual_seed(1), Augment(False, 0, unrelated))
+        near = data.neighbour_rows[rows] if unrelated == 0 else rows_carried(data, batch)
+        searched = cue.cue_inputs(data.images(rows), data.step_cues[near])
+        np.testing.assert_array_equal(batch.context.cues.numpy(), searched)
+
+
+def rows_carried(data, batch) -> np.ndarray:
+    """(B, K): the rows whose neighbour features a batch carries (which ones the unrelated
+    neighbours augmentation picked)."""
+    carried = batch.context.neighbour_features.numpy()
+    return np.array(
+        [[int(np.flatnonzero((data.features == f).all((1, 2)))[0]) for f in g] for g in carried]
+    )
 
 
 def write_located_demos(folder: Path, demos: int, colour: np.ndarray, seed: int = 0) -> None:
