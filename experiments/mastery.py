@@ -289,8 +289,9 @@ def stage_calibrate(a: argparse.Namespace) -> None:
 
 
 def networks(a: argparse.Namespace) -> dict[str, Path]:
-    """The two networks this recipe trains, by method: the base and the RICL-VLA."""
-    return {"base": checkpoint(a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
+    """The two networks this recipe compares, by method: the base (--base's, else NAME's)
+    and the RICL-VLA."""
+    return {"base": checkpoint(a.base or a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
 
 
 def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
@@ -474,6 +475,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="train OTHER's finished base on for --epochs more, on OTHER's demos "
                         "(every set), its front end kept: --demos-of, --init-from OTHER, "
                         "--front-end-steps 0")  # fmt: skip
+    p.add_argument("--base", metavar="OTHER",
+                   help="the base the in-context and finetune stages compare with: "
+                        "checkpoints/base-OTHER instead of base-NAME (for a RICL head "
+                        "trained onto another recipe's network, --ricl-source)")  # fmt: skip
     p.add_argument("--tasks", nargs="+", required=True, help="priming tasks")
     p.add_argument("--demos", type=int, default=60, help="per task and set (clean, noisy)")
     p.add_argument("--miss-demos", type=int, default=0,

@@ -1,11 +1,13 @@
-"""The paper's comparison in simulation, end to end: experiments.mastery's recipe (v3t) on
-the whole suite, then the shipped checkpoint and the figures of docs/RESULTS.md.
+"""The paper's comparison in simulation, end to end: experiments.mastery's recipe (v3t) for the
+base VLA and the RICL-VLA's transformer, the object-cue head (v3r-cue) trained onto it and
+served, then the shipped checkpoint and the figures of docs/RESULTS.md.
 
     python -m experiments.reproduce                       # every stage, in order
     python -m experiments.reproduce --stages figures
     RICL_WORK_DIR=/big/disk python -m experiments.reproduce   # work files elsewhere
 
-Stages (experiments.mastery's, with RECIPE; each skips what is done, training resumes):
+Stages (experiments.mastery's, with RECIPE up to keep and CUE_RECIPE after it; each skips
+what is done, training resumes):
   demos       per priming task 15 clean demos (seed 0), 15 with DART-style joint noise (seed
               2) and 15 that begin with a staged missed grasp (seed 3), from wide start poses
   train       the base VLA's first pass (v3s): its visual front end alone (2,000 steps),
@@ -20,17 +22,23 @@ Stages (experiments.mastery's, with RECIPE; each skips what is done, training re
   calibrate   the serving lambda checked on priming data no network trained on: 20 fresh
               clean demos (seed 5) of each of CALIBRATION_TASKS, the interpolated chunk's
               teacher-forced L1 over mastery.CALIBRATION_LAMBDAS; the lowest is served
-  keep        the finished checkpoints -> checkpoints/base-s, base-t, ricl-t-lam1-wrist
-              in the repository (to be committed; train, train-more and ricl also keep
-              what they finish): a work folder may not outlive its machine, and every run restores
-              what it finds there instead of training again
+  keep        the finished checkpoints -> checkpoints/base-s, base-t, ricl-t-lam1-wrist and
+              ricl-r-lam1-wrist-rel-cue-noint in the repository (to be committed; train,
+              train-more, ricl and cue also keep what they finish): a work folder may not
+              outlive its machine, and every run restores what it finds there instead of
+              training again
+  cue-demos   the cue head's reduced priming set: 5 demos per task and set (demos/r-*, the
+              same seeds as demos')
+  cue         the served RICL-VLA (v3r-cue): a relative chunk head that reads the object cue
+              (model.cue), trained alone onto ricl's network for 20 epochs, served without
+              the interpolation layer (with it, replay; measured in docs/RESULTS.md)
   in-context  every held-out task: 20 clean demos uploaded over REST to RICL and
-              retrieve-and-play (same retrieval encoder and buffer), the base shown none;
-              20 episodes each, seed 1, with videos
+              retrieve-and-play (same retrieval encoder and buffer), the base (v3t) shown
+              none; 20 episodes each, seed 1, with videos
   finetune    base-finetuned and ricl-finetuned on each held-out task's 20 demos
   ablation    ricl-5demos, ricl-10demos (the in-context stage's RICL is the 20)
   no-loss     RICL on the priming tasks with another task's demos in each buffer, 10 episodes
-  ship        the RICL-VLA -> checkpoints/ricl-default, serving the chunk head
+  ship        the cue head's RICL-VLA -> checkpoints/ricl-default, serving its chunk head
   figures     docs/results.json, docs/results/*.png (calibration.png among them), rollout
               gifs, tables.md
 
@@ -82,6 +90,16 @@ RECIPE = (
     "--retrieval-camera", RETRIEVAL_CAMERA, "--context-demos", "20",
     "--calibration-tasks", *CALIBRATION_TASKS,
 )  # fmt: skip
+# the served head: trained onto ricl's network from a reduced priming set (CUE_NAME's demos),
+# compared with RECIPE's base
+CUE_NAME = "r"
+CUE_RECIPE = (
+    "--name", CUE_NAME, "--base", NAME, "--demos", "5", "--miss-demos", "5",
+    "--freeze-front-end", "--wrist-relative", "--heads", SERVED_HEAD, "--head", SERVED_HEAD,
+    "--ricl-epochs", "20", "--ricl-lambda", f"{RICL_LAMBDA:g}",
+    "--retrieval-camera", RETRIEVAL_CAMERA, "--context-demos", "20",
+    "--ricl-chunk-head", "relative", "--object-cue", "--ricl-no-interpolation",
+)  # fmt: skip
 SHIPPED = REPO / "checkpoints" / "ricl-default"
 # reproduce's stage -> (mastery's stage, episodes per task and method; None: evaluates none)
 MASTERY_STAGES: dict[str, tuple[str, int | None]] = {
@@ -91,6 +109,8 @@ MASTERY_STAGES: dict[str, tuple[str, int | None]] = {
     "gate": ("evaluate", GATE_EPISODES),
     "ricl": ("ricl", None),
     "calibrate": ("calibrate", None),
+    "cue-demos": ("demos", None),
+    "cue": ("ricl", None),
     "in-context": ("in-context", HELD_OUT_EPISODES),
     "finetune": ("finetune", HELD_OUT_EPISODES),
     "ablation": ("ablation", HELD_OUT_EPISODES),
@@ -104,6 +124,8 @@ STAGES = (
     "ricl",
     "calibrate",
     "keep",
+    "cue-demos",
+    "cue",
     "in-context",
     "finetune",
     "ablation",
@@ -111,7 +133,9 @@ STAGES = (
     "ship",
     "figures",
 )
-# train, train-more and ricl keep what they finish, so a whole run needs no separate keep
+# the stages run with CUE_RECIPE (the others with RECIPE)
+CUE_STAGES = ("cue-demos", "cue", "in-context", "finetune", "ablation", "no-loss")
+# train, train-more, ricl and cue keep what they finish, so a whole run needs no separate keep
 DEFAULT_STAGES = tuple(stage for stage in STAGES if stage != "keep")
 KEPT = REPO / "checkpoints"  # where keep copies the trained networks
 
@@ -125,36 +149,47 @@ def priming() -> list[str]:
 
 
 def recipe(stage: str) -> list[str]:
+    if stage in CUE_STAGES:
+        source = ["--ricl-source", transformer_checkpoint().name]
+        return [*CUE_RECIPE, *source, "--tasks", *priming(), "--unseen", *held_out()]
     names = FIRST_PASS_ARGS if stage in FIRST_PASS_STAGES else LATER_ARGS
     return [*names, *RECIPE, "--tasks", *priming(), "--unseen", *held_out()]
 
 
-def ricl_name() -> str:
-    """The RICL run's name in mastery's layout (NAME-lamL-CAMERA)."""
+def ricl_name(cue: bool = False) -> str:
+    """A RICL run's name in mastery's layout: RECIPE's (NAME-lamL-CAMERA), or with ``cue``
+    CUE_RECIPE's (CUE_NAME-lamL-CAMERA-rel-cue-noint)."""
     chosen = argparse.Namespace(
-        name=NAME,
+        name=CUE_NAME if cue else NAME,
         ricl_lambda=RICL_LAMBDA,
         retrieval_camera=RETRIEVAL_CAMERA,
         ricl_residual=False,
-        ricl_chunk_head="hidden",
-        object_cue=False,
-        ricl_no_interpolation=False,
+        ricl_chunk_head="relative" if cue else "hidden",
+        object_cue=cue,
+        ricl_no_interpolation=cue,
     )
     return mastery.ricl_name(chosen)
 
 
-def ricl_checkpoint() -> Path:
+def transformer_checkpoint() -> Path:
+    """RECIPE's RICL-VLA (v3t): the transformer the served head is trained onto."""
     return mastery.checkpoint(ricl_name(), "ricl")
+
+
+def ricl_checkpoint() -> Path:
+    """The served RICL-VLA: CUE_RECIPE's."""
+    return mastery.checkpoint(ricl_name(cue=True), "ricl")
 
 
 def results_dirs() -> dict[str, Path]:
     """Where mastery writes each result: the gate, the held-out comparison (finetuned and
     ablation methods merged into it), no-loss, and the RICL server's buffers."""
+    served = ricl_name(cue=True)
     return {
         "gate": EVAL / f"mastery-{NAME}",
-        "main": EVAL / f"in-context-{ricl_name()}",
-        "no-loss": EVAL / f"no-loss-{ricl_name()}",
-        "buffers": SERVERS / f"in-context-{ricl_name()}-ricl",
+        "main": EVAL / f"in-context-{served}",
+        "no-loss": EVAL / f"no-loss-{served}",
+        "buffers": SERVERS / f"in-context-{served}-ricl",
     }
 
 
@@ -168,8 +203,13 @@ def mastery_args(stage: str) -> list[str]:
 
 def kept_checkpoints() -> list[Path]:
     """The trainings worth keeping: the base VLA's two passes (the second starts from the
-    first) and the RICL-VLA primed from the second."""
-    return [mastery.checkpoint(FIRST_PASS), mastery.checkpoint(NAME), ricl_checkpoint()]
+    first), the RICL-VLA primed from the second and the cue head trained onto that."""
+    return [
+        mastery.checkpoint(FIRST_PASS),
+        mastery.checkpoint(NAME),
+        transformer_checkpoint(),
+        ricl_checkpoint(),
+    ]
 
 
 def copy_checkpoint(source: Path, target: Path) -> None:
@@ -200,14 +240,25 @@ def restore_kept() -> None:
             print(f"restored {ckpt} from {KEPT / ckpt.name}", file=sys.stderr)
 
 
+def restore_gate() -> None:
+    """The gate's committed record (docs/results/mastery-NAME, the base's priming-task cells)
+    stands in for a work folder that lost it, as the kept base does for its checkpoint; the
+    gate stage measures it again when asked."""
+    gate, record = results_dirs()["gate"], DOCS / "results" / f"mastery-{NAME}"
+    if not (gate / "results.json").is_file() and (record / "results.json").is_file():
+        shutil.copytree(record, gate, dirs_exist_ok=True)
+        print(f"restored {gate} from {record}", file=sys.stderr)
+
+
 def stage_ship() -> None:
     source = ricl_checkpoint()
     if not trained(source):
-        raise SystemExit(f"{source} is not a finished training run; run the ricl stage")
+        raise SystemExit(f"{source} is not a finished training run; run the cue stage")
     staging = SHIPPED.with_name(SHIPPED.name + ".new")
     copy_checkpoint(source, staging)
     run([PYTHON, "-m", "model.train", "serve", str(staging), "--head", SERVED_HEAD, "--reason",
-         "v3t: the recipe trains the chunk head only (experiments.reproduce)"], "ship")  # fmt: skip
+         "v3r-cue: a relative chunk head reading the object cue, no interpolation layer "
+         "(experiments.reproduce)"], "ship")  # fmt: skip
     shutil.rmtree(SHIPPED, ignore_errors=True)
     staging.rename(SHIPPED)
 
@@ -229,7 +280,9 @@ def stage_figures() -> None:
         no_loss_tasks=tuple(priming()),
         serving={"serve_head": SERVED_HEAD, "schedule": "chunk"},
     )
-    if trained(ricl_checkpoint()) and (record := figures.latest_calibration(ricl_checkpoint())):
+    # lambda was calibrated for the transformer's interpolation layer; the served head has none
+    transformer = transformer_checkpoint()
+    if trained(transformer) and (record := figures.latest_calibration(transformer)):
         figures.plot_calibration(record, DOCS / "results" / "calibration.png")
 
 
@@ -252,6 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
     restore_kept()
+    restore_gate()
     for stage in args.stages:
         started = time.perf_counter()
         print(f"== {stage}", file=sys.stderr, flush=True)

@@ -33,14 +33,20 @@ def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
     # each network is kept the moment it is trained
     assert [c[c.index("--stages") + 1] for c in calls] == [
         "demos", "train", "keep", "train", "keep", "evaluate", "ricl", "keep", "calibrate",
-        "keep", "in-context", "finetune", "ablation", "no-loss",
+        "keep", "demos", "ricl", "keep", "in-context", "finetune", "ablation", "no-loss",
     ]  # fmt: skip
     calls = [c for c in calls if c[-1] != "keep"]
     names = [c[c.index("--name") + 1] for c in calls]
-    assert names == ["s", "s", *["t"] * 8]  # the first pass, then the base trained on
-    for argv in calls[2:]:  # on the first pass's demos and weights, its front end kept
+    # the first pass, then the base trained on, then the served head trained onto its RICL-VLA
+    assert names == ["s", "s", *["t"] * 4, *[reproduce.CUE_NAME] * 6]
+    for argv in calls[2:6]:  # on the first pass's demos and weights, its front end kept
         assert argv[argv.index("--continue-from") + 1] == "s"
         assert "--front-end-steps" not in argv
+    for argv in calls[6:]:  # the cue head: onto v3t's RICL-VLA, compared with v3t's base
+        assert argv[argv.index("--ricl-source") + 1] == "ricl-t-lam1-wrist"
+        assert argv[argv.index("--base") + 1] == "t"
+        assert "--object-cue" in argv and "--ricl-no-interpolation" in argv
+        assert argv[argv.index("--ricl-chunk-head") + 1] == "relative"
     assert calls[1][calls[1].index("--front-end-steps") + 1] == "2000"
     for argv in calls:
         tasks = argv[argv.index("--tasks") + 1 : argv.index("--unseen")]
@@ -59,8 +65,9 @@ def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
 def test_reproduce_reads_masterys_layout_for_its_figures_and_ships_its_ricl_run() -> None:
     from experiments import mastery
 
-    name = reproduce.ricl_name()
-    assert name == "t-lam1-wrist"
+    assert reproduce.transformer_checkpoint() == mastery.CKPTS / "ricl-t-lam1-wrist"
+    name = reproduce.ricl_name(cue=True)
+    assert name == "r-lam1-wrist-rel-cue-noint"
     assert reproduce.ricl_checkpoint() == mastery.CKPTS / f"ricl-{name}"
     dirs = reproduce.results_dirs()
     assert dirs["main"] == mastery.EVAL / f"in-context-{name}"
@@ -70,6 +77,7 @@ def test_reproduce_reads_masterys_layout_for_its_figures_and_ships_its_ricl_run(
 
 def test_ship_refuses_an_unfinished_ricl_run(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(reproduce, "trained", lambda ckpt: False)
+    monkeypatch.setattr(reproduce, "restore_gate", lambda: None)
     with pytest.raises(SystemExit, match="not a finished training run"):
         reproduce.main(["--stages", "ship"])
 
@@ -378,6 +386,18 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert started["in-context-x-lam1-ricl"]["checkpoint"] == str(
         tmp_path / "ckpts" / "ricl-x-lam1"
     )
+    commands.clear()  # --base: compared with another recipe's base, not base-NAME
+    started.clear()
+    with pytest.raises(SystemExit, match="base-other is not a finished"):
+        mastery.main([*args, "--stages", "in-context", "--unseen", *unseen, "--base", "other"])
+    finished.add("base-other")
+    mastery.main([*args, "--stages", "in-context", "--unseen", *unseen, "--ricl-lambda", "1",
+                  "--methods", "base", "ricl", "--base", "other"])  # fmt: skip
+    base = started["in-context-x-lam1-base"]["checkpoint"]
+    assert base == str(tmp_path / "ckpts" / "base-other")
+    assert started["in-context-x-lam1-ricl"]["checkpoint"] == str(
+        tmp_path / "ckpts" / "ricl-x-lam1"
+    )
 
     commands.clear()  # retrieval by the wrist camera: the same, for both methods that retrieve
     started.clear()
@@ -683,8 +703,9 @@ def test_keep_copies_the_finished_networks_into_the_repo_and_a_new_machine_resto
     monkeypatch.setattr(mastery, "CKPTS", work)
     monkeypatch.setattr(reproduce, "KEPT", repo)
     monkeypatch.setattr(reproduce, "trained", lambda ckpt: (ckpt / "done").is_file())
-    first, base, ricl = reproduce.kept_checkpoints()
+    first, base, ricl, served = reproduce.kept_checkpoints()
     assert (first.name, base.name) == ("base-s", "base-t")
+    assert served.name == "ricl-r-lam1-wrist-rel-cue-noint"  # trained onto ricl
     (base / "model.safetensors").parent.mkdir(parents=True)
     (base / "model.safetensors").write_bytes(b"base weights")
     (work / "base-t.train").mkdir()  # optimiser state: not kept
@@ -708,6 +729,22 @@ def test_keep_copies_the_finished_networks_into_the_repo_and_a_new_machine_resto
     (base / "model.safetensors").write_bytes(b"trained again")
     reproduce.restore_kept()  # a finished run in the work folder is never overwritten
     assert (base / "model.safetensors").read_bytes() == b"trained again"
+
+
+def test_a_work_folder_without_the_gate_gets_its_committed_record_and_keeps_its_own(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(reproduce, "EVAL", tmp_path / "eval")
+    monkeypatch.setattr(reproduce, "DOCS", tmp_path / "docs")
+    record = tmp_path / "docs" / "results" / "mastery-t"
+    record.mkdir(parents=True)
+    (record / "results.json").write_text('{"methods": {"base": {}}}')
+    reproduce.restore_gate()
+    gate = reproduce.results_dirs()["gate"]
+    assert json.loads((gate / "results.json").read_text()) == {"methods": {"base": {}}}
+    (gate / "results.json").write_text('{"methods": {}}')  # measured here again
+    reproduce.restore_gate()
+    assert json.loads((gate / "results.json").read_text()) == {"methods": {}}
 
 
 def test_the_drivers_chunk_heads_are_the_models() -> None:
