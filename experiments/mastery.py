@@ -149,6 +149,8 @@ def ricl_name(a: argparse.Namespace) -> str:
         parts.append("rel")
     if a.object_cue:
         parts.append("cue")
+    if a.cue_dropout:
+        parts.append(f"drop{a.cue_dropout:g}")
     if a.ricl_no_interpolation:
         parts.append("noint")
     return "-".join(parts)
@@ -249,13 +251,15 @@ def _ricl_source(a: argparse.Namespace) -> tuple[Path, list[str]]:
                       "--heads", a.heads]  # fmt: skip
     plain = argparse.Namespace(
         **{**vars(a), "ricl_chunk_head": "hidden", "ricl_no_interpolation": False,
-           "object_cue": False}
+           "object_cue": False, "cue_dropout": 0.0}
     )  # fmt: skip
     source = CKPTS / a.ricl_source if a.ricl_source else checkpoint(ricl_name(plain), "ricl")
     if not trained(source):
         raise SystemExit(f"{source} is not a finished RICL run; run the ricl stage without "
                          "--ricl-chunk-head first")  # fmt: skip
     cue = ["--object-cue"] if a.object_cue else []
+    if a.cue_dropout:
+        cue += ["--cue-dropout", str(a.cue_dropout)]
     return source, [*RELATIVE_HEAD_TRAINING, "--chunk-head", "relative", *cue, "--heads", "chunk"]
 
 
@@ -519,6 +523,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="with --ricl-chunk-head relative: the head also reads where each "
                         "neighbour's grasped object is in the query's frames (model.cue; "
                         "ricl-NAME-...-rel-cue)")  # fmt: skip
+    p.add_argument("--cue-dropout", type=float, default=0.0,
+                   help="with --object-cue: the chance per training context that its "
+                        "neighbours' cues read absent, as for a demo that grasps nothing "
+                        "(ricl-NAME-...-cue-dropP)")  # fmt: skip
     p.add_argument("--ricl-no-interpolation", action="store_true",
                    help="the ricl stage trains and serves without the interpolation layer: "
                         "the network's chunk is served as it is (ricl-NAME-...-noint)")  # fmt: skip
@@ -559,6 +567,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.object_cue and a.ricl_chunk_head != "relative":
         raise SystemExit("--object-cue is read by the relative chunk head: add "
                          "--ricl-chunk-head relative")  # fmt: skip
+    if a.cue_dropout and not a.object_cue:
+        raise SystemExit("--cue-dropout hides the object cue: add --object-cue")
     if a.ricl_source and a.ricl_chunk_head != "relative":
         raise SystemExit("--ricl-source names what a relative head trains onto: add "
                          "--ricl-chunk-head relative, or drop --ricl-source")  # fmt: skip

@@ -166,6 +166,7 @@ def ricl_name(cue: bool = False) -> str:
         ricl_residual=False,
         ricl_chunk_head="relative" if cue else "hidden",
         object_cue=cue,
+        cue_dropout=0.0,
         ricl_no_interpolation=cue,
     )
     return mastery.ricl_name(chosen)

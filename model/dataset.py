@@ -45,12 +45,16 @@ class Augment:
     is no help, as with a new task's unfamiliar prompt. ``unrelated_neighbours``: the
     neighbours come from other tasks while the prompt is right: it learns to fall back on
     the prompt when retrieval returns nothing relevant (the paper's "no loss" check).
+    ``cue_dropout``: the neighbours' object cues read absent (model.cue), as for demos that
+    grasp nothing (a push): every priming demo grasps, so without it a head that reads the
+    cue has never seen one missing.
     """
 
     shift: bool = True  # random shifts of the query's images
     wrong_prompt: float = 0.0
     unrelated_neighbours: float = 0.0
     state_dropout: float = 0.0  # chance per context that the query's joint positions are hidden
+    cue_dropout: float = 0.0
 
 
 class TrainingSet:
@@ -341,6 +345,8 @@ class TrainingSet:
             self._unrelated(rows, near, distance, augment.unrelated_neighbours, generator)
             features = torch.from_numpy(self.features[near])
             cues = self._cues(rows, near)
+            if cues is not None and augment.cue_dropout > 0:
+                cues[torch.rand(len(rows), generator=generator) < augment.cue_dropout] = 0.0
             groups = np.concatenate([near, rows[:, None]], axis=1)
             neighbour_chunks = torch.from_numpy(self.chunks[near])
             distance = torch.from_numpy(distance)

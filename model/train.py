@@ -92,6 +92,7 @@ class TrainConfig:
     wrong_prompt: float = 0.0  # model.dataset.Augment
     unrelated_neighbours: float = 0.0
     state_dropout: float = 0.0
+    cue_dropout: float = 0.0
     shift: bool = True
     refresh_every: int = 0  # steps between neighbour-feature refreshes; 0: once per epoch
     pool_size: int | None = 25  # training retrieval pools (demos per task and pool)
@@ -287,7 +288,9 @@ def train(
         start = int(state["step"])
     model.train()
     rows = batch_rows(len(data), cfg.batch_size, cfg.seed, start)
-    augment = Augment(cfg.shift, cfg.wrong_prompt, cfg.unrelated_neighbours, cfg.state_dropout)
+    augment = Augment(
+        cfg.shift, cfg.wrong_prompt, cfg.unrelated_neighbours, cfg.state_dropout, cfg.cue_dropout
+    )
     history: list[dict[str, float]] = []
     began = time.perf_counter()
     bar = tqdm(range(start, stop), desc="train", unit="step", disable=not progress,

@@ -60,6 +60,9 @@ def _add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig) -> None:
                    help="chance per context that the neighbours come from other tasks")  # fmt: skip
     p.add_argument("--state-dropout", type=float, default=defaults.state_dropout,
                    help="chance per context of hiding the query joint positions")  # fmt: skip
+    p.add_argument("--cue-dropout", type=float, default=defaults.cue_dropout,
+                   help="with --object-cue: chance per context that the neighbours' object "
+                        "cues read absent (as for a demo that grasps nothing)")  # fmt: skip
     p.add_argument("--no-shift", action="store_true", help="no random-shift augmentation")
     p.add_argument("--freeze-front-end", action="store_true",
                    help="keep the front end fixed; its features are computed once")  # fmt: skip
@@ -102,6 +105,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         wrong_prompt=args.wrong_prompt,
         unrelated_neighbours=args.unrelated_neighbours,
         state_dropout=args.state_dropout,
+        cue_dropout=args.cue_dropout,
         shift=not args.no_shift,
         refresh_every=args.refresh_every,
         pool_size=args.pool_size or None,
@@ -245,6 +249,9 @@ def main(argv: list[str] | None = None) -> None:
         if args.object_cue and args.chunk_head != "relative":
             raise SystemExit("--object-cue is read by the relative chunk head: add "
                              "--chunk-head relative")  # fmt: skip
+        if args.cue_dropout and not args.object_cue:
+            raise SystemExit("--cue-dropout hides the object cue: add --object-cue (and "
+                             "--chunk-head relative), or drop it")  # fmt: skip
         if args.base and args.chunk_head == "relative":
             raise SystemExit("--chunk-head relative compares the query with neighbours: the "
                              "--base VLA retrieves none")  # fmt: skip

@@ -325,7 +325,17 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     assert head[head.index("--init-from") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
     assert head[head.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1-rel-cue-noint")
     assert "--object-cue" in head and head[head.index("--chunk-head") + 1] == "relative"
+    assert "--cue-dropout" not in head
     commands.clear()
+    mastery.main([*relative, "--ricl-no-interpolation", "--object-cue", "--cue-dropout", "0.2"])
+    (head,) = commands  # its own run, still onto the plain one
+    assert head[head.index("--init-from") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
+    out = head[head.index("--out") + 1]
+    assert out == str(tmp_path / "ckpts" / "ricl-x-lam1-rel-cue-drop0.2-noint")
+    assert head[head.index("--cue-dropout") + 1] == "0.2"
+    commands.clear()
+    with pytest.raises(SystemExit, match="--object-cue"):
+        mastery.main([*relative, "--cue-dropout", "0.2"])
     with pytest.raises(SystemExit, match="--ricl-chunk-head relative"):  # read by that head only
         mastery.main([*args, "--stages", "ricl", "--object-cue"])
     finished.add("elsewhere")  # --ricl-source: onto another finished RICL-VLA, by its folder

@@ -117,6 +117,14 @@ def test_the_object_cue_needs_the_relative_head() -> None:
         RiclTransformer(RiclConfig(**{**TINY.__dict__, "object_cue": True}))
 
 
+def test_hiding_a_cue_the_network_does_not_read_is_refused(tmp_path: Path) -> None:
+    from model.train_cli import main
+
+    with pytest.raises(SystemExit, match="--cue-dropout hides the object cue"):
+        main(["prime", "--demos", str(tmp_path), "--out", str(tmp_path / "x"),
+              "--chunk-head", "relative", "--cue-dropout", "0.2"])  # fmt: skip
+
+
 def test_a_cue_reading_head_trains_alone_and_serves_what_it_reads(tmp_path: Path) -> None:
     demos_dir = write_synthetic_demos(tmp_path / "demos", tasks=2, demos_per_task=3, steps=14)
     quick(tmp_path / "ricl", demos_dir, tmp_path / "cache", steps=2)
@@ -175,6 +183,12 @@ def assert_batches_carry_the_searched_cues(demos_dir: Path, ckpt, cache: Path) -
         near = data.neighbour_rows[rows] if unrelated == 0 else rows_carried(data, batch)
         searched = cue.cue_inputs(data.images(rows), data.step_cues[near])
         np.testing.assert_array_equal(batch.context.cues.numpy(), searched)
+    generator = torch.Generator().manual_seed(2)
+    dropped = data.batch(rows, generator, Augment(False, cue_dropout=0.5)).context.cues.numpy()
+    hidden = (dropped == 0).all((1, 2))  # every neighbour's cue reads absent, as for a push
+    assert 0 < hidden.sum() < len(rows)
+    kept = data.retrieved_cues[rows[~hidden]]
+    np.testing.assert_array_equal(dropped[~hidden], kept)
 
 
 def rows_carried(data, batch) -> np.ndarray:
