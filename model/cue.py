@@ -52,11 +52,14 @@ INPUT_WIDTH = 2 * CUE_WIDTH * len(schema.CAMERAS) + 1
 def colour_space(rgb: np.ndarray, chroma_sigma: float = CHROMA_SIGMA) -> np.ndarray:
     """(..., 3) RGB in [0, 1] -> (..., 3) chromaticity r, g and luminance, each divided by
     its sigma, so that similarity is exp(-|a - b|^2 / 2)."""
-    shifted = rgb + DARK
-    total = shifted.sum(-1, keepdims=True)
-    chroma = shifted[..., :2] / total / chroma_sigma
-    luminance = rgb.mean(-1, keepdims=True) / LUMINANCE_SIGMA
-    return np.concatenate([chroma, luminance], -1).astype(np.float32)
+    red, green, blue = (rgb[..., i] for i in range(3))  # per channel: see locate
+    shifted_red, shifted_green = red + DARK, green + DARK
+    total = shifted_red + shifted_green + (blue + DARK)
+    out = np.empty(rgb.shape, np.float32)
+    out[..., 0] = shifted_red / total / chroma_sigma
+    out[..., 1] = shifted_green / total / chroma_sigma
+    out[..., 2] = (red + green + blue) / 3 / LUMINANCE_SIGMA
+    return out
 
 
 def grasp_colours(
@@ -96,14 +99,17 @@ def locate(
     xs = (np.arange(width, dtype=np.float32) + 0.5) / width * 2 - 1
     absent = ~np.isfinite(colours).all(-1)  # (B, K)
     safe = np.where(absent[..., None], 0.0, colours).astype(np.float32)
-    diff = pixels[:, None] - safe[:, :, None, None, None, :]  # (B, K, C, H, W, 3)
-    distance = (diff**2).sum(-1)
+    batch, cameras = pixels.shape[:2]
+    flat = pixels.reshape(batch, 1, -1, 3)  # (B, 1, C*H*W, 3)
+    # channel by channel: a reduction over a last axis of 3 costs several times more
+    distance = sum((flat[..., i] - safe[:, :, None, i]) ** 2 for i in range(3))  # (B, K, CHW)
     # beyond CUTOFF sigmas nothing matches: a large surface a little like the object (the
     # table) would otherwise outweigh the object's few pixels
-    similarity = np.where(distance < CUTOFF**2, np.exp(-distance / 2), 0.0)  # (B, K, C, H, W)
-    mass = similarity.sum((-2, -1)) + 1e-12
-    x = (similarity.sum(-2) * xs).sum(-1) / mass
-    y = (similarity.sum(-1) * ys).sum(-1) / mass
+    similarity = np.where(distance < CUTOFF**2, np.exp(-distance / 2), 0.0)
+    similarity = similarity.reshape(batch, -1, cameras, height * width)  # (B, K, C, H*W)
+    mass = similarity.sum(-1) + 1e-12
+    x = similarity @ np.tile(xs, height) / mass
+    y = similarity @ np.repeat(ys, width) / mass
     share = np.log(np.maximum(mass / (height * width), MASS_FLOOR)) / -np.log(MASS_FLOOR) + 1
     out = np.stack([x, y, share], -1).astype(np.float32)
     out[absent] = 0.0

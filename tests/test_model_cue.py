@@ -87,6 +87,41 @@ def test_locate_finds_the_square_of_that_colour_lit_or_shaded_and_says_when_it_i
     np.testing.assert_array_equal(found[0, 2], 0.0)  # no colour: no cue
 
 
+def naive_locate(images: np.ndarray, colours: np.ndarray) -> np.ndarray:
+    """model.cue.locate written as its docstring says, every sum over a plain axis."""
+    rgb = images[:, :, :: cue.STRIDE, :: cue.STRIDE].astype(np.float64) / 255.0
+    shifted = rgb + cue.DARK
+    chroma = shifted[..., :2] / shifted.sum(-1, keepdims=True) / cue.CHROMA_SIGMA
+    pixels = np.concatenate([chroma, rgb.mean(-1, keepdims=True) / cue.LUMINANCE_SIGMA], -1)
+    height, width = pixels.shape[2:4]
+    ys = (np.arange(height) + 0.5) / height * 2 - 1
+    xs = (np.arange(width) + 0.5) / width * 2 - 1
+    absent = ~np.isfinite(colours).all(-1)
+    safe = np.where(absent[..., None], 0.0, colours)
+    distance = ((pixels[:, None] - safe[:, :, None, None, None, :]) ** 2).sum(-1)
+    similarity = np.where(distance < cue.CUTOFF**2, np.exp(-distance / 2), 0.0)
+    mass = similarity.sum((-2, -1)) + 1e-12
+    x = (similarity.sum(-2) * xs).sum(-1) / mass
+    y = (similarity.sum(-1) * ys).sum(-1) / mass
+    floor = cue.MASS_FLOOR
+    share = np.log(np.maximum(mass / (height * width), floor)) / -np.log(floor) + 1
+    out = np.stack([x, y, share], -1)
+    out[absent] = 0.0
+    return out
+
+
+def test_locate_is_the_naive_search_computed_faster() -> None:
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (2, 3, SIDE, SIDE, 3), np.uint8)
+    images[:, :, 10:20, 5:15] = PINK
+    colours = cue.colour_space(rng.random((2, 4, 3)).astype(np.float32))
+    colours[:, 0] = cue.colour_space(PINK / 255.0)
+    colours[1, 2] = np.nan  # absent: zeros
+    found = cue.locate(images, colours)
+    np.testing.assert_allclose(found, naive_locate(images, colours), atol=1e-5)
+    assert found[0, 0, 0, 2] > 0.5 and (found[1, 2] == 0).all()
+
+
 def test_the_cue_inputs_are_the_query_cue_and_its_offset_from_the_neighbours() -> None:
     gripper = np.r_[np.zeros(5), np.ones(5)]
     demo = frames_with_square(10, top=8, left=8, colour=PINK)
