@@ -4,16 +4,18 @@
         [--queries 200] [--threads 2]
 
 For each checkpoint: start the FastAPI app in-process (TestClient), create the
-task, upload its demos (the store computes their features), then send one query
+task, upload its demos (the store computes their features); then send one query
 at a time (three 224x224 images, state, prompt: steps of the task's first demo)
-over POST /v1/tasks/<task>/infer and read the server's own timing
-(``server_timing``: encoder, retrieval, policy; ``infer_ms`` is their total).
-Prints p50/p99 per stage, the action tokens decoded, and RICL / base.
+over POST /v1/tasks/<task>/infer to each server in turn, the order swapped every
+query, and read the server's own timing (``server_timing``: encoder, retrieval,
+policy; ``infer_ms`` is their total). Prints p50/p99 per stage, the action tokens
+decoded, RICL / base as a ratio of the p50s and as the median of each query's pair.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import tempfile
@@ -55,6 +57,7 @@ def served_task(
             checkpoint=checkpoint,
             inference_workers=1,
             batch_window_ms=0.0,
+            grpc_port=0,  # served over HTTP here, and two apps may be up at once
             **settings,
         )
         with TestClient(create_app(config)) as client:
@@ -87,18 +90,33 @@ def percentiles(values: list[float]) -> dict[str, float]:
     }
 
 
-def run(
-    kind: str, checkpoint: Path, task_dir: Path, queries: int, warmup: int, buffer_demos: int
-) -> dict:
-    with served_task(kind, checkpoint, task_dir, buffer_demos) as (client, task_id, stream):
-        timings, tokens, weights = [], [], []
+def run_interleaved(
+    servers: dict[str, Path], task_dir: Path, queries: int, warmup: int, buffer_demos: int
+) -> dict[str, dict]:
+    """Both servers up at once, each query sent to each in turn (the order swapped every
+    query), so that the machine's load drifts hit both alike."""
+    with contextlib.ExitStack() as stack:
+        served = {
+            kind: stack.enter_context(served_task(kind, ckpt, task_dir, buffer_demos))
+            for kind, ckpt in servers.items()
+        }
+        replies: dict[str, list[dict]] = {kind: [] for kind in servers}
+        kinds = list(servers)
         for i in range(warmup + queries):
-            reply = infer(client, task_id, stream[i % len(stream)])
-            if i >= warmup:
-                timings.append(reply["server_timing"])
-                tokens.append(reply.get("action_tokens", 0))
-                weights.append(reply.get("interpolation_weight", 0.0))
-        info = client.get("/v1/info").json()
+            for kind in kinds if i % 2 == 0 else kinds[::-1]:
+                client, task_id, stream = served[kind]
+                reply = infer(client, task_id, stream[i % len(stream)])
+                if i >= warmup:
+                    replies[kind].append(reply)
+        infos = {kind: served[kind][0].get("/v1/info").json() for kind in servers}
+    return {
+        kind: summarise(kind, replies[kind], infos[kind], task_dir, buffer_demos)
+        for kind in servers
+    }
+
+
+def summarise(kind: str, replies: list[dict], info: dict, task_dir: Path, demos: int) -> dict:
+    timings = [r["server_timing"] for r in replies]
 
     def pct(key: str) -> dict[str, float]:
         return percentiles([t[key] for t in timings])
@@ -107,14 +125,17 @@ def run(
         "policy": kind,
         "checkpoint": info.get("checkpoint"),
         "parameters": info.get("model", {}).get("parameters"),
-        "buffer_demos": min(buffer_demos, len(read_task(task_dir)[2]) - 1),
-        "queries": queries,
+        "buffer_demos": min(demos, len(read_task(task_dir)[2]) - 1),
+        "queries": len(replies),
         "infer_ms": pct("infer_ms"),
         "encode_ms": pct("encode_ms"),
         "retrieval_ms": pct("retrieval_ms"),
         "policy_ms": pct("policy_ms"),
-        "action_tokens_mean": float(np.mean(tokens)),
-        "interpolation_weight_mean": float(np.mean(weights)),
+        "action_tokens_mean": float(np.mean([r.get("action_tokens", 0) for r in replies])),
+        "interpolation_weight_mean": float(
+            np.mean([r.get("interpolation_weight", 0.0) for r in replies])
+        ),
+        "infer_ms_all": [t["infer_ms"] for t in timings],
     }
 
 
@@ -133,11 +154,17 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     began = time.time()
-    results = [
-        run(kind, path, args.task_demos, args.queries, args.warmup, args.buffer_demos)
-        for kind, path in (("ricl", args.ricl), ("base", args.base))
-    ]
-    ricl, base = results
+    by_kind = run_interleaved(
+        {"ricl": args.ricl, "base": args.base},
+        args.task_demos,
+        args.queries,
+        args.warmup,
+        args.buffer_demos,
+    )
+    ricl, base = by_kind["ricl"], by_kind["base"]
+    # each query's two timings were taken back to back: their ratio's median drifts least
+    paired = np.median(np.array(ricl.pop("infer_ms_all")) / np.array(base.pop("infer_ms_all")))
+    results = [ricl, base]
     print(
         json.dumps(
             {
@@ -145,6 +172,7 @@ def main() -> None:
                 "load_average_1min": os.getloadavg()[0],
                 "results": results,
                 "ricl_over_base_p50": round(ricl["infer_ms"]["p50"] / base["infer_ms"]["p50"], 3),
+                "ricl_over_base_paired_median": round(float(paired), 3),
                 "ricl_over_base_policy_p50": round(
                     ricl["policy_ms"]["p50"] / base["policy_ms"]["p50"], 3
                 ),

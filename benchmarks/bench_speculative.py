@@ -1,6 +1,6 @@
 """Speculative decoding with the retrieved neighbour as the draft: acceptance and speed-up.
 
-    python -m benchmarks.bench_speculative --checkpoint checkpoints/ricl-default \
+    python -m benchmarks.bench_speculative --checkpoint checkpoints/ricl-t-lam1-wrist \
         --task-demos DIR/<task> [--buffer-demos 5] [--queries 100] [--drafts 0,4,8,16,88] \
         [--lambdas served,1] [--threads 1]
 
@@ -142,7 +142,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--checkpoint", type=Path, default=Path("checkpoints/ricl-default"))
+    # the shipped default serves a chunk head without the interpolation layer: no tokens
+    # decoded, nothing to draft; v3t is the token-decoding RICL-VLA it is trained onto
+    parser.add_argument("--checkpoint", type=Path, default=Path("checkpoints/ricl-t-lam1-wrist"))
     parser.add_argument("--task-demos", type=Path, required=True)
     parser.add_argument("--buffer-demos", type=int, default=5, help="demos in the task")
     parser.add_argument("--queries", type=int, default=100)
