@@ -171,6 +171,7 @@ def test_a_cue_reading_head_trains_alone_and_serves_what_it_reads(tmp_path: Path
     )  # fmt: skip
     assert ckpt.config.object_cue
     assert_batches_carry_the_searched_cues(demos_dir, ckpt, tmp_path / "cache")
+    assert_validation_scores_the_served_chunk_and_replay(demos_dir, tmp_path / "cue", tmp_path)
     first = ckpt.model.relative_head.per_neighbour[0]
     cue_columns = first.weight[:, -cue.INPUT_WIDTH :]
     assert cue_columns.abs().sum() > 0
@@ -224,6 +225,24 @@ def assert_batches_carry_the_searched_cues(demos_dir: Path, ckpt, cache: Path) -
     assert 0 < hidden.sum() < len(rows)
     kept = data.retrieved_cues[rows[~hidden]]
     np.testing.assert_array_equal(dropped[~hidden], kept)
+
+
+def assert_validation_scores_the_served_chunk_and_replay(
+    demos_dir: Path, ckpt_path: Path, tmp_path: Path
+) -> None:
+    """experiments.validate: the same rows for both scores, per task and in all."""
+    from experiments import validate
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(validate, "make_encoder", lambda spec, runtime: TinyEncoder())
+        patch.setattr(validate, "CACHE", tmp_path / "cache")
+        scores = validate.served_l1(ckpt_path, demos_dir, queries=12, seed=0)
+    tasks = [t for t in scores if t != "all"]
+    assert len(tasks) == 2 and scores["all"]["queries"] == 12
+    assert sum(scores[t]["queries"] for t in tasks) == 12
+    for score in scores.values():
+        assert 0 < score["served_l1"] < 10 and 0 < score["replay_l1"] < 10
+    assert scores["all"]["served_l1"] != scores["all"]["replay_l1"]
 
 
 def rows_carried(data, batch) -> np.ndarray:
