@@ -762,3 +762,31 @@ def test_the_drivers_chunk_heads_are_the_models() -> None:
     from model.model import CHUNK_HEADS
 
     assert mastery.CHUNK_HEADS == CHUNK_HEADS
+
+
+def test_tail_neighbours_counts_pre_grasp_queries_that_retrieve_a_demos_end(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from experiments import tail_neighbours
+
+    demos = tmp_path / "demos" / "t"
+    demos.mkdir(parents=True)
+    for i, steps in enumerate((30, 50)):
+        np.savez(demos / f"demo_{i:04d}.npz", actions=np.zeros((steps, 8), np.float32))
+    queries = [
+        {"grasped": False, "nearest": {"demo_id": "demo-000001", "step": 25}},  # in 30's tail
+        {"grasped": False, "nearest": {"demo_id": "demo-000002", "step": 25}},  # not in 50's
+        {"grasped": False, "nearest": {"demo_id": "demo-000002", "step": 45}},  # in its tail
+        {"grasped": True, "nearest": {"demo_id": "demo-000001", "step": 29}},  # after: not counted
+        {"grasped": False, "nearest": {"demo_id": "demo-000001", "step": 29}},
+    ]
+    lengths = tail_neighbours.demo_lengths(demos)
+    assert lengths == {"demo-000001": 30, "demo-000002": 50}
+    assert tail_neighbours.tail_share([{"queries": queries}], lengths, tail=10) == (2, 3)
+    episodes = tmp_path / "eval" / "episodes" / "ricl" / "t"
+    episodes.mkdir(parents=True)
+    (episodes / "episode_0000.json").write_text(json.dumps({"queries": queries}))
+    assert tail_neighbours.main([str(tmp_path / "eval"), str(tmp_path / "demos")]) == 0
+    assert "| t | 3 | 2 (67 %) |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no episodes of method base"):
+        tail_neighbours.main([str(tmp_path / "eval"), str(tmp_path / "demos"), "--method", "base"])
