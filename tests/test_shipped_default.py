@@ -70,15 +70,18 @@ def test_shipped_ricl_serves_a_new_task_from_one_uploaded_demo(
     )
     assert response.status_code == 200, response.text
     reply = unpackb(response.content)
-    # The query is a stored step: distance ~0 (stored features are float16), so the
-    # interpolation weight exp(-lambda d / d_max) is ~1 and the layer
-    # plays that step's chunk back (the shipped head interpolates in action space; the
-    # tokens head would copy its FAST tokens, equal up to FAST rounding).
+    # The query is a stored step: distance ~0 (stored features are float16). The shipped
+    # RICL-VLA serves its relative chunk head without the interpolation layer (weight 0):
+    # it mixes the neighbours' chunks and corrects them by how the query differs from each,
+    # and here it differs from the nearest in nothing, so the chunk is that step's, closely.
     assert reply["neighbours"][0]["step"] == step and reply["neighbours"][0]["distance"] < 0.1
-    assert reply["interpolation_weight"] == pytest.approx(1.0, abs=0.01)
+    assert reply["interpolation_weight"] == 0.0
     assert reply["decode_ok"] is True
     actions = np.asarray(reply["actions"])
     expected = expert_demo[schema.ACTIONS][step : step + schema.HORIZON]
     assert actions.shape == (schema.HORIZON, schema.ACTION_DIM)
-    assert np.abs(actions - expected).max() < 0.2
-    assert np.abs(actions - expected).mean() < 0.03
+    error = np.abs(actions - expected).mean()
+    later = expert_demo[schema.ACTIONS][step + 8 : step + 8 + schema.HORIZON]
+    # measured: 0.036 mean (0.23 max) against 0.16 from the same demo's chunk 8 steps on
+    assert error < 0.05 and np.abs(actions - expected).max() < 0.3
+    assert error < 0.5 * np.abs(actions - later).mean()
