@@ -58,3 +58,8 @@ def is_task_id(value: object) -> bool:
 
 def is_demo_id(value: object) -> bool:
     return isinstance(value, str) and DEMO_ID_RE.fullmatch(value) is not None
+
+
+def numbered_demo_id(number: int) -> str:
+    """The id the server gives a task's NUMBER-th demo (1 first): demo-000001."""
+    return f"demo-{number:06d}"

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from client.demos import demo_paths
+from client.schema import numbered_demo_id
 
 
 def demo_lengths(task_demos: Path) -> dict[str, int]:
@@ -26,7 +27,7 @@ def demo_lengths(task_demos: Path) -> dict[str, int]:
     lengths = {}
     for i, path in enumerate(demo_paths(task_demos)):
         with np.load(path, allow_pickle=False) as demo:
-            lengths[f"demo-{i + 1:06d}"] = len(demo["actions"])
+            lengths[numbered_demo_id(i + 1)] = len(demo["actions"])
     return lengths
 
 

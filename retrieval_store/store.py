@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from client.contract import task_id_problem
-from client.schema import CAMERAS, DEMO_ID_RE, HORIZON, is_demo_id, is_task_id
+from client.schema import CAMERAS, DEMO_ID_RE, HORIZON, is_demo_id, is_task_id, numbered_demo_id
 from retrieval_store.demo import Demo, action_chunk
 from retrieval_store.encoder import (
     ImageEncoder,
@@ -606,7 +606,7 @@ class RetrievalStore:
             found := _replay(buffer, stored.idempotency_key, stored.body_digest)
         ):
             return found  # a concurrent retry of the same upload won
-        stored = replace(stored, demo_id=f"demo-{buffer.info.next_demo:06d}")
+        stored = replace(stored, demo_id=numbered_demo_id(buffer.info.next_demo))
         info = replace(buffer.info, next_demo=buffer.info.next_demo + 1)
         task_dir = self.tasks_dir / task_id
         # The counter first: if this write fails, nothing was committed.
