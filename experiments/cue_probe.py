@@ -27,11 +27,10 @@ from tqdm import tqdm
 
 from client.chunking import first_close
 from client.demos import aux_labels_path
-from client.schema import GRIPPER_INDEX
+from client.schema import GRIPPER_INDEX, IMAGE_KEYS
 from model import cue
 from model.vision import prepare_images
 
-CAMERAS = ("top", "side", "wrist")
 OBJECT_XY = slice(0, 2)  # the aux labels' primary object (sim_client.labels)
 FOLDS = 5
 RIDGE = 1e-3
@@ -52,7 +51,7 @@ def load_group(folders: list[Path], image_size: int) -> list[Demo]:
         if not labels.is_file():
             continue
         with np.load(f, allow_pickle=False) as d:
-            frames = prepare_images([d[f"observation/{c}_image"] for c in CAMERAS], image_size)
+            frames = prepare_images([d[key] for key in IMAGE_KEYS], image_size)
             gripper = d["actions"][:, GRIPPER_INDEX]
         aux = np.load(labels, allow_pickle=False)
         demos.append(Demo(frames, gripper, aux[:, OBJECT_XY]))

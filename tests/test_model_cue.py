@@ -13,6 +13,7 @@ import torch
 from doubles import TinyEncoder, write_synthetic_demos
 from test_model_training import FAST, TINY, quick, train_config
 
+from client import schema
 from client.demos import aux_labels_path
 from experiments import cue_probe
 from model import cue
@@ -267,7 +268,7 @@ def write_located_demos(folder: Path, demos: int, colour: np.ndarray, seed: int 
         actions[4:, -1] = 1.0
         aux = np.zeros((8, 5), np.float32)
         aux[:, :2] = [0.3 * (left + 4) / SIDE, 0.3 * (top + 4) / SIDE]
-        images = {f"observation/{c}_image": frames[:, i] for i, c in enumerate(cue_probe.CAMERAS)}
+        images = {key: frames[:, i] for i, key in enumerate(schema.IMAGE_KEYS)}
         np.savez(folder / f"demo_{i:04d}.npz", actions=actions, **images)
         np.save(aux_labels_path(folder / f"demo_{i:04d}.npz"), aux)
 
