@@ -92,9 +92,10 @@ def percentiles(values: list[float]) -> dict[str, float]:
 
 def run_interleaved(
     servers: dict[str, Path], task_dir: Path, queries: int, warmup: int, buffer_demos: int
-) -> dict[str, dict]:
+) -> tuple[dict[str, list[dict]], dict[str, dict]]:
     """Both servers up at once, each query sent to each in turn (the order swapped every
-    query), so that the machine's load drifts hit both alike."""
+    query), so that the machine's load drifts hit both alike: per server its replies (in
+    query order) and its /v1/info."""
     with contextlib.ExitStack() as stack:
         served = {
             kind: stack.enter_context(served_task(kind, ckpt, task_dir, buffer_demos))
@@ -109,10 +110,7 @@ def run_interleaved(
                 if i >= warmup:
                     replies[kind].append(reply)
         infos = {kind: served[kind][0].get("/v1/info").json() for kind in servers}
-    return {
-        kind: summarise(kind, replies[kind], infos[kind], task_dir, buffer_demos)
-        for kind in servers
-    }
+    return replies, infos
 
 
 def summarise(kind: str, replies: list[dict], info: dict, task_dir: Path, demos: int) -> dict:
@@ -135,7 +133,6 @@ def summarise(kind: str, replies: list[dict], info: dict, task_dir: Path, demos:
         "interpolation_weight_mean": float(
             np.mean([r.get("interpolation_weight", 0.0) for r in replies])
         ),
-        "infer_ms_all": [t["infer_ms"] for t in timings],
     }
 
 
@@ -154,17 +151,19 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     began = time.time()
-    by_kind = run_interleaved(
-        {"ricl": args.ricl, "base": args.base},
-        args.task_demos,
-        args.queries,
-        args.warmup,
-        args.buffer_demos,
+    servers = {"ricl": args.ricl, "base": args.base}
+    replies, infos = run_interleaved(
+        servers, args.task_demos, args.queries, args.warmup, args.buffer_demos
     )
-    ricl, base = by_kind["ricl"], by_kind["base"]
-    # each query's two timings were taken back to back: their ratio's median drifts least
-    paired = np.median(np.array(ricl.pop("infer_ms_all")) / np.array(base.pop("infer_ms_all")))
+    ricl, base = (
+        summarise(kind, replies[kind], infos[kind], args.task_demos, args.buffer_demos)
+        for kind in servers
+    )
     results = [ricl, base]
+    # each query's two timings were taken back to back: their ratio's median drifts least
+    infer_ms = {kind: np.array([r["server_timing"]["infer_ms"] for r in replies[kind]])
+                for kind in servers}  # fmt: skip
+    paired = np.median(infer_ms["ricl"] / infer_ms["base"])
     print(
         json.dumps(
             {
