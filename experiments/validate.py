@@ -26,8 +26,7 @@ from model.checkpoint import load_checkpoint
 from model.data import load_demos
 from model.dataset import Augment
 from model.encoders import make_encoder
-from model.interpolation import interpolated_chunk
-from model.train import TrainConfig, layer_weight, training_set
+from model.train import TrainConfig, layer_weight, served_chunk, training_set
 
 
 def served_l1(ckpt_path: Path, demos_dir: Path, queries: int, seed: int) -> dict[str, dict]:
@@ -48,7 +47,7 @@ def served_l1(ckpt_path: Path, demos_dir: Path, queries: int, seed: int) -> dict
             batch = data.batch(part, generator, Augment(shift=False), tokens=False)
             chunk = model.predict_chunk(batch.context).float()
             nearest = batch.context.neighbour_chunks[:, 0]
-            mixed = interpolated_chunk(chunk, nearest, layer_weight(model, batch, ckpt.meta.d_max))
+            mixed = served_chunk(model, chunk, batch, layer_weight(model, batch, ckpt.meta.d_max))
             target = batch.target_chunks
             served[start : start + len(part)] = (mixed - target).abs().mean((1, 2)).numpy()
             replay[start : start + len(part)] = (nearest - target).abs().mean((1, 2)).numpy()

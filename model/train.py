@@ -165,14 +165,19 @@ def layer_weight(model: RiclTransformer, batch: Batch, d_max: float) -> torch.Te
     return interpolation_weight_torch(batch.distance, d_max, mc.interpolation_lambda)
 
 
+def served_chunk(
+    model: RiclTransformer, chunk: torch.Tensor, batch: Batch, weight: torch.Tensor
+) -> torch.Tensor:
+    """The chunk as served: the network's, mixed with the nearest neighbour's by ``weight``."""
+    nearest = batch.context.neighbour_chunks[:, 0] if model.config.num_neighbours else 0.0
+    return interpolated_chunk(chunk, nearest, weight)
+
+
 def served_chunk_l1(
     model: RiclTransformer, chunk: torch.Tensor, batch: Batch, weight: torch.Tensor
 ) -> torch.Tensor:
-    """L1 to the target of the chunk as served: the network's, mixed with the nearest
-    neighbour's by ``weight``."""
-    nearest = batch.context.neighbour_chunks[:, 0] if model.config.num_neighbours else 0.0
-    mixed = interpolated_chunk(chunk, nearest, weight)
-    return (mixed - batch.target_chunks).abs().mean()
+    """L1 to the target of the chunk as served."""
+    return (served_chunk(model, chunk, batch, weight) - batch.target_chunks).abs().mean()
 
 
 def slot_loss(
