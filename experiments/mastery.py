@@ -298,14 +298,26 @@ def networks(a: argparse.Namespace) -> dict[str, Path]:
     return {"base": checkpoint(a.base or a.name), "ricl": checkpoint(ricl_name(a), "ricl")}
 
 
+def eval_tag(a: argparse.Namespace) -> str:
+    """What tells this evaluation's outputs from the same network's others: -unfin with
+    --unfinished-index, -ctx-DIR with --context-from DIR."""
+    tag = "-unfin" if a.unfinished_index else ""
+    return tag + (f"-ctx-{Path(a.context_from).name}" if a.context_from else "")
+
+
 def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
     """Per method, the server's settings: RICL and the base as trained here, and
     retrieve-and-play with the retrieval encoder RICL was trained with."""
     common = {"action_head": a.head}
+    retrieval = {"index_finished_steps": "false"} if a.unfinished_index else {}
     trained_here = networks(a)
     return {
-        "ricl": {"checkpoint": str(trained_here["ricl"]), "policy": "ricl", **common},
-        "retrieve-and-play": {"policy": "retrieve-and-play", "encoder": retrieval_encoder(a)},
+        "ricl": {"checkpoint": str(trained_here["ricl"]), "policy": "ricl", **common, **retrieval},
+        "retrieve-and-play": {
+            "policy": "retrieve-and-play",
+            "encoder": retrieval_encoder(a),
+            **retrieval,
+        },
         "base": {"checkpoint": str(trained_here["base"]), "policy": "base", **common},
     }
 
@@ -333,14 +345,14 @@ def stage_in_context(a: argparse.Namespace) -> None:
         if not trained(ckpt):
             raise SystemExit(f"{ckpt} is not a finished training run")
     demos = unseen_demos(a)
-    out = EVAL / f"in-context-{ricl_name(a)}"
+    out = EVAL / f"in-context-{ricl_name(a)}{eval_tag(a)}"
     methods: list[str] = []
     with contextlib.ExitStack() as stack:
         for method in a.methods:
             settings = in_context_servers(a)[method]
             # the base is shown no demos: what the network does untaught
             buffers = {t: None if method == "base" else demos / t for t in a.unseen}
-            name = f"in-context-{ricl_name(a)}-{method}"
+            name = f"in-context-{ricl_name(a)}{eval_tag(a)}-{method}"
             url = stack.enter_context(taught_server(name, settings, buffers, a.context_demos))
             methods += ["--method", f"{method}={url}"]
         # merged: methods evaluated at different times (--methods) share one table
@@ -356,9 +368,15 @@ def stage_in_context(a: argparse.Namespace) -> None:
 
 def unseen_demos(a: argparse.Namespace) -> Path:
     """demos/NAME-unseen (--continue-from's), with --context-demos clean demos (seed 0) of
-    each --unseen task."""
+    each --unseen task; or --context-from's folder, which must hold them already."""
     if not a.unseen:
         raise SystemExit("the in-context and finetune stages need --unseen TASK ...")
+    if a.context_from:
+        folder = Path(a.context_from)
+        for task in a.unseen:
+            if not complete_demo_dir(folder / task, a.context_demos):
+                raise SystemExit(f"{folder / task} lacks {a.context_demos} collected demos")
+        return folder
     demos = DEMOS / f"{a.continue_from or a.name}-unseen"
     for task in a.unseen:
         if not complete_demo_dir(demos / task, a.context_demos):
@@ -436,11 +454,11 @@ def stage_ablation(a: argparse.Namespace) -> None:
     with contextlib.ExitStack() as stack:
         methods: list[str] = []
         for count in ABLATION_DEMOS:
-            name = f"ablation-{ricl_name(a)}-{count}demos"
+            name = f"ablation-{ricl_name(a)}{eval_tag(a)}-{count}demos"
             buffers = {task: demos / task for task in a.unseen}
             url = stack.enter_context(taught_server(name, settings, buffers, count))
             methods += ["--method", f"ricl-{count}demos={url}"]
-        out = EVAL / f"in-context-{ricl_name(a)}"
+        out = EVAL / f"in-context-{ricl_name(a)}{eval_tag(a)}"
         run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
              "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
              "--trace", "--merge", "--out", str(out)],
@@ -457,11 +475,12 @@ def stage_no_loss(a: argparse.Namespace) -> None:
     ricl = checkpoint(ricl_name(a), "ricl")
     if len(a.tasks) < 2 or not trained(ricl):
         raise SystemExit(f"the no-loss stage needs >= 2 --tasks and a finished {ricl}")
-    out = EVAL / f"no-loss-{ricl_name(a)}"
+    out = EVAL / f"no-loss-{ricl_name(a)}{eval_tag(a)}"
     clean = sets(a)[0].folder
     buffers = {task: clean / other for task, other in unrelated_buffers(a.tasks).items()}
     settings = in_context_servers(a)["ricl"]
-    with taught_server(f"no-loss-{ricl_name(a)}", settings, buffers, a.context_demos) as url:
+    name = f"no-loss-{ricl_name(a)}{eval_tag(a)}"
+    with taught_server(name, settings, buffers, a.context_demos) as url:
         run([PYTHON, "-m", "sim_client.evaluate", "--method", f"ricl-unrelated={url}",
              "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", "1",
              "--home-noise", str(a.home_noise), "--trace", "--out", str(out)],
@@ -543,6 +562,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="calibrate stage: priming tasks whose fresh demos pick lambda")  # fmt: skip
     p.add_argument("--unseen", nargs="+", default=[],
                    help="in-context stage: tasks the network never trained on")  # fmt: skip
+    p.add_argument("--context-from", metavar="DIR",
+                   help="in-context stage: the uploaded demos come from DIR/TASK (collected "
+                        "already), not demos/NAME-unseen (evaluations *-ctx-DIR)")  # fmt: skip
+    p.add_argument("--unfinished-index", action="store_true",
+                   help="RICL and retrieve-and-play retrieve only the steps before each "
+                        "demo's last release (RICL_INDEX_FINISHED_STEPS=false; "
+                        "evaluations *-unfin)")  # fmt: skip
     p.add_argument("--context-demos", type=int, default=20,
                    help="in-context stage: demos uploaded per unseen task")  # fmt: skip
     p.add_argument("--methods", nargs="+", choices=IN_CONTEXT_METHODS,

@@ -13,7 +13,7 @@ from client import schema
 from client.contract import DemoError, DemoLimits
 from client.contract import validate_demo as validate_contract
 
-__all__ = ["Demo", "DemoError", "action_chunk", "validate_demo"]
+__all__ = ["Demo", "DemoError", "action_chunk", "unfinished_steps", "validate_demo"]
 
 
 @dataclass(frozen=True)
@@ -66,3 +66,17 @@ def action_chunk(actions: np.ndarray, step: int, horizon: int) -> np.ndarray:
     chunk[: len(available)] = available
     chunk[len(available) :, schema.GRIPPER_INDEX] = actions[-1, schema.GRIPPER_INDEX]
     return chunk
+
+
+def unfinished_steps(actions: np.ndarray) -> int:
+    """How many leading steps of a demo come before it has finished: up to and including
+    the step that first commands its last release (the gripper command falling from closed
+    to open); every step where the gripper is never released.
+
+    The steps after the last release show the hand opening and rising away above the
+    object it has just set down, which from one frame looks like the hand about to grasp
+    it: retrieved for a robot that has not grasped yet, they replay a retreat.
+    """
+    closed = np.asarray(actions)[:, schema.GRIPPER_INDEX] > 0.5
+    releases = np.flatnonzero(closed[:-1] & ~closed[1:]) + 1
+    return int(releases[-1]) + 1 if len(releases) else len(closed)

@@ -27,7 +27,7 @@ import numpy as np
 
 from client.contract import task_id_problem
 from client.schema import CAMERAS, DEMO_ID_RE, HORIZON, is_demo_id, is_task_id, numbered_demo_id
-from retrieval_store.demo import Demo, action_chunk
+from retrieval_store.demo import Demo, action_chunk, unfinished_steps
 from retrieval_store.encoder import (
     ImageEncoder,
     StepEncoder,
@@ -182,11 +182,18 @@ class TaskBuffer:
 
 
 def _build_buffer(
-    info: TaskInfo, demos: tuple[StoredDemo, ...], horizon: int, previous: TaskBuffer | None = None
+    info: TaskInfo,
+    demos: tuple[StoredDemo, ...],
+    horizon: int,
+    previous: TaskBuffer | None = None,
+    index_finished: bool = True,
 ) -> TaskBuffer:
     """A new snapshot over ``demos``; the demos ``previous`` indexed are not projected again.
-    The index re-ranks from the demos' own float16 features (views, not copies)."""
-    embeddings = [d.features.reshape(d.steps, -1) for d in demos]
+    The index re-ranks from the demos' own float16 features (views, not copies). Without
+    ``index_finished`` it holds only each demo's ``unfinished_steps`` (its leading steps),
+    so a step number in the index is still the step in the demo."""
+    indexed = [d.steps if index_finished else unfinished_steps(d.actions) for d in demos]
+    embeddings = [d.features[:n].reshape(n, -1) for d, n in zip(demos, indexed, strict=True)]
     index = StepIndex(embeddings, previous=previous.index if previous else None)
     return TaskBuffer(info, demos, index, horizon)
 
@@ -287,14 +294,18 @@ class RetrievalStore:
         max_tasks: int = 1000,
         encode_batch: int = 16,
         policy_encoder: StepEncoder | None = None,
+        index_finished: bool = True,
     ) -> None:
         """``encoder`` gives the retrieval features (top camera); ``policy_encoder``, when
-        the policy has one, the per-step features a retrieved group carries."""
+        the policy has one, the per-step features a retrieved group carries;
+        ``index_finished``: whether the index holds the steps after each demo's last
+        release (``retrieval_store.demo.unfinished_steps``)."""
         self.root = Path(root)
         self.tasks_dir = self.root / "tasks"
         self.encoder = encoder
         self.policy_encoder = policy_encoder
         self.horizon = horizon
+        self.index_finished = index_finished
         self.max_tasks = max_tasks
         self.encode_batch = encode_batch
         self._buffers: dict[str, TaskBuffer] = {}
@@ -358,7 +369,7 @@ class RetrievalStore:
         # A crash between a demo's rename and the counter's update leaves the counter behind.
         newest = max((_demo_number(d.demo_id) for d in demos), default=0)
         info = replace(info, next_demo=max(int(meta.get("next_demo", 1)), newest + 1))
-        return _build_buffer(info, tuple(demos), self.horizon)
+        return self._build(info, tuple(demos))
 
     def _load_demo(self, demo_dir: Path) -> StoredDemo | None:
         meta_path = demo_dir / "meta.json"
@@ -507,7 +518,7 @@ class RetrievalStore:
                 _write_json_atomic(staging / "task.json", _task_json(info))
                 os.rename(staging, task_dir)
                 _fsync_dir(self.tasks_dir)
-                buffer = _build_buffer(info, (), self.horizon)
+                buffer = self._build(info, ())
             else:
                 _write_json_atomic(task_dir / "task.json", _task_json(info))
                 buffer = replace(existing, info=info)
@@ -617,7 +628,7 @@ class RetrievalStore:
         try:
             _fsync_dir(final.parent)
             demos = (*buffer.demos, stored)
-            self._buffers[task_id] = _build_buffer(info, demos, self.horizon, buffer)
+            self._buffers[task_id] = self._build(info, demos, buffer)
         except BaseException:  # the client hears of a failure: the demo must not stay stored
             _discard(final)
             raise
@@ -633,10 +644,15 @@ class RetrievalStore:
             trash = demos_dir / f"{TRASH_PREFIX}{demo_id}-{uuid.uuid4().hex}"
             os.rename(demos_dir / demo_id, trash)
             _fsync_dir(demos_dir)
-            self._buffers[task_id] = _build_buffer(buffer.info, remaining, self.horizon, buffer)
+            self._buffers[task_id] = self._build(buffer.info, remaining, buffer)
         shutil.rmtree(trash, ignore_errors=True)
 
     # ---- helpers -------------------------------------------------------------------------
+
+    def _build(
+        self, info: TaskInfo, demos: tuple[StoredDemo, ...], previous: TaskBuffer | None = None
+    ) -> TaskBuffer:
+        return _build_buffer(info, demos, self.horizon, previous, self.index_finished)
 
     def _embed(self, images: dict[str, np.ndarray], label: str) -> np.ndarray:
         """(T, tokens, dim) float16 retrieval features of the retrieval cameras' resized

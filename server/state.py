@@ -89,6 +89,7 @@ def build_state(settings: Settings) -> ServerState:
         horizon=policy.horizon,
         max_tasks=settings.max_tasks,
         policy_encoder=policy.step_encoder,
+        index_finished=settings.index_finished_steps,
     )
     store.load()
     metrics = Metrics()
