@@ -428,6 +428,31 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     mastery.main([*args, "--stages", "ricl", "--retrieval-camera", "wrist"])
     assert commands[0][commands[0].index("--encoder") + 1] == wrist
 
+    # fresh demos from elsewhere, retrieved without their finished steps: outputs tagged
+    commands.clear()
+    started.clear()
+    fresh = tmp_path / "elsewhere-demos"
+    collected(fresh, trained_on, 4)
+    tagged = tmp_path / "eval" / "in-context-x-unfin-ctx-elsewhere-demos"
+    evaluated(tagged)
+    mastery.main([*args, "--tasks", *unseen, "--stages", "in-context", "--unseen", *trained_on,
+                  "--context-demos", "4", "--context-from", str(fresh), "--unfinished-index",
+                  "--methods", "ricl", "retrieve-and-play"])  # fmt: skip
+    (evaluate,) = commands  # nothing collected: the demos are there
+    assert evaluate[evaluate.index("--out") + 1] == str(tagged)
+    for method in ("ricl", "retrieve-and-play"):
+        assert (
+            started[f"in-context-x-unfin-ctx-elsewhere-demos-{method}"]["index_finished_steps"]
+            == "false"
+        )
+    assert uploads["http://in-context-x-unfin-ctx-elsewhere-demos-ricl"] == [
+        (t, t, 4) for t in trained_on
+    ]
+    too_few = ["--context-from", str(fresh), "--context-demos", "5"]
+    with pytest.raises(SystemExit, match="lacks 5 collected demos"):
+        mastery.main([*args, "--tasks", *unseen, "--stages", "in-context", "--unseen",
+                      *trained_on, *too_few])  # fmt: skip
+
 
 def test_mastery_calibrates_lambda_on_fresh_demos_of_trained_tasks_once(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch

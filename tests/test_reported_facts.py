@@ -8,8 +8,11 @@ import numpy as np
 from conftest import make_demo, observation_from
 from fastapi.testclient import TestClient
 
+from client import schema
 from client.wire import packb, unpackb
 from retrieval_store.index import SKETCH_DIM
+from server.app import create_app
+from server.settings import Settings
 
 MSGPACK = {"content-type": "application/msgpack"}
 
@@ -42,3 +45,13 @@ def test_the_task_json_describes_the_index_it_built(client: TestClient) -> None:
     index = client.get("/v1/tasks/t").json()["index"]
     assert index["type"] == "sketch+rerank" and index["sketch_dim"] == SKETCH_DIM
     assert index["rows"] == 66 and index["dim"] > 2 * SKETCH_DIM
+
+
+def test_a_server_told_to_index_no_finished_steps_leaves_them_out(settings: Settings) -> None:
+    demo = make_demo(steps=10, size=32)
+    demo[schema.ACTIONS][:, schema.GRIPPER_INDEX] = [0, 0, 1, 1, 1, 0, 0, 0, 0, 0]  # opens at 5
+    with TestClient(create_app(settings.model_copy(update={"index_finished_steps": False}))) as c:
+        assert c.put("/v1/tasks/t", json={"prompt": "p"}).status_code == 200
+        reply = c.post("/v1/tasks/t/demos", content=packb(demo), headers=MSGPACK)
+        assert reply.status_code == 201, reply.text
+        assert c.get("/v1/tasks/t").json()["index"]["rows"] == 6

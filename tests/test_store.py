@@ -13,7 +13,7 @@ from conftest import make_demo
 from doubles import TinyEncoder
 
 from client import schema
-from retrieval_store.demo import DemoError, action_chunk, validate_demo
+from retrieval_store.demo import DemoError, action_chunk, unfinished_steps, validate_demo
 from retrieval_store.images import resize_with_pad
 from retrieval_store.store import (
     STAGING_PREFIX,
@@ -72,6 +72,39 @@ def test_query_returns_nearest_first_with_padded_chunks(store: RetrievalStore) -
     assert (found[0].actions[1:, 7] == raws[1][schema.ACTIONS][-1, 7]).all()
     assert found[0].features.shape == (4, 8)  # the top camera's retrieval features
     assert found[0].policy_features is None  # no policy encoder given
+
+
+def test_unfinished_steps_end_at_the_last_release() -> None:
+    def gripper(*commands: int) -> np.ndarray:
+        actions = np.zeros((len(commands), 8), np.float32)
+        actions[:, schema.GRIPPER_INDEX] = commands
+        return actions
+
+    assert unfinished_steps(gripper(0, 0, 1, 1, 0, 0, 0)) == 5  # up to the step that opens
+    assert unfinished_steps(gripper(0, 1, 0, 0, 1, 1, 0, 0)) == 7  # the second release
+    assert unfinished_steps(gripper(1, 1, 1, 1)) == 4  # a push: never released
+    assert unfinished_steps(gripper(0, 0, 1, 1)) == 4  # closed at the end: nothing finished
+
+
+def test_an_index_without_finished_steps_never_returns_them(tmp_path: Path) -> None:
+    store = RetrievalStore(tmp_path, CountingEncoder(), index_finished=False)
+    store.load()
+    store.put_task("t", "p")
+    raw = make_demo(steps=10, size=32, seed=4)
+    raw[schema.ACTIONS][:, 7] = [0, 0, 1, 1, 1, 1, 0, 0, 0, 0]  # released at step 6
+    store.add_demo("t", as_demo(raw))
+    buffer = store.get("t")
+    assert len(buffer.index) == 7 and buffer.num_steps == 10
+    # a query at a finished step gets the nearest unfinished one, its chunk from the demo
+    query = store.encoder.encode(raw[schema.TOP_IMAGE][9:10]).reshape(1, -1)
+    found = buffer.query(query, k=10)[0]
+    assert sorted(n.step for n in found) == list(range(7))
+    assert found[0].step == 6
+    np.testing.assert_array_equal(found[0].actions, action_chunk(raw[schema.ACTIONS], 6, 15))
+    # the same demo in a store that indexes every step still returns step 9
+    every = RetrievalStore(tmp_path, CountingEncoder())
+    every.load()
+    assert every.get("t").query(query, k=1)[0][0].step == 9
 
 
 class MeanColourSteps:
