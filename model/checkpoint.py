@@ -54,6 +54,12 @@ class CheckpointMeta:
         return self.serve_choices.get(key, "not chosen: the default")
 
     @property
+    def index_finished(self) -> bool:
+        """Whether its training retrieval picked demos' steps after their last release
+        (model.train.TrainConfig.index_finished; True for checkpoints from before it)."""
+        return bool(self.training.get("train_config", {}).get("index_finished", True))
+
+    @property
     def trained_heads(self) -> str:
         """ "both", or the one head its last training run trained ("tokens" or "chunk")."""
         return self.training.get("train_config", {}).get("heads", "both")

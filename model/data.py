@@ -37,7 +37,7 @@ from tqdm import tqdm
 from client import schema
 from client.demos import aux_labels_path
 from model.vision import prepare_images
-from retrieval_store.demo import action_chunk, validate_demo
+from retrieval_store.demo import action_chunk, unfinished_steps, validate_demo
 from retrieval_store.encoder import (
     ImageEncoder,
     embed_in_batches,
@@ -230,11 +230,15 @@ class PoolRows:
 
     CANDIDATES = 8  # extra rows picked by the expanded-form distance, then ranked exactly
 
-    def __init__(self, embeddings: list[np.ndarray]) -> None:
+    def __init__(self, embeddings: list[np.ndarray], indexed: list[int] | None = None) -> None:
+        """``indexed``: per demo, how many of its leading steps may be picked (all of them
+        when None); every step is still a query."""
         self.matrix = np.concatenate(embeddings).astype(np.float32)
         self.owner = np.repeat(np.arange(len(embeddings)), [len(e) for e in embeddings])
         self.step = np.concatenate([np.arange(len(e)) for e in embeddings])
         self.squared = np.einsum("ij,ij->i", self.matrix, self.matrix)
+        limit = np.asarray(indexed if indexed is not None else [len(e) for e in embeddings])
+        self.pickable = self.step < limit[self.owner]
 
     def nearest_outside(self, demo: int, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(T, k) pool rows nearest to each step of ``demo`` among the other demos' rows,
@@ -243,8 +247,8 @@ class PoolRows:
         mine = self.owner == demo
         queries = self.matrix[mine]
         approx = self.squared[None, :] - 2.0 * queries @ self.matrix.T + self.squared[mine][:, None]
-        approx[:, mine] = np.inf  # never its own steps
-        m = min(k + self.CANDIDATES, int((~mine).sum()))  # every pick is another demo's row
+        approx[:, mine | ~self.pickable] = np.inf  # never its own steps, nor unindexed ones
+        m = min(k + self.CANDIDATES, int((~mine & self.pickable).sum()))  # all pickable
         rows = np.argpartition(approx, m - 1, axis=1)[:, :m]  # (T, m)
         diff = self.matrix[rows] - queries[:, None, :]
         exact = np.sqrt(np.einsum("tme,tme->tm", diff, diff))
@@ -259,9 +263,15 @@ class PoolRows:
 
 
 def training_neighbours(
-    demos: list[DemoRecord], k: int, pool_size: int | None = None, seed: int = 0
+    demos: list[DemoRecord],
+    k: int,
+    pool_size: int | None = None,
+    seed: int = 0,
+    index_finished: bool = True,
 ) -> Neighbours:
-    """Each step's k nearest steps among the other demos of its task's pool (nearest first)."""
+    """Each step's k nearest steps among the other demos of its task's pool (nearest first);
+    without ``index_finished``, among their unfinished steps only, as a server with
+    RICL_INDEX_FINISHED_STEPS=false retrieves (retrieval_store.demo.unfinished_steps)."""
     total = sum(d.length for d in demos)
     demo_idx = np.zeros((total, k), dtype=np.int64)
     step_idx = np.zeros((total, k), dtype=np.int64)
@@ -277,7 +287,8 @@ def training_neighbours(
                 "neighbours from the other demos of the same task, so give it >= 2"
             )
         for pool in _pools(members, pool_size, seed):
-            pool_rows = PoolRows([_retrieval(demos[i]) for i in pool])
+            indexed = None if index_finished else [unfinished_steps(demos[i].actions) for i in pool]
+            pool_rows = PoolRows([_retrieval(demos[i]) for i in pool], indexed)
             for local, i in enumerate(pool):
                 near, dist = pool_rows.nearest_outside(local, k)
                 rows = slice(offsets[i], offsets[i] + demos[i].length)

@@ -93,6 +93,8 @@ class TrainConfig:
     unrelated_neighbours: float = 0.0
     state_dropout: float = 0.0
     cue_dropout: float = 0.0
+    # retrieval picks no demo's steps after its last release (RICL_INDEX_FINISHED_STEPS)
+    index_finished: bool = True
     shift: bool = True
     refresh_every: int = 0  # steps between neighbour-feature refreshes; 0: once per epoch
     pool_size: int | None = 25  # training retrieval pools (demos per task and pool)
@@ -471,7 +473,7 @@ def _new_checkpoint(
 
 def _d_max(demos: list[DemoRecord], cfg: TrainConfig) -> float:
     """The largest query-to-nearest-neighbour distance in training (the layer's scale)."""
-    nearest = training_neighbours(demos, 1, cfg.pool_size, cfg.seed)
+    nearest = training_neighbours(demos, 1, cfg.pool_size, cfg.seed, cfg.index_finished)
     d_max = float(nearest.distance[:, 0].max())
     if d_max <= 0:
         raise ValueError(
@@ -505,7 +507,9 @@ def training_set(
     """``retrieval`` False: queries alone, whatever the checkpoint retrieves."""
     config = ckpt.config if retrieval else dataclasses.replace(ckpt.config, num_neighbours=0)
     k = config.num_neighbours
-    neighbours = training_neighbours(demos, k, cfg.pool_size, cfg.seed) if k else None
+    neighbours = (
+        training_neighbours(demos, k, cfg.pool_size, cfg.seed, cfg.index_finished) if k else None
+    )
     prompts = sorted({d.prompt for d in demos})
     inputs = prompt_inputs(prompts, ckpt.config.prompt_encoder, ckpt.words)
     return TrainingSet(

@@ -63,6 +63,10 @@ def _add_train_args(p: argparse.ArgumentParser, defaults: TrainConfig) -> None:
     p.add_argument("--cue-dropout", type=float, default=defaults.cue_dropout,
                    help="with --object-cue: chance per context that the neighbours' object "
                         "cues read absent (as for a demo that grasps nothing)")  # fmt: skip
+    p.add_argument("--unfinished-index", action="store_true",
+                   help="training retrieval picks no demo's steps after its last release; "
+                        "the server then retrieves so by default "
+                        "(RICL_INDEX_FINISHED_STEPS)")  # fmt: skip
     p.add_argument("--no-shift", action="store_true", help="no random-shift augmentation")
     p.add_argument("--freeze-front-end", action="store_true",
                    help="keep the front end fixed; its features are computed once")  # fmt: skip
@@ -106,6 +110,7 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
         unrelated_neighbours=args.unrelated_neighbours,
         state_dropout=args.state_dropout,
         cue_dropout=args.cue_dropout,
+        index_finished=not args.unfinished_index,
         shift=not args.no_shift,
         refresh_every=args.refresh_every,
         pool_size=args.pool_size or None,

@@ -66,10 +66,11 @@ class Settings(BaseSettings):
         "faster), torch, or auto (onnxruntime where it is installed and the encoder allows)",
     )
     num_neighbours: int = Field(4, ge=1, le=16, description="k of the k-NN query (RICL uses 4)")
-    index_finished_steps: bool = Field(
-        True,
+    index_finished_steps: bool | None = Field(
+        None,
         description="whether retrieval may return a demo's steps after its last release (the "
-        "hand rising away from a finished task); false keeps them out of the index",
+        "hand rising away from a finished task); false keeps them out of the index; default: "
+        "as the checkpoint's training retrieval did (retrieve-and-play: true)",
     )
     horizon: int = Field(schema.HORIZON, ge=1, le=64)
     inference_workers: int = Field(2, ge=1, le=32, description="batches running at once")

@@ -54,6 +54,7 @@ class ServerState:
             "num_neighbours": self.policy.num_neighbours,
             "encoder": self.encoder.encoder_id,
             "encoder_runtime": getattr(self.encoder, "runtime", "torch"),
+            "index_finished_steps": self.store.index_finished,
             "limits": self.settings.limits(),
             "batching": {
                 "max_batch": self.settings.max_batch,
@@ -89,7 +90,11 @@ def build_state(settings: Settings) -> ServerState:
         horizon=policy.horizon,
         max_tasks=settings.max_tasks,
         policy_encoder=policy.step_encoder,
-        index_finished=settings.index_finished_steps,
+        index_finished=(
+            policy.index_finished
+            if settings.index_finished_steps is None
+            else settings.index_finished_steps
+        ),
     )
     store.load()
     metrics = Metrics()

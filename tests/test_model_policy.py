@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -257,3 +259,23 @@ def test_a_head_the_checkpoint_never_trained_is_refused(checkpoints: dict[str, P
     assert Predictor(ckpt).head == "chunk"  # unset: the head it trained
     with pytest.raises(ValueError, match=r"trained its chunk head only.*RICL_ACTION_HEAD=chunk"):
         Predictor(ckpt, head="tokens")
+
+
+def test_the_server_retrieves_as_the_checkpoint_was_trained_to(
+    checkpoints: dict[str, Path], tmp_path: Path
+) -> None:
+    """A checkpoint trained without finished steps in its retrieval (--unfinished-index)
+    is served so by default; RICL_INDEX_FINISHED_STEPS overrides either way."""
+    unfinished = tmp_path / "unfinished"
+    shutil.copytree(checkpoints["ricl"], unfinished)
+    config = json.loads((unfinished / "config.json").read_text())
+    assert config["training"]["train_config"]["index_finished"] is True  # trained with them
+    config["training"]["train_config"]["index_finished"] = False
+    (unfinished / "config.json").write_text(json.dumps(config))
+    cases = [(checkpoints["ricl"], None, True), (unfinished, None, False), (unfinished, True, True)]
+    for checkpoint, setting, expected in cases:
+        settings = Settings(
+            data_dir=tmp_path / "data", checkpoint=checkpoint, index_finished_steps=setting
+        )
+        with TestClient(create_app(settings)) as client:
+            assert client.get("/v1/info").json()["index_finished_steps"] is expected

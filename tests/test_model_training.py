@@ -33,7 +33,7 @@ from model.train import (
     training_set,
 )
 from model.train_cli import FINETUNE_DEFAULTS, PRIME_DEFAULTS, _parser, _train_config, main
-from retrieval_store.demo import action_chunk
+from retrieval_store.demo import action_chunk, unfinished_steps
 
 SIDE = 16  # the front end's input in these tests
 TINY = RiclConfig(
@@ -134,22 +134,32 @@ def test_neighbours_come_from_other_demos_of_the_same_task(demos_dir: Path, tmp_
     assert (np.diff(found.distance, axis=1) >= 0).all()  # nearest first
 
 
-def test_training_neighbours_are_the_exact_nearest_steps_of_other_demos() -> None:
+@pytest.mark.parametrize("index_finished", [True, False])
+def test_training_neighbours_are_the_exact_nearest_steps_of_other_demos(
+    index_finished: bool,
+) -> None:
     rng = np.random.default_rng(0)
 
     def demo(task: str, steps: int) -> DemoRecord:
         walk = np.cumsum(rng.normal(size=(steps, 64)), axis=0).astype(np.float16)
         zeros = np.zeros((steps, 8), np.float32)
-        return DemoRecord(task, task, Path(task), np.zeros((steps, 3, 1, 1, 3)), walk, zeros, zeros)
+        actions = zeros.copy()
+        actions[steps // 3 : 2 * steps // 3, 7] = 1.0  # grasped, then released at 2T/3
+        return DemoRecord(
+            task, task, Path(task), np.zeros((steps, 3, 1, 1, 3)), walk, zeros, actions
+        )
 
     demos = [demo("a", n) for n in (30, 17, 25, 40)] + [demo("b", 1), demo("b", 2)]
-    found = training_neighbours(demos, 4)
+    found = training_neighbours(demos, 4, index_finished=index_finished)
     rows = np.concatenate([d.retrieval.astype(np.float32) for d in demos])  # type: ignore[union-attr]
     own = np.repeat(np.arange(len(demos)), [d.length for d in demos])
     step = np.concatenate([np.arange(d.length) for d in demos])
+    indexed = [d.length if index_finished else unfinished_steps(d.actions) for d in demos]
+    pickable = step < np.asarray(indexed)[own]
+    assert index_finished or not pickable.all()  # the demos of task a have finished steps
     for query in range(len(rows)):
         same_task = np.array([demos[j].task_id == demos[own[query]].task_id for j in own])
-        eligible = np.flatnonzero(same_task & (own != own[query]))
+        eligible = np.flatnonzero(same_task & (own != own[query]) & pickable)
         exact = np.linalg.norm(rows[eligible] - rows[query], axis=1)
         best = eligible[np.argsort(exact, kind="stable")][:4]
         best = np.concatenate([best, np.repeat(best[-1:], 4 - len(best))])  # tiny: repeat

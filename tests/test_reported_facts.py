@@ -55,3 +55,4 @@ def test_a_server_told_to_index_no_finished_steps_leaves_them_out(settings: Sett
         reply = c.post("/v1/tasks/t/demos", content=packb(demo), headers=MSGPACK)
         assert reply.status_code == 201, reply.text
         assert c.get("/v1/tasks/t").json()["index"]["rows"] == 6
+        assert c.get("/v1/info").json()["index_finished_steps"] is False

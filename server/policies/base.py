@@ -40,6 +40,9 @@ class Policy(Protocol):
     # The per-step features a stored demo keeps for this policy's retrieved groups; None:
     # the policy reads none (retrieve-and-play, the base VLA).
     step_encoder: StepEncoder | None
+    # Whether retrieval for it may pick demos' steps after their last release: as its
+    # training retrieval did (RICL_INDEX_FINISHED_STEPS overrides).
+    index_finished: bool
 
     def metadata(self) -> dict[str, Any]:
         """What /v1/info and the websocket metadata frame say about this policy."""

@@ -11,6 +11,7 @@ class RetrieveAndPlay:
     name = "retrieve-and-play"
     num_neighbours = 1
     step_encoder = None
+    index_finished = True
 
     def __init__(self, horizon: int = 15) -> None:
         self.horizon = horizon

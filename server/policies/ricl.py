@@ -24,6 +24,7 @@ class RiclPolicy:
         self.horizon = meta.horizon
         self.encoder_spec = meta.encoder_spec  # the retrieval encoder (model.encoders)
         self.encoder_id = meta.encoder_id
+        self.index_finished = meta.index_finished
         # Retrieved groups carry the front end's features of their images, cached per demo.
         self.step_encoder = predictor if self.num_neighbours else None
 
