@@ -136,8 +136,9 @@ def checkpoint(name: str, kind: str = "base") -> Path:
 def ricl_name(a: argparse.Namespace) -> str:
     """NAME for RICL's lambda (10) and retrieval camera (top); NAME-lamL, NAME-wrist,
     NAME-lamL-wrist otherwise, then -res for a residual chunk head, -rel for a relative
-    one (-rel-cue when it reads the object cue) and -noint without the interpolation layer:
-    the RICL checkpoint's and the evaluations' name."""
+    one (-rel-cue when it reads the object cue), -noint without the interpolation layer and
+    -uf where its training retrieval left out finished steps: the RICL checkpoint's and the
+    evaluations' name."""
     parts = [a.name]
     if a.ricl_lambda != RICL_LAMBDA:
         parts.append(f"lam{a.ricl_lambda:g}")
@@ -153,6 +154,8 @@ def ricl_name(a: argparse.Namespace) -> str:
         parts.append(f"drop{a.cue_dropout:g}")
     if a.ricl_no_interpolation:
         parts.append("noint")
+    if a.ricl_unfinished_index:
+        parts.append("uf")
     return "-".join(parts)
 
 
@@ -228,6 +231,7 @@ def stage_ricl(a: argparse.Namespace) -> None:
          "--epochs", str(a.ricl_epochs), *recipe,
          "--interpolation-lambda", str(a.ricl_lambda),
          *(["--no-interpolation"] if a.ricl_no_interpolation else []),
+         *(["--unfinished-index"] if a.ricl_unfinished_index else []),
          "--checkpoint-every", "250", "--threads", str(a.threads),
          *(["--freeze-front-end"] if a.freeze_front_end else []),
          *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
@@ -251,7 +255,7 @@ def _ricl_source(a: argparse.Namespace) -> tuple[Path, list[str]]:
                       "--heads", a.heads]  # fmt: skip
     plain = argparse.Namespace(
         **{**vars(a), "ricl_chunk_head": "hidden", "ricl_no_interpolation": False,
-           "object_cue": False, "cue_dropout": 0.0}
+           "object_cue": False, "cue_dropout": 0.0, "ricl_unfinished_index": False}
     )  # fmt: skip
     source = CKPTS / a.ricl_source if a.ricl_source else checkpoint(ricl_name(plain), "ricl")
     if not trained(source):
@@ -309,7 +313,8 @@ def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
     """Per method, the server's settings: RICL and the base as trained here, and
     retrieve-and-play with the retrieval encoder RICL was trained with."""
     common = {"action_head": a.head}
-    retrieval = {"index_finished_steps": "false"} if a.unfinished_index else {}
+    unfinished = a.unfinished_index or a.ricl_unfinished_index
+    retrieval = {"index_finished_steps": "false"} if unfinished else {}
     trained_here = networks(a)
     return {
         "ricl": {"checkpoint": str(trained_here["ricl"]), "policy": "ricl", **common, **retrieval},
@@ -569,6 +574,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="RICL and retrieve-and-play retrieve only the steps before each "
                         "demo's last release (RICL_INDEX_FINISHED_STEPS=false; "
                         "evaluations *-unfin)")  # fmt: skip
+    p.add_argument("--ricl-unfinished-index", action="store_true",
+                   help="the ricl stage's training retrieval leaves out each demo's steps "
+                        "after its last release, and RICL and retrieve-and-play are served "
+                        "so (ricl-NAME-...-uf)")  # fmt: skip
     p.add_argument("--context-demos", type=int, default=20,
                    help="in-context stage: demos uploaded per unseen task")  # fmt: skip
     p.add_argument("--methods", nargs="+", choices=IN_CONTEXT_METHODS,

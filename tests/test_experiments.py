@@ -336,6 +336,12 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     commands.clear()
     with pytest.raises(SystemExit, match="--object-cue"):
         mastery.main([*relative, "--cue-dropout", "0.2"])
+    mastery.main([*relative, "--ricl-no-interpolation", "--ricl-unfinished-index"])
+    (head,) = commands  # training retrieval without finished steps: its own run
+    assert "--unfinished-index" in head
+    assert head[head.index("--init-from") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1")
+    assert head[head.index("--out") + 1] == str(tmp_path / "ckpts" / "ricl-x-lam1-rel-noint-uf")
+    commands.clear()
     with pytest.raises(SystemExit, match="--ricl-chunk-head relative"):  # read by that head only
         mastery.main([*args, "--stages", "ricl", "--object-cue"])
     finished.add("elsewhere")  # --ricl-source: onto another finished RICL-VLA, by its folder
