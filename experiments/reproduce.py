@@ -168,6 +168,7 @@ def ricl_name(cue: bool = False) -> str:
         object_cue=cue,
         cue_dropout=0.0,
         ricl_no_interpolation=cue,
+        ricl_unfinished_index=False,
     )
     return mastery.ricl_name(chosen)
 
