@@ -29,11 +29,15 @@ what is done, training resumes):
               training again
   cue-demos   the cue head's reduced priming set: 5 demos per task and set (demos/r-*, the
               same seeds as demos')
-  cue         the served RICL-VLA (v3r-cue): a relative chunk head that reads the object cue
-              (model.cue), trained alone onto ricl's network for 20 epochs, served without
-              the interpolation layer (with it, replay; measured in docs/RESULTS.md)
+  cue         the served RICL-VLA (v3r-cue): a relative chunk head that reads the object
+              cue (model.cue), trained alone onto ricl's network for 20 epochs, served
+              without the interpolation layer (with it, replay; measured in
+              docs/RESULTS.md) and with each task's index leaving out every demo's steps
+              after its last release (RICL_INDEX_FINISHED_STEPS=false; the cue stages'
+              evaluations *-unfin)
   in-context  every held-out task: 20 clean demos uploaded over REST to RICL and
-              retrieve-and-play (same retrieval encoder and buffer), the base (v3t) shown
+              retrieve-and-play (same retrieval encoder and buffer, both without the
+              finished steps), the base (v3t) shown
               none; 20 episodes each, seed 1, with videos
   finetune    base-finetuned and ricl-finetuned on each held-out task's 20 demos
   ablation    ricl-5demos, ricl-10demos (the in-context stage's RICL is the 20)
@@ -99,6 +103,7 @@ CUE_RECIPE = (
     "--ricl-epochs", "20", "--ricl-lambda", f"{RICL_LAMBDA:g}",
     "--retrieval-camera", RETRIEVAL_CAMERA, "--context-demos", "20",
     "--ricl-chunk-head", "relative", "--object-cue", "--ricl-no-interpolation",
+    "--unfinished-index",
 )  # fmt: skip
 SHIPPED = REPO / "checkpoints" / "ricl-default"
 # reproduce's stage -> (mastery's stage, episodes per task and method; None: evaluates none)
@@ -186,7 +191,10 @@ def ricl_checkpoint() -> Path:
 def results_dirs() -> dict[str, Path]:
     """Where mastery writes each result: the gate, the held-out comparison (finetuned and
     ablation methods merged into it), no-loss, and the RICL server's buffers."""
-    served = ricl_name(cue=True)
+    served_as = argparse.Namespace(
+        unfinished_index="--unfinished-index" in CUE_RECIPE, context_from=None
+    )
+    served = ricl_name(cue=True) + mastery.eval_tag(served_as)
     return {
         "gate": EVAL / f"mastery-{NAME}",
         "main": EVAL / f"in-context-{served}",
@@ -258,9 +266,11 @@ def stage_ship() -> None:
         raise SystemExit(f"{source} is not a finished training run; run the cue stage")
     staging = SHIPPED.with_name(SHIPPED.name + ".new")
     copy_checkpoint(source, staging)
-    run([PYTHON, "-m", "model.train", "serve", str(staging), "--head", SERVED_HEAD, "--reason",
-         "v3r-cue: a relative chunk head reading the object cue, no interpolation layer "
-         "(experiments.reproduce)"], "ship")  # fmt: skip
+    run([PYTHON, "-m", "model.train", "serve", str(staging), "--head", SERVED_HEAD,
+         "--index-finished", "no", "--reason",
+         "v3r-cue: a relative chunk head reading the object cue, no interpolation layer; "
+         "the index without demos' finished steps, which pre-grasp queries mistook for "
+         "the approach (experiments.reproduce)"], "ship")  # fmt: skip
     shutil.rmtree(SHIPPED, ignore_errors=True)
     staging.rename(SHIPPED)
 

@@ -47,6 +47,9 @@ class CheckpointMeta:
     serve_head: str = "tokens"
     # serve with the query's joint positions hidden (trained with state dropout)
     serve_hide_joints: bool = False
+    # whether the server's index holds demos' steps after their last release;
+    # None: as its training retrieval did (TrainConfig.index_finished)
+    serve_index_finished: bool | None = None
     # how each serve_* value was chosen, in words ("not chosen": a default nobody measured)
     serve_choices: dict[str, str] = field(default_factory=dict)
 
@@ -55,8 +58,11 @@ class CheckpointMeta:
 
     @property
     def index_finished(self) -> bool:
-        """Whether its training retrieval picked demos' steps after their last release
+        """Whether the server's index holds demos' steps after their last release:
+        serve_index_finished where set, else as its training retrieval did
         (model.train.TrainConfig.index_finished; True for checkpoints from before it)."""
+        if self.serve_index_finished is not None:
+            return self.serve_index_finished
         return bool(self.training.get("train_config", {}).get("index_finished", True))
 
     @property

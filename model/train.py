@@ -760,6 +760,7 @@ def set_serving(
     head: str | None = None,
     lam: float | None = None,
     hide_joints: bool | None = None,
+    index_finished: bool | None = None,
 ) -> Checkpoint:
     """Write serving defaults into CHECKPOINT's config, with ``reason`` (how they were
     chosen, e.g. "closed-loop gate, 10 episodes per priming task") recorded beside each
@@ -772,7 +773,8 @@ def set_serving(
     if head is not None:
         ckpt.meta.check_head_trained(head)  # never mark an untrained head for serving
     for key, value in (("serve_head", head), ("serve_lambda", lam),
-                       ("serve_hide_joints", hide_joints)):  # fmt: skip
+                       ("serve_hide_joints", hide_joints),
+                       ("serve_index_finished", index_finished)):  # fmt: skip
         if value is not None:
             setattr(ckpt.meta, key, value)
             ckpt.meta.serve_choices[key] = reason

@@ -199,6 +199,9 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--lambda", dest="lam", type=float, help="the interpolation lambda served")
     v.add_argument("--hide-joints", choices=("yes", "no"),
                    help="serve with the query joints hidden (state dropout)")  # fmt: skip
+    v.add_argument("--index-finished", choices=("yes", "no"),
+                   help="no: the server's index leaves out demos' steps after their last "
+                        "release (RICL_INDEX_FINISHED_STEPS' default)")  # fmt: skip
     v.add_argument("--reason", required=True,
                    help="how the values were chosen (recorded in the checkpoint)")  # fmt: skip
     k = sub.add_parser("calibrate", help="set the interpolation layer's serving lambda")
@@ -220,7 +223,8 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.command == "serve":
         hide = None if args.hide_joints is None else args.hide_joints == "yes"
-        ckpt = set_serving(args.checkpoint, args.reason, args.head, args.lam, hide)
+        finished = None if args.index_finished is None else args.index_finished == "yes"
+        ckpt = set_serving(args.checkpoint, args.reason, args.head, args.lam, hide, finished)
         print(json.dumps(ckpt.meta.serve_choices, indent=2))
         return
     if args.command == "front-end":

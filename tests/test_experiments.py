@@ -70,8 +70,8 @@ def test_reproduce_reads_masterys_layout_for_its_figures_and_ships_its_ricl_run(
     assert name == "r-lam1-wrist-rel-cue-noint"
     assert reproduce.ricl_checkpoint() == mastery.CKPTS / f"ricl-{name}"
     dirs = reproduce.results_dirs()
-    assert dirs["main"] == mastery.EVAL / f"in-context-{name}"
-    assert dirs["no-loss"] == mastery.EVAL / f"no-loss-{name}"
+    assert dirs["main"] == mastery.EVAL / f"in-context-{name}-unfin"  # served without finished
+    assert dirs["no-loss"] == mastery.EVAL / f"no-loss-{name}-unfin"  # steps in its index
     assert dirs["gate"] == mastery.EVAL / "mastery-t"
 
 
@@ -80,6 +80,21 @@ def test_ship_refuses_an_unfinished_ricl_run(monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setattr(reproduce, "restore_gate", lambda: None)
     with pytest.raises(SystemExit, match="not a finished training run"):
         reproduce.main(["--stages", "ship"])
+
+
+def test_ship_serves_the_cue_head_without_finished_steps_in_its_index(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    commands: list[list[str]] = []
+    monkeypatch.setattr(reproduce, "trained", lambda ckpt: True)
+    monkeypatch.setattr(reproduce, "SHIPPED", tmp_path / "ricl-default")
+    monkeypatch.setattr(reproduce, "copy_checkpoint", lambda source, target: target.mkdir())
+    monkeypatch.setattr(reproduce, "run", lambda args, log: commands.append(args))
+    reproduce.stage_ship()
+    (serve,) = commands
+    assert serve[serve.index("--head") + 1] == "chunk"
+    assert serve[serve.index("--index-finished") + 1] == "no"
+    assert (tmp_path / "ricl-default").is_dir()
 
 
 def test_a_run_stopped_after_its_front_end_stage_is_resumed_not_restarted(

@@ -19,7 +19,7 @@ from model.checkpoint import load_checkpoint
 from model.encoders import make_encoder
 from model.inference import Predictor
 from model.model import RiclConfig
-from model.train import TrainConfig, prime
+from model.train import TrainConfig, prime, set_serving
 from retrieval_store.demo import action_chunk
 from server.app import create_app
 from server.policies import make_policy
@@ -272,7 +272,15 @@ def test_the_server_retrieves_as_the_checkpoint_was_trained_to(
     assert config["training"]["train_config"]["index_finished"] is True  # trained with them
     config["training"]["train_config"]["index_finished"] = False
     (unfinished / "config.json").write_text(json.dumps(config))
-    cases = [(checkpoints["ricl"], None, True), (unfinished, None, False), (unfinished, True, True)]
+    served = tmp_path / "served-unfinished"  # trained with them, served without (set_serving)
+    shutil.copytree(checkpoints["ricl"], served)
+    set_serving(served, "a test", index_finished=False)
+    cases = [
+        (checkpoints["ricl"], None, True),
+        (unfinished, None, False),
+        (unfinished, True, True),
+        (served, None, False),
+    ]
     for checkpoint, setting, expected in cases:
         settings = Settings(
             data_dir=tmp_path / "data", checkpoint=checkpoint, index_finished_steps=setting

@@ -433,6 +433,12 @@ def test_serving_defaults_record_how_they_were_chosen(
     assert ckpt.meta.choice("serve_lambda").startswith("not chosen")
     assert Predictor(ckpt).hide_joints and not Predictor(ckpt, hide_joints=False).hide_joints
     assert "closed-loop gate" in capsys.readouterr().out
+    assert ckpt.meta.index_finished  # as its training retrieval did
+    main(["serve", str(tmp_path / "base"), "--index-finished", "no", "--reason", "diagnosis"])
+    ckpt = load_checkpoint(tmp_path / "base")
+    assert ckpt.meta.serve_index_finished is False and not ckpt.meta.index_finished
+    assert ckpt.meta.choice("serve_index_finished") == "diagnosis"
+    assert ckpt.meta.serve_hide_joints  # the values set before are kept
     ckpt.meta.training["train_config"]["heads"] = "chunk"
     save_checkpoint(tmp_path / "base", ckpt)
     with pytest.raises(ValueError, match="trained its chunk head only"):

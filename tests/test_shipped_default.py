@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from client import schema
 from client.wire import packb, unpackb
+from retrieval_store.demo import unfinished_steps
 from server.app import create_app
 from server.settings import SHIPPED_CHECKPOINT, Settings
 from sim_client import tasks as task_lib
@@ -85,3 +86,27 @@ def test_shipped_ricl_serves_a_new_task_from_one_uploaded_demo(
     # measured: 0.036 mean (0.23 max) against 0.16 from the same demo's chunk 8 steps on
     assert error < 0.05 and np.abs(actions - expected).max() < 0.3
     assert error < 0.5 * np.abs(actions - later).mean()
+
+
+def test_the_shipped_index_leaves_out_a_demos_finished_steps(
+    default_server: TestClient, expert_demo: dict[str, np.ndarray]
+) -> None:
+    """After the demo's last release the hand rises away from the egg it set down; a query
+    there gets the nearest step from before (the shipped checkpoint's serve_index_finished)."""
+    assert default_server.get("/v1/info").json()["index_finished_steps"] is False
+    assert default_server.put(f"/v1/tasks/{TASK.name}", json={"prompt": TASK.prompt}).is_success
+    demo = {k: expert_demo[k] for k in schema.DEMO_KEYS}
+    upload = default_server.post(
+        f"/v1/tasks/{TASK.name}/demos", content=packb(demo), headers=MSGPACK
+    )
+    assert upload.status_code == 201, upload.text
+    indexed = unfinished_steps(expert_demo[schema.ACTIONS])
+    steps = len(expert_demo[schema.ACTIONS])
+    assert default_server.get(f"/v1/tasks/{TASK.name}").json()["index"]["rows"] == indexed
+    assert steps - indexed >= 10  # the release's slow opening, the lift away, the hold
+    obs = observation_from(expert_demo, steps - 1, TASK.prompt)
+    response = default_server.post(
+        f"/v1/tasks/{TASK.name}/infer", content=packb(obs), headers=MSGPACK
+    )
+    assert response.status_code == 200, response.text
+    assert all(n["step"] < indexed for n in unpackb(response.content)["neighbours"])

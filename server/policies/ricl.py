@@ -61,7 +61,13 @@ class RiclPolicy:
             "speculative_min_weight": self.predictor.draft_min_weight,
             "d_max": meta.d_max,
             "serving_choices": {
-                key: meta.choice(key) for key in ("serve_head", "serve_lambda", "serve_hide_joints")
+                key: meta.choice(key)
+                for key in (
+                    "serve_head",
+                    "serve_lambda",
+                    "serve_hide_joints",
+                    "serve_index_finished",
+                )
             },
         }
 
