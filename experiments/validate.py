@@ -34,7 +34,8 @@ def served_l1(ckpt_path: Path, demos_dir: Path, queries: int, seed: int) -> dict
     ckpt = load_checkpoint(ckpt_path)
     encoder = make_encoder(ckpt.meta.encoder_spec, "auto")
     demos = load_demos([demos_dir], encoder, ckpt.config.image_size, CACHE)
-    data = training_set(demos, ckpt, TrainConfig(seed=0))
+    # retrieved as the server retrieves for this checkpoint
+    data = training_set(demos, ckpt, TrainConfig(seed=0, index_finished=ckpt.meta.index_finished))
     model = ckpt.model.eval()
     data.refresh_features(model, progress=False)
     rng = np.random.default_rng(seed)

@@ -93,7 +93,8 @@ class TrainConfig:
     unrelated_neighbours: float = 0.0
     state_dropout: float = 0.0
     cue_dropout: float = 0.0
-    # retrieval picks no demo's steps after its last release (RICL_INDEX_FINISHED_STEPS)
+    # False: retrieval picks no demo's steps after its last release, as a server with
+    # RICL_INDEX_FINISHED_STEPS=false (the checkpoint's default then)
     index_finished: bool = True
     shift: bool = True
     refresh_every: int = 0  # steps between neighbour-feature refreshes; 0: once per epoch
@@ -656,7 +657,8 @@ def calibrate(
         rows = np.zeros(0)
     else:
         demos = load_demos([Path(demos_dir)], encoder, ckpt.config.image_size, cache_dir)
-        data = training_set(demos, ckpt, TrainConfig(seed=seed))
+        served = TrainConfig(seed=seed, index_finished=ckpt.meta.index_finished)
+        data = training_set(demos, ckpt, served)  # retrieved as the server will
         rng = np.random.default_rng(seed)
         rows = rng.choice(len(data), size=min(len(data), queries), replace=False)
         scores = score_by_lambda(ckpt, data, rows, lambdas, head)
