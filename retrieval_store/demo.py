@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from client import schema
+from client.chunking import GRIPPER_THRESHOLD
 from client.contract import DemoError, DemoLimits
 from client.contract import validate_demo as validate_contract
 
@@ -70,13 +71,14 @@ def action_chunk(actions: np.ndarray, step: int, horizon: int) -> np.ndarray:
 
 def unfinished_steps(actions: np.ndarray) -> int:
     """How many leading steps of a demo come before it has finished: up to and including
-    the step that first commands its last release (the gripper command falling from closed
-    to open); every step where the gripper is never released.
+    the step that first commands its last release (the gripper command, above
+    GRIPPER_THRESHOLD for closed as in DROID, falling from closed to open); every step where
+    the gripper is never released.
 
     The steps after the last release show the hand opening and rising away above the
     object it has just set down, which from one frame looks like the hand about to grasp
     it: retrieved for a robot that has not grasped yet, they replay a retreat.
     """
-    closed = np.asarray(actions)[:, schema.GRIPPER_INDEX] > 0.5
+    closed = np.asarray(actions)[:, schema.GRIPPER_INDEX] > GRIPPER_THRESHOLD
     releases = np.flatnonzero(closed[:-1] & ~closed[1:]) + 1
     return int(releases[-1]) + 1 if len(releases) else len(closed)
