@@ -70,7 +70,8 @@ class Settings(BaseSettings):
         None,
         description="whether retrieval may return a demo's steps after its last release (the "
         "hand rising away from a finished task); false keeps them out of the index; default: "
-        "as the checkpoint's training retrieval did (retrieve-and-play: true)",
+        "the checkpoint's serve_index_finished, else as its training retrieval did "
+        "(retrieve-and-play: true)",
     )
     horizon: int = Field(schema.HORIZON, ge=1, le=64)
     inference_workers: int = Field(2, ge=1, le=32, description="batches running at once")

@@ -41,7 +41,8 @@ class Policy(Protocol):
     # the policy reads none (retrieve-and-play, the base VLA).
     step_encoder: StepEncoder | None
     # Whether retrieval for it may pick demos' steps after their last release: as its
-    # training retrieval did (RICL_INDEX_FINISHED_STEPS overrides).
+    # checkpoint says (serve_index_finished, else its training retrieval;
+    # RICL_INDEX_FINISHED_STEPS overrides).
     index_finished: bool
 
     def metadata(self) -> dict[str, Any]:
