@@ -26,7 +26,7 @@ from model.checkpoint import load_checkpoint
 from model.data import load_demos
 from model.dataset import Augment
 from model.encoders import make_encoder
-from model.train import TrainConfig, layer_weight, served_chunk, training_set
+from model.train import layer_weight, served_chunk, served_training_set
 
 
 def served_l1(ckpt_path: Path, demos_dir: Path, queries: int, seed: int) -> dict[str, dict]:
@@ -34,8 +34,7 @@ def served_l1(ckpt_path: Path, demos_dir: Path, queries: int, seed: int) -> dict
     ckpt = load_checkpoint(ckpt_path)
     encoder = make_encoder(ckpt.meta.encoder_spec, "auto")
     demos = load_demos([demos_dir], encoder, ckpt.config.image_size, CACHE)
-    # retrieved as the server retrieves for this checkpoint
-    data = training_set(demos, ckpt, TrainConfig(seed=0, index_finished=ckpt.meta.index_finished))
+    data = served_training_set(demos, ckpt, seed=0)
     model = ckpt.model.eval()
     data.refresh_features(model, progress=False)
     rng = np.random.default_rng(seed)

@@ -502,6 +502,13 @@ def transfer_weights(source: RiclTransformer, target: RiclTransformer) -> list[s
     return copied
 
 
+def served_training_set(demos: list[DemoRecord], ckpt: Checkpoint, seed: int) -> TrainingSet:
+    """The demos as contexts retrieved the way the server retrieves for ``ckpt`` (its
+    index_finished), for scoring what it serves."""
+    served = TrainConfig(seed=seed, index_finished=ckpt.meta.index_finished)
+    return training_set(demos, ckpt, served)
+
+
 def training_set(
     demos: list[DemoRecord], ckpt: Checkpoint, cfg: TrainConfig, retrieval: bool = True
 ) -> TrainingSet:
@@ -657,8 +664,7 @@ def calibrate(
         rows = np.zeros(0)
     else:
         demos = load_demos([Path(demos_dir)], encoder, ckpt.config.image_size, cache_dir)
-        served = TrainConfig(seed=seed, index_finished=ckpt.meta.index_finished)
-        data = training_set(demos, ckpt, served)  # retrieved as the server will
+        data = served_training_set(demos, ckpt, seed)
         rng = np.random.default_rng(seed)
         rows = rng.choice(len(data), size=min(len(data), queries), replace=False)
         scores = score_by_lambda(ckpt, data, rows, lambdas, head)
