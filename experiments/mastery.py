@@ -393,9 +393,17 @@ def unseen_demos(a: argparse.Namespace) -> Path:
 
 
 def finetuned(a: argparse.Namespace, kind: str, task: str) -> Path:
-    """The base's or the RICL-VLA's checkpoint finetuned on ``task``'s context demos."""
+    """The base's or the RICL-VLA's checkpoint finetuned on ``task``'s context demos (-unfin:
+    the RICL-VLA retrieving, while finetuned as when served, without finished steps)."""
     source = networks(a)[kind]
-    return source.with_name(f"{source.name}-ft{front_end_tag(a)}") / task
+    unfin = "-unfin" if finetunes_unfinished(a, kind) else ""
+    return source.with_name(f"{source.name}-ft{front_end_tag(a)}{unfin}") / task
+
+
+def finetunes_unfinished(a: argparse.Namespace, kind: str) -> bool:
+    """Whether ``kind``'s finetuning retrieves without demos' finished steps: the RICL-VLA's
+    does where it is served so, since its training retrieval should be its serving one."""
+    return kind == "ricl" and (a.unfinished_index or a.ricl_unfinished_index)
 
 
 def front_end_tag(a: argparse.Namespace) -> str:
@@ -425,9 +433,11 @@ def stage_finetune(a: argparse.Namespace) -> None:
                      "--from", str(source), "--out", str(out), "--cache-dir", str(CACHE),
                      "--threads", str(a.threads), "--heads", a.heads, *FINETUNE_TRAINING,
                      *(["--freeze-front-end"] if frozen else []),
-                     *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
-                    f"finetune{fe}-{kind}-{ricl_name(a)}-{task}")  # fmt: skip
-    out = EVAL / f"in-context-{ricl_name(a)}"
+                     *(["--wrist-relative"] if a.wrist_relative else []),
+                     *(["--unfinished-index"] if finetunes_unfinished(a, kind) else []),
+                     *resume_flag(out)],
+                    f"finetune{fe}-{kind}-{ricl_name(a)}{eval_tag(a)}-{task}")  # fmt: skip
+    out = EVAL / f"in-context-{ricl_name(a)}{eval_tag(a)}"
     for task in a.unseen:
         with contextlib.ExitStack() as stack:
             methods: list[str] = []
@@ -437,13 +447,13 @@ def stage_finetune(a: argparse.Namespace) -> None:
                     "checkpoint": str(finetuned(a, kind, task)),
                 }
                 buffers = {task: None if kind == "base" else demos / task}
-                name = f"finetuned{fe}-{ricl_name(a)}-{kind}-{task}"
+                name = f"finetuned{fe}-{ricl_name(a)}{eval_tag(a)}-{kind}-{task}"
                 url = stack.enter_context(taught_server(name, settings, buffers, a.context_demos))
                 methods += ["--method", f"{kind}-finetuned{fe}={url}"]
             run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", task,
                  "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
                  "--trace", "--merge", "--out", str(out)],
-                f"evaluate-finetuned{fe}-{ricl_name(a)}")  # fmt: skip
+                f"evaluate-finetuned{fe}-{ricl_name(a)}{eval_tag(a)}")  # fmt: skip
     print((out / "results.md").read_text())
 
 

@@ -636,6 +636,31 @@ def test_mastery_finetunes_the_front_end_too_when_asked_and_only_the_named_netwo
         mastery.main([*args, "--methods", "retrieve-and-play"])
 
 
+def test_mastery_finetunes_ricl_retrieving_as_served_without_finished_steps(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    finished = {"base-x", "ricl-x-lam1"}
+    evaluated(tmp_path / "eval" / "in-context-x-lam1-unfin")
+    _, commands, started, unseen, _ = finetune_run(
+        tmp_path, monkeypatch, finished, ["--unfinished-index"]
+    )
+    tunes, evaluations = commands[:4], commands[4:]
+    ckpts = tmp_path / "ckpts"
+    outs = [c[c.index("--out") + 1] for c in tunes]
+    assert outs == [
+        str(ckpts / k / t) for t in unseen for k in ("base-x-ft", "ricl-x-lam1-ft-unfin")
+    ]
+    # the RICL-VLA's training retrieval is its serving one; the base retrieves nothing
+    assert ["--unfinished-index" in c for c in tunes] == [False, True] * 2
+    for task, evaluate in zip(unseen, evaluations, strict=True):
+        out = evaluate[evaluate.index("--out") + 1]
+        assert out == str(tmp_path / "eval" / "in-context-x-lam1-unfin")
+        ricl = started[f"finetuned-x-lam1-unfin-ricl-{task}"]
+        assert ricl["checkpoint"] == str(ckpts / "ricl-x-lam1-ft-unfin" / task)
+        assert ricl["index_finished_steps"] == "false"
+        assert "index_finished_steps" not in started[f"finetuned-x-lam1-unfin-base-{task}"]
+
+
 def test_mastery_ablation_serves_ricl_with_the_first_5_and_10_context_demos(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
