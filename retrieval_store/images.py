@@ -6,21 +6,34 @@ import numpy as np
 
 
 def _bilinear(image: np.ndarray, height: int, width: int) -> np.ndarray:
-    src_h, src_w = image.shape[:2]
-    ys = (np.arange(height) + 0.5) * (src_h / height) - 0.5
-    xs = (np.arange(width) + 0.5) * (src_w / width) - 0.5
-    ys = np.clip(ys, 0, src_h - 1)
-    xs = np.clip(xs, 0, src_w - 1)
-    y0 = np.floor(ys).astype(np.int64)
-    x0 = np.floor(xs).astype(np.int64)
-    y1 = np.minimum(y0 + 1, src_h - 1)
-    x1 = np.minimum(x0 + 1, src_w - 1)
-    wy = (ys - y0)[:, None, None]
-    wx = (xs - x0)[None, :, None]
-    img = image.astype(np.float32)
-    top = img[y0][:, x0] * (1 - wx) + img[y0][:, x1] * wx
-    bottom = img[y1][:, x0] * (1 - wx) + img[y1][:, x1] * wx
-    return top * (1 - wy) + bottom * wy
+    """(H, W, C) -> (height, width, C) float32, bilinear with half-pixel centres (as torch's
+    align_corners=False), edges clamped. Separable: across the columns on every source row
+    once, then down the rows; each row is a flat (W * C) line, so the gathers stay 2-D.
+    In float32, which rounds to the same uint8 as float64 on all but ~1e-5 of sim pixels
+    (off by one there) at a fifth of the time."""
+    src_h, src_w, channels = image.shape
+    y0, y1, wy = _taps(src_h, height)
+    x0, x1, wx = _taps(src_w, width)
+    lanes = np.arange(channels)
+    flat = image.reshape(src_h, src_w * channels)
+    wx = np.repeat(wx, channels)
+    left = np.take(flat, (x0[:, None] * channels + lanes).ravel(), axis=1).astype(np.float32)
+    right = np.take(flat, (x1[:, None] * channels + lanes).ravel(), axis=1).astype(np.float32)
+    left *= 1 - wx
+    right *= wx
+    left += right  # (src_h, width * channels)
+    wy = wy[:, None]
+    out = left[y0] * (1 - wy)
+    out += left[y1] * wy
+    return out.reshape(height, width, channels)
+
+
+def _taps(source: int, target: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per output position along one axis: the two source indices and the second's weight."""
+    centres = np.clip((np.arange(target) + 0.5) * (source / target) - 0.5, 0, source - 1)
+    first = np.floor(centres).astype(np.int64)
+    second = np.minimum(first + 1, source - 1)
+    return first, second, (centres - first).astype(np.float32)
 
 
 def _area_downscale(image: np.ndarray, factor: int) -> np.ndarray:

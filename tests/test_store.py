@@ -253,6 +253,42 @@ def test_resize_with_pad_keeps_aspect() -> None:
     assert (out[9:23] == 200).all()
 
 
+@pytest.mark.parametrize(
+    ("shape", "target"), [((224, 224), 160), ((180, 320), 160), ((6, 9), 8), ((50, 100), 160)]
+)
+def test_resize_is_torch_bilinear_to_within_one_grey_level(
+    shape: tuple[int, int], target: int
+) -> None:
+    """The store's numpy resize against torch's bilinear (half-pixel centres, no antialias):
+    the same interpolation, computed independently; rounding may differ by one level.
+    (Scales from 1/2 up: below it a box filter runs first, as torch has none.)"""
+    import torch
+    import torch.nn.functional as F
+
+    rng = np.random.default_rng(sum(shape) + target)
+    image = rng.integers(0, 256, (*shape, 3), dtype=np.uint8)
+    out = resize_with_pad(image, target)
+    scale = target / max(shape)
+    new_h, new_w = max(1, round(shape[0] * scale)), max(1, round(shape[1] * scale))
+    reference = (
+        F.interpolate(
+            torch.from_numpy(image).permute(2, 0, 1)[None].double(),
+            size=(new_h, new_w),
+            mode="bilinear",
+            align_corners=False,
+        )[0]
+        .permute(1, 2, 0)
+        .round()
+        .clamp(0, 255)
+        .numpy()
+    )
+    top, left = (target - new_h) // 2, (target - new_w) // 2
+    inside = out[top : top + new_h, left : left + new_w].astype(np.float64)
+    assert np.abs(inside - reference).max() <= 1
+    assert (inside == reference).mean() > 0.999
+    assert not out[:top].any() and not out[top + new_h :].any()  # the letterbox stays black
+
+
 def test_demo_ids_are_never_reused(tmp_path: Path) -> None:
     store = RetrievalStore(tmp_path, CountingEncoder())
     store.load()
