@@ -100,3 +100,18 @@ def test_a_rebuild_projects_only_the_new_demo_and_reads_float16_rows(monkeypatch
     query = demos[2][7].astype(np.float32)
     hit = new.search(query[None], k=1)[0][0]
     assert (hit.demo, hit.step, hit.distance) == (2, 7, 0.0)
+
+
+def test_float16_rows_rerank_to_the_exact_float32_distances() -> None:
+    """The store's rows are float16: re-ranking widens them (FAISS's decoder) with no loss,
+    so distances equal numpy's over the same rows widened by astype."""
+    demos, rng = trajectories(demos=6, steps=50, dim=1024)
+    demos = [d.astype(np.float16) for d in demos]
+    index = StepIndex(demos)
+    assert index.sketched
+    rows = np.concatenate(demos).astype(np.float32)
+    queries = rows[rng.integers(0, len(rows), 20)] + rng.normal(scale=0.05, size=(20, 1024))
+    for query, hits in zip(queries, index.search(queries.astype(np.float32), k=4), strict=True):
+        wanted = np.linalg.norm(rows[[h.row for h in hits]] - query.astype(np.float32), axis=1)
+        np.testing.assert_allclose([h.distance for h in hits], wanted, rtol=1e-6)
+        assert [h.row for h in hits] == list(brute_force(rows, query.astype(np.float32), 4))
