@@ -102,8 +102,10 @@ ABLATION_DEMOS = (5, 10)  # and the in-context stage's --context-demos
 IN_CONTEXT_METHODS = ("ricl", "retrieve-and-play", "base")
 RICL_LAMBDA = 10.0  # the paper's
 CHUNK_HEADS = ("hidden", "relative")  # model.model's, written out: the driver imports no torch
+EVAL_SEED = 1  # every evaluation's initial conditions unless --eval-seed says otherwise
 # initial conditions that neither the training demos (seeds 0, 2, 3) nor the evaluations (1) use
 CALIBRATION_SEED = 5
+DEMO_SEEDS = frozenset({0, 2, 3, CALIBRATION_SEED})  # clean, noisy, miss, calibration demos
 CALIBRATION_LAMBDAS = ("0.25", "0.5", "1", "2", "3", "5", "7", "10", "20")
 CALIBRATION_QUERIES = 640
 
@@ -214,7 +216,7 @@ def stage_evaluate(a: argparse.Namespace) -> None:
             for task in a.tasks:  # the base needs no demos, only the task
                 rest.put_task(task, task_lib.get_task(task).prompt)
         run([PYTHON, "-m", "sim_client.evaluate", "--method", f"base={url}",
-             "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", "1",
+             "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", str(a.eval_seed),
              "--home-noise", str(a.home_noise), "--trace", "--out", str(out)],
             f"evaluate-mastery-{a.name}")  # fmt: skip
     print((out / "results.md").read_text())
@@ -304,9 +306,10 @@ def networks(a: argparse.Namespace) -> dict[str, Path]:
 
 def eval_tag(a: argparse.Namespace) -> str:
     """What tells this evaluation's outputs from the same network's others: -unfin with
-    --unfinished-index, -ctx-DIR with --context-from DIR."""
+    --unfinished-index, -ctx-DIR with --context-from DIR, -seedN with --eval-seed N."""
     tag = "-unfin" if a.unfinished_index else ""
-    return tag + (f"-ctx-{Path(a.context_from).name}" if a.context_from else "")
+    tag += f"-ctx-{Path(a.context_from).name}" if a.context_from else ""
+    return tag + (f"-seed{a.eval_seed}" if a.eval_seed != EVAL_SEED else "")
 
 
 def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
@@ -362,8 +365,9 @@ def stage_in_context(a: argparse.Namespace) -> None:
             methods += ["--method", f"{method}={url}"]
         # merged: methods evaluated at different times (--methods) share one table
         run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
-             "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
-             "--trace", "--merge", "--video", a.video, "--out", str(out)],
+             "--episodes", str(a.episodes), "--seed", str(a.eval_seed),
+             "--home-noise", str(a.home_noise), "--trace", "--merge", "--video", a.video,
+             "--out", str(out)],
             f"evaluate-in-context-{ricl_name(a)}")  # fmt: skip
     # how far each method leaned on the neighbour: interpolation weights, network vs copy
     diagnostics = figures.diagnostics_table(out, a.methods, a.unseen)
@@ -451,8 +455,8 @@ def stage_finetune(a: argparse.Namespace) -> None:
                 url = stack.enter_context(taught_server(name, settings, buffers, a.context_demos))
                 methods += ["--method", f"{kind}-finetuned{fe}={url}"]
             run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", task,
-                 "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
-                 "--trace", "--merge", "--out", str(out)],
+                 "--episodes", str(a.episodes), "--seed", str(a.eval_seed),
+                 "--home-noise", str(a.home_noise), "--trace", "--merge", "--out", str(out)],
                 f"evaluate-finetuned{fe}-{ricl_name(a)}{eval_tag(a)}")  # fmt: skip
     print((out / "results.md").read_text())
 
@@ -475,8 +479,8 @@ def stage_ablation(a: argparse.Namespace) -> None:
             methods += ["--method", f"ricl-{count}demos={url}"]
         out = EVAL / f"in-context-{ricl_name(a)}{eval_tag(a)}"
         run([PYTHON, "-m", "sim_client.evaluate", *methods, "--tasks", *a.unseen,
-             "--episodes", str(a.episodes), "--seed", "1", "--home-noise", str(a.home_noise),
-             "--trace", "--merge", "--out", str(out)],
+             "--episodes", str(a.episodes), "--seed", str(a.eval_seed),
+             "--home-noise", str(a.home_noise), "--trace", "--merge", "--out", str(out)],
             f"evaluate-ablation-{ricl_name(a)}")  # fmt: skip
     print((out / "results.md").read_text())
 
@@ -497,7 +501,7 @@ def stage_no_loss(a: argparse.Namespace) -> None:
     name = f"no-loss-{ricl_name(a)}{eval_tag(a)}"
     with taught_server(name, settings, buffers, a.context_demos) as url:
         run([PYTHON, "-m", "sim_client.evaluate", "--method", f"ricl-unrelated={url}",
-             "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", "1",
+             "--tasks", *a.tasks, "--episodes", str(a.episodes), "--seed", str(a.eval_seed),
              "--home-noise", str(a.home_noise), "--trace", "--out", str(out)],
             f"evaluate-no-loss-{ricl_name(a)}")  # fmt: skip
     print((out / "results.md").read_text())
@@ -580,6 +584,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--context-from", metavar="DIR",
                    help="in-context stage: the uploaded demos come from DIR/TASK (collected "
                         "already), not demos/NAME-unseen (evaluations *-ctx-DIR)")  # fmt: skip
+    p.add_argument("--eval-seed", type=int, default=EVAL_SEED,
+                   help=f"seed of every evaluation's initial conditions (default {EVAL_SEED}); "
+                        "another gives a fresh set, e.g. to confirm a result chosen on seed 1 "
+                        "(evaluations *-seedN)")  # fmt: skip
     p.add_argument("--unfinished-index", action="store_true",
                    help="RICL and retrieve-and-play retrieve only the steps before each "
                         "demo's last release (RICL_INDEX_FINISHED_STEPS=false; "
@@ -598,6 +606,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="in-context stage: each episode's video too (for gifs)")  # fmt: skip
     p.add_argument("--stages", nargs="+", choices=STAGES, default=list(STAGES[:3]))
     a = p.parse_args(argv)
+    if a.eval_seed in DEMO_SEEDS:
+        raise SystemExit(f"--eval-seed {a.eval_seed} is a demo seed ({sorted(DEMO_SEEDS)}): "
+                         "its initial conditions are the demos' own; pick another")  # fmt: skip
     if a.continue_from:
         if a.front_end_steps:
             raise SystemExit("--continue-from keeps OTHER's front end: drop --front-end-steps")

@@ -192,7 +192,9 @@ def results_dirs() -> dict[str, Path]:
     """Where mastery writes each result: the gate, the held-out comparison (finetuned and
     ablation methods merged into it), no-loss, and the RICL server's buffers."""
     served_as = argparse.Namespace(
-        unfinished_index="--unfinished-index" in CUE_RECIPE, context_from=None
+        unfinished_index="--unfinished-index" in CUE_RECIPE,
+        context_from=None,
+        eval_seed=mastery.EVAL_SEED,
     )
     served = ricl_name(cue=True) + mastery.eval_tag(served_as)
     return {

@@ -474,6 +474,21 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
         mastery.main([*args, "--tasks", *unseen, "--stages", "in-context", "--unseen",
                       *trained_on, *too_few])  # fmt: skip
 
+    # a fresh set of initial conditions: the evaluation's seed and a tag; never a demo seed
+    commands.clear()
+    reseeded = tmp_path / "eval" / "in-context-x-unfin-ctx-elsewhere-demos-seed11"
+    evaluated(reseeded)
+    again = [*args, "--tasks", *unseen, "--stages", "in-context", "--unseen", *trained_on,
+             "--context-demos", "4", "--context-from", str(fresh), "--unfinished-index",
+             "--methods", "ricl"]  # fmt: skip
+    mastery.main([*again, "--eval-seed", "11"])
+    (evaluate,) = commands
+    assert evaluate[evaluate.index("--seed") + 1] == "11"
+    assert evaluate[evaluate.index("--out") + 1] == str(reseeded)
+    assert "in-context-x-unfin-ctx-elsewhere-demos-seed11-ricl" in started
+    with pytest.raises(SystemExit, match="is a demo seed"):
+        mastery.main([*again, "--eval-seed", "5"])
+
 
 def test_mastery_calibrates_lambda_on_fresh_demos_of_trained_tasks_once(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
