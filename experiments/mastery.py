@@ -306,8 +306,10 @@ def networks(a: argparse.Namespace) -> dict[str, Path]:
 
 def eval_tag(a: argparse.Namespace) -> str:
     """What tells this evaluation's outputs from the same network's others: -unfin with
-    --unfinished-index, -ctx-DIR with --context-from DIR, -seedN with --eval-seed N."""
+    --unfinished-index, -swB with --state-weight B, -ctx-DIR with --context-from DIR, -seedN
+    with --eval-seed N."""
     tag = "-unfin" if a.unfinished_index else ""
+    tag += f"-sw{a.state_weight:g}" if a.state_weight is not None else ""
     tag += f"-ctx-{Path(a.context_from).name}" if a.context_from else ""
     return tag + (f"-seed{a.eval_seed}" if a.eval_seed != EVAL_SEED else "")
 
@@ -318,6 +320,8 @@ def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
     common = {"action_head": a.head}
     unfinished = a.unfinished_index or a.ricl_unfinished_index
     retrieval = {"index_finished_steps": "false"} if unfinished else {}
+    if a.state_weight is not None:
+        retrieval["retrieval_state_weight"] = str(a.state_weight)
     trained_here = networks(a)
     return {
         "ricl": {"checkpoint": str(trained_here["ricl"]), "policy": "ricl", **common, **retrieval},
@@ -584,6 +588,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--context-from", metavar="DIR",
                    help="in-context stage: the uploaded demos come from DIR/TASK (collected "
                         "already), not demos/NAME-unseen (evaluations *-ctx-DIR)")  # fmt: skip
+    p.add_argument("--state-weight", type=float, metavar="B",
+                   help="RICL and retrieve-and-play retrieve ranking by image distance + B x "
+                        "the arm's joint distance (RICL_RETRIEVAL_STATE_WEIGHT; default: the "
+                        "checkpoint's; evaluations *-swB)")  # fmt: skip
     p.add_argument("--eval-seed", type=int, default=EVAL_SEED,
                    help=f"seed of every evaluation's initial conditions (default {EVAL_SEED}); "
                         "another gives a fresh set, e.g. to confirm a result chosen on seed 1 "

@@ -195,6 +195,7 @@ def results_dirs() -> dict[str, Path]:
         unfinished_index="--unfinished-index" in CUE_RECIPE,
         context_from=None,
         eval_seed=mastery.EVAL_SEED,
+        state_weight=None,
     )
     served = ricl_name(cue=True) + mastery.eval_tag(served_as)
     return {

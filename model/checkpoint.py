@@ -50,6 +50,9 @@ class CheckpointMeta:
     # whether the server's index holds demos' steps after their last release;
     # None: as its training retrieval did (TrainConfig.index_finished)
     serve_index_finished: bool | None = None
+    # retrieval ranks image-nearest steps by image distance + this x the arm's joint distance
+    # (retrieval_store TaskBuffer.query); 0: by the image alone, as its training retrieval did
+    serve_state_weight: float = 0.0
     # how each serve_* value was chosen, in words ("not chosen": a default nobody measured)
     serve_choices: dict[str, str] = field(default_factory=dict)
 

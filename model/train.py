@@ -769,6 +769,7 @@ def set_serving(
     lam: float | None = None,
     hide_joints: bool | None = None,
     index_finished: bool | None = None,
+    state_weight: float | None = None,
 ) -> Checkpoint:
     """Write serving defaults into CHECKPOINT's config, with ``reason`` (how they were
     chosen, e.g. "closed-loop gate, 10 episodes per priming task") recorded beside each
@@ -778,11 +779,14 @@ def set_serving(
     ckpt = load_checkpoint(checkpoint)
     if lam is not None and lam <= 0:
         raise ValueError(f"the serving lambda must be positive, got {lam}")
+    if state_weight is not None and state_weight < 0:
+        raise ValueError(f"the retrieval state weight must be >= 0, got {state_weight}")
     if head is not None:
         ckpt.meta.check_head_trained(head)  # never mark an untrained head for serving
     for key, value in (("serve_head", head), ("serve_lambda", lam),
                        ("serve_hide_joints", hide_joints),
-                       ("serve_index_finished", index_finished)):  # fmt: skip
+                       ("serve_index_finished", index_finished),
+                       ("serve_state_weight", state_weight)):  # fmt: skip
         if value is not None:
             setattr(ckpt.meta, key, value)
             ckpt.meta.serve_choices[key] = reason

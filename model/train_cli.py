@@ -202,6 +202,9 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--index-finished", choices=("yes", "no"),
                    help="no: the server's index leaves out demos' steps after their last "
                         "release (RICL_INDEX_FINISHED_STEPS' default)")  # fmt: skip
+    v.add_argument("--state-weight", type=float,
+                   help="retrieval ranks by image distance + this x the arm's joint distance "
+                        "(RICL_RETRIEVAL_STATE_WEIGHT's default; 0: the image alone)")  # fmt: skip
     v.add_argument("--reason", required=True,
                    help="how the values were chosen (recorded in the checkpoint)")  # fmt: skip
     k = sub.add_parser("calibrate", help="set the interpolation layer's serving lambda")
@@ -224,7 +227,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "serve":
         hide = None if args.hide_joints is None else args.hide_joints == "yes"
         finished = None if args.index_finished is None else args.index_finished == "yes"
-        ckpt = set_serving(args.checkpoint, args.reason, args.head, args.lam, hide, finished)
+        ckpt = set_serving(
+            args.checkpoint, args.reason, args.head, args.lam, hide, finished, args.state_weight
+        )
         print(json.dumps(ckpt.meta.serve_choices, indent=2))
         return
     if args.command == "front-end":

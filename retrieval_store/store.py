@@ -26,7 +26,15 @@ from pathlib import Path
 import numpy as np
 
 from client.contract import task_id_problem
-from client.schema import CAMERAS, DEMO_ID_RE, HORIZON, is_demo_id, is_task_id, numbered_demo_id
+from client.schema import (
+    CAMERAS,
+    DEMO_ID_RE,
+    HORIZON,
+    STATE_DIM,
+    is_demo_id,
+    is_task_id,
+    numbered_demo_id,
+)
 from retrieval_store.demo import Demo, action_chunk, unfinished_steps
 from retrieval_store.encoder import (
     ImageEncoder,
@@ -35,7 +43,7 @@ from retrieval_store.encoder import (
     retrieval_cameras,
 )
 from retrieval_store.images import resize_batch_with_pad
-from retrieval_store.index import StepIndex
+from retrieval_store.index import Hit, StepIndex
 
 log = logging.getLogger("ricl.store")
 
@@ -102,6 +110,11 @@ def _unavailable(exc: BaseException, doing: str) -> StoreUnavailable:
     return StoreUnavailable(f"{doing} failed: {reason}; the data is intact: {hint}, then retry")
 
 
+# A state-weighted query re-ranks this many image-nearest steps (the index's own rerank width).
+STATE_CANDIDATES = 32
+JOINTS = slice(0, STATE_DIM - 1)  # the state's arm joint positions (its last: the gripper)
+
+
 @dataclass(frozen=True)
 class TaskInfo:
     task_id: str
@@ -160,11 +173,40 @@ class TaskBuffer:
     def find_upload(self, idempotency_key: str) -> StoredDemo | None:
         return next((d for d in self.demos if d.idempotency_key == idempotency_key), None)
 
-    def query(self, embeddings: np.ndarray, k: int) -> list[list[Neighbour]]:
-        """k nearest demo steps for each (N, D) retrieval embedding, nearest first."""
+    def query(
+        self,
+        embeddings: np.ndarray,
+        k: int,
+        states: np.ndarray | None = None,
+        state_weight: float = 0.0,
+    ) -> list[list[Neighbour]]:
+        """k nearest demo steps for each (N, D) retrieval embedding, nearest first.
+
+        With ``state_weight`` > 0 and the queries' (N, 8) ``states``, the STATE_CANDIDATES
+        nearest by image are ranked by image distance + state_weight x the L2 distance
+        between the arm's joint positions and the step's: a step that looks alike from the
+        hand with the arm somewhere else loses out. A neighbour's ``distance`` stays the
+        image distance (what interpolation and d_max read)."""
+        if state_weight <= 0 or states is None:
+            return [
+                [self._neighbour(hit.demo, hit.step, hit.distance) for hit in hits]
+                for hits in self.index.search(embeddings, k)
+            ]
+        wide = self.index.search(embeddings, max(k, STATE_CANDIDATES))
         return [
-            [self._neighbour(hit.demo, hit.step, hit.distance) for hit in hits]
-            for hits in self.index.search(embeddings, k)
+            self._ranked_with_state(hits, np.asarray(state, np.float32), k, state_weight)
+            for hits, state in zip(wide, states, strict=True)
+        ]
+
+    def _ranked_with_state(
+        self, hits: list[Hit], state: np.ndarray, k: int, state_weight: float
+    ) -> list[Neighbour]:
+        arm = np.stack([self.demos[hit.demo].state[hit.step, JOINTS] for hit in hits])
+        apart = np.linalg.norm(arm - state[JOINTS], axis=1)
+        scores = np.array([hit.distance for hit in hits]) + state_weight * apart
+        return [
+            self._neighbour(hits[i].demo, hits[i].step, hits[i].distance)
+            for i in np.argsort(scores, kind="stable")[:k]
         ]
 
     def _neighbour(self, demo_pos: int, step: int, distance: float) -> Neighbour:

@@ -51,6 +51,8 @@ class InferenceEngine:
     batch_window_s: float = 0.002
     max_queue: int = 64
     query_log: QueryLog | None = None
+    # > 0: retrieval ranks by image distance + this x the arm's joint distance (TaskBuffer.query)
+    state_weight: float = 0.0
 
     def __post_init__(self) -> None:
         self.batcher: Batcher[Job, dict[str, Any]] = Batcher(
@@ -126,7 +128,7 @@ class InferenceEngine:
 
         def retrieve(i: int) -> list[Neighbour]:
             found_at = time.perf_counter()
-            found = self._retrieve(jobs[i].buffer, features[i])
+            found = self._retrieve(jobs[i].buffer, features[i], jobs[i].obs.state)
             retrieval_ms[i] = 1e3 * (time.perf_counter() - found_at)
             return found
 
@@ -184,11 +186,14 @@ class InferenceEngine:
         batch = {c: np.stack([view[c] for view in views]) for c in cameras}  # type: ignore[index]
         return embed_frames(self.encoder, batch)
 
-    def _retrieve(self, buffer: TaskBuffer, features: np.ndarray) -> list[Neighbour]:
+    def _retrieve(
+        self, buffer: TaskBuffer, features: np.ndarray, state: np.ndarray
+    ) -> list[Neighbour]:
         if self.policy.num_neighbours <= 0:
             return []
         k = max(self.policy.num_neighbours, self.num_neighbours)
-        return buffer.query(retrieval_embedding(features[None]), k)[0]
+        embedding = retrieval_embedding(features[None])
+        return buffer.query(embedding, k, np.asarray(state)[None], self.state_weight)[0]
 
     def _reply(
         self,

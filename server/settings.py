@@ -73,6 +73,14 @@ class Settings(BaseSettings):
         "the checkpoint's serve_index_finished, else as its training retrieval did "
         "(retrieve-and-play: true)",
     )
+    retrieval_state_weight: float | None = Field(
+        None,
+        ge=0,
+        description="> 0: the 32 steps nearest by image are ranked by image distance + this x "
+        "the L2 distance of the arm's joint positions (radians), so a step that looks alike "
+        "from the hand with the arm elsewhere loses out; 0: the image alone; default: the "
+        "checkpoint's serve_state_weight (retrieve-and-play: 0)",
+    )
     horizon: int = Field(schema.HORIZON, ge=1, le=64)
     inference_workers: int = Field(2, ge=1, le=32, description="batches running at once")
     torch_threads: int = Field(

@@ -55,6 +55,7 @@ class ServerState:
             "encoder": self.encoder.encoder_id,
             "encoder_runtime": getattr(self.encoder, "runtime", "torch"),
             "index_finished_steps": self.store.index_finished,
+            "retrieval_state_weight": self.engine.state_weight,
             "limits": self.settings.limits(),
             "batching": {
                 "max_batch": self.settings.max_batch,
@@ -110,6 +111,11 @@ def build_state(settings: Settings) -> ServerState:
         batch_window_s=settings.batch_window_ms / 1e3,
         max_queue=settings.max_queue,
         query_log=query_log,
+        state_weight=(
+            policy.state_weight
+            if settings.retrieval_state_weight is None
+            else settings.retrieval_state_weight
+        ),
     )
     state = ServerState(
         settings,

@@ -489,6 +489,14 @@ def test_mastery_primes_ricl_on_the_base_and_teaches_it_unseen_tasks_over_rest(
     with pytest.raises(SystemExit, match="is a demo seed"):
         mastery.main([*again, "--eval-seed", "5"])
 
+    # retrieval ranked with the arm's state too: both retrieving methods, outputs tagged
+    commands.clear()
+    evaluated(tmp_path / "eval" / "in-context-x-unfin-sw20-ctx-elsewhere-demos")
+    mastery.main([*again[:-2], "--methods", "ricl", "retrieve-and-play", "--state-weight", "20"])
+    for method in ("ricl", "retrieve-and-play"):
+        served = started[f"in-context-x-unfin-sw20-ctx-elsewhere-demos-{method}"]
+        assert served["retrieval_state_weight"] == "20.0"
+
 
 def test_mastery_calibrates_lambda_on_fresh_demos_of_trained_tasks_once(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch

@@ -21,6 +21,7 @@ from model.inference import Predictor
 from model.model import RiclConfig
 from model.train import TrainConfig, prime, set_serving
 from retrieval_store.demo import action_chunk
+from retrieval_store.store import TaskBuffer
 from server.app import create_app
 from server.policies import make_policy
 from server.policies.base import Neighbour, Query
@@ -259,6 +260,52 @@ def test_a_head_the_checkpoint_never_trained_is_refused(checkpoints: dict[str, P
     assert Predictor(ckpt).head == "chunk"  # unset: the head it trained
     with pytest.raises(ValueError, match=r"trained its chunk head only.*RICL_ACTION_HEAD=chunk"):
         Predictor(ckpt, head="tokens")
+
+
+def test_the_retrieval_state_weight_comes_from_the_checkpoint_and_reaches_every_query(
+    checkpoints: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """serve_state_weight (model.train serve --state-weight) is the server's default,
+    RICL_RETRIEVAL_STATE_WEIGHT overrides it, and each query's own state goes with it into
+    the task's retrieval (TaskBuffer.query ranks by it: tests/test_store.py)."""
+    weighted = tmp_path / "weighted"
+    shutil.copytree(checkpoints["ricl"], weighted)
+    set_serving(weighted, "a test", state_weight=20.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        set_serving(weighted, "a test", state_weight=-1.0)
+    seen: list[tuple[np.ndarray | None, float]] = []
+    query = TaskBuffer.query
+    monkeypatch.setattr(
+        TaskBuffer,
+        "query",
+        lambda self, emb, k, states=None, state_weight=0.0: (
+            seen.append((states, state_weight)) or query(self, emb, k, states, state_weight)
+        ),
+    )
+    demos = [make_demo(steps=10, seed=seed) for seed in range(2)]
+    for checkpoint, setting, expected in [
+        (checkpoints["ricl"], None, 0.0),
+        (weighted, None, 20.0),
+        (weighted, 0.0, 0.0),
+        (checkpoints["ricl"], 7.5, 7.5),
+    ]:
+        settings = Settings(
+            data_dir=tmp_path / f"data-{expected}",
+            checkpoint=checkpoint,
+            retrieval_state_weight=setting,
+        )
+        with TestClient(create_app(settings)) as client:
+            assert client.get("/v1/info").json()["retrieval_state_weight"] == expected
+            client.put("/v1/tasks/pick", json={"prompt": "pick up the cube"})
+            for demo in demos:
+                client.post("/v1/tasks/pick/demos", content=packb(demo), headers=MSGPACK)
+            obs = observation_from(demos[1], 3, prompt="pick up the cube")
+            seen.clear()
+            response = client.post("/v1/tasks/pick/infer", content=packb(obs), headers=MSGPACK)
+            assert response.status_code == 200, response.text
+            (states, weight), *_ = seen
+            assert weight == expected
+            np.testing.assert_allclose(states[0], demos[1][schema.STATE][3])
 
 
 def test_the_server_retrieves_as_the_checkpoint_was_trained_to(

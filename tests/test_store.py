@@ -107,6 +107,38 @@ def test_an_index_without_finished_steps_never_returns_them(tmp_path: Path) -> N
     assert every.get("t").query(query, k=1)[0][0].step == 9
 
 
+def test_a_state_weighted_query_prefers_the_step_with_the_arm_where_the_robots_is(
+    tmp_path: Path,
+) -> None:
+    """Two demos whose frames look the same: by the image alone the query's twin wins; with
+    the state weight, the step whose joint positions are the query's does, and its distance
+    is still the image distance."""
+    store = RetrievalStore(tmp_path, CountingEncoder())
+    store.load()
+    store.put_task("t", "p")
+    raw = make_demo(steps=6, size=32, seed=1)
+    elsewhere = {k: v.copy() for k, v in raw.items()}
+    elsewhere[schema.STATE][:, :7] += 1.0  # the arm 1 rad away at every joint
+    store.add_demo("t", as_demo(elsewhere))  # demo 1: the query's own frames, arm elsewhere
+    nearby = {k: v.copy() for k, v in raw.items()}
+    nearby[schema.TOP_IMAGE] = np.clip(raw[schema.TOP_IMAGE].astype(int) + 8, 0, 255).astype(
+        np.uint8
+    )  # demo 2: frames a little brighter, the arm where the query's is
+    store.add_demo("t", as_demo(nearby))
+    buffer = store.get("t")
+    query = store.encoder.encode(raw[schema.TOP_IMAGE][3:4]).reshape(1, -1)
+    state = raw[schema.STATE][3:4]
+    by_image = buffer.query(query, k=1, states=state)[0][0]
+    assert (by_image.demo_id, by_image.step) == ("demo-000001", 3)
+    assert by_image.distance == pytest.approx(0.0, abs=1e-2)  # float16 features
+    weighted = buffer.query(query, k=2, states=state, state_weight=5.0)[0]
+    assert (weighted[0].demo_id, weighted[0].step) == ("demo-000002", 3)
+    image_only = buffer.query(query, k=2)[0]
+    twin = next(n for n in image_only if n.demo_id == "demo-000002" and n.step == 3)
+    assert weighted[0].distance == pytest.approx(twin.distance) and twin.distance > 0
+    np.testing.assert_array_equal(weighted[0].state, nearby[schema.STATE][3])
+
+
 class MeanColourSteps:
     """A StepEncoder test double: per camera, the frame's mean colour (3 values)."""
 

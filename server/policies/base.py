@@ -44,6 +44,9 @@ class Policy(Protocol):
     # checkpoint says (serve_index_finished, else its training retrieval;
     # RICL_INDEX_FINISHED_STEPS overrides).
     index_finished: bool
+    # > 0: retrieval for it ranks by image distance + this x the arm's joint distance, as its
+    # checkpoint says (serve_state_weight; RICL_RETRIEVAL_STATE_WEIGHT overrides)
+    state_weight: float
 
     def metadata(self) -> dict[str, Any]:
         """What /v1/info and the websocket metadata frame say about this policy."""

@@ -12,6 +12,7 @@ class RetrieveAndPlay:
     num_neighbours = 1
     step_encoder = None
     index_finished = True
+    state_weight = 0.0
 
     def __init__(self, horizon: int = 15) -> None:
         self.horizon = horizon

@@ -25,6 +25,7 @@ class RiclPolicy:
         self.encoder_spec = meta.encoder_spec  # the retrieval encoder (model.encoders)
         self.encoder_id = meta.encoder_id
         self.index_finished = meta.index_finished
+        self.state_weight = meta.serve_state_weight
         # Retrieved groups carry the front end's features of their images, cached per demo.
         self.step_encoder = predictor if self.num_neighbours else None
 
@@ -67,6 +68,7 @@ class RiclPolicy:
                     "serve_lambda",
                     "serve_hide_joints",
                     "serve_index_finished",
+                    "serve_state_weight",
                 )
             },
         }
