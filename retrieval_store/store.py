@@ -43,7 +43,7 @@ from retrieval_store.encoder import (
     retrieval_cameras,
 )
 from retrieval_store.images import resize_batch_with_pad
-from retrieval_store.index import Hit, StepIndex
+from retrieval_store.index import CANDIDATES, Hit, StepIndex
 
 log = logging.getLogger("ricl.store")
 
@@ -110,8 +110,8 @@ def _unavailable(exc: BaseException, doing: str) -> StoreUnavailable:
     return StoreUnavailable(f"{doing} failed: {reason}; the data is intact: {hint}, then retry")
 
 
-# A state-weighted query re-ranks this many image-nearest steps (the index's own rerank width).
-STATE_CANDIDATES = 32
+# A state-weighted query re-ranks this many image-nearest steps: the index's own rerank width.
+STATE_CANDIDATES = CANDIDATES
 JOINTS = slice(0, STATE_DIM - 1)  # the state's arm joint positions (its last: the gripper)
 
 
