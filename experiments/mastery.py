@@ -318,8 +318,7 @@ def in_context_servers(a: argparse.Namespace) -> dict[str, dict[str, str]]:
     """Per method, the server's settings: RICL and the base as trained here, and
     retrieve-and-play with the retrieval encoder RICL was trained with."""
     common = {"action_head": a.head}
-    unfinished = a.unfinished_index or a.ricl_unfinished_index
-    retrieval = {"index_finished_steps": "false"} if unfinished else {}
+    retrieval = {"index_finished_steps": "false"} if serves_unfinished(a) else {}
     if a.state_weight is not None:
         retrieval["retrieval_state_weight"] = str(a.state_weight)
     trained_here = networks(a)
@@ -411,7 +410,12 @@ def finetuned(a: argparse.Namespace, kind: str, task: str) -> Path:
 def finetunes_unfinished(a: argparse.Namespace, kind: str) -> bool:
     """Whether ``kind``'s finetuning retrieves without demos' finished steps: the RICL-VLA's
     does where it is served so, since its training retrieval should be its serving one."""
-    return kind == "ricl" and (a.unfinished_index or a.ricl_unfinished_index)
+    return kind == "ricl" and serves_unfinished(a)
+
+
+def serves_unfinished(a: argparse.Namespace) -> bool:
+    """Whether RICL and retrieve-and-play are served without demos' finished steps."""
+    return a.unfinished_index or a.ricl_unfinished_index
 
 
 def front_end_tag(a: argparse.Namespace) -> str:
