@@ -32,6 +32,7 @@ POLICY_FIELDS = (
     "action_tokens",
     "neighbours_used",
     "differs_from_neighbour",
+    "context_gate",
 )
 STRUCT = "google.protobuf.Struct"
 TIMING_FIELDS = ("infer_ms", "queue_ms", "encode_ms", "retrieval_ms", "policy_ms", "batch_size")

@@ -23,6 +23,10 @@ suite is spent on it:
             neighbours in context, the interpolation layer), with RICL's wrong-prompt and
             unrelated-neighbour contexts; with --freeze-front-end it keeps the base's front end
             and so reads the base's cached query features
+  gate      with --context-gate: model.train gate on the ricl stage's relative-head checkpoint
+            and the base (--base): the context gate (model.gate) trained on the same demos,
+            the base's transformer as the fallback where it says the demos do not show the
+            prompt's task (checkpoint ricl-NAME-...-gate; the ricl stage's stays as it is)
   calibrate  the serving lambda chosen on priming data the networks never trained on:
             --context-demos clean demos (seed 5) of each --calibration-tasks task, and
             model.train calibrate on the ricl stage's checkpoint over CALIBRATION_LAMBDAS
@@ -90,8 +94,8 @@ ENCODER = "efficientnet-lite0@160"
 WRIST_SCENE = "wrist-scene"  # --retrieval-camera: WRIST_SCENE_ENCODER
 TOP_WRIST = "top-wrist"  # --retrieval-camera: ENCODER on the wrist and on the top, side by side
 NOISE = 0.08
-STAGES = ("demos", "train", "evaluate", "ricl", "calibrate", "in-context", "finetune", "ablation",
-          "no-loss")  # fmt: skip
+STAGES = ("demos", "train", "evaluate", "ricl", "gate", "calibrate", "in-context", "finetune",
+          "ablation", "no-loss")  # fmt: skip
 HEADS = ("tokens", "chunk")
 # RICL priming of the base: the paper's wrong-prompt and unrelated-neighbour contexts
 RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
@@ -158,7 +162,14 @@ def ricl_name(a: argparse.Namespace) -> str:
         parts.append("noint")
     if a.ricl_unfinished_index:
         parts.append("uf")
+    if a.context_gate:
+        parts.append("gate")
     return "-".join(parts)
+
+
+def ungated(a: argparse.Namespace) -> argparse.Namespace:
+    """The same attempt without --context-gate: the checkpoint the gate stage starts from."""
+    return argparse.Namespace(**{**vars(a), "context_gate": False})
 
 
 def retrieval_encoder(a: argparse.Namespace) -> str:
@@ -223,6 +234,9 @@ def stage_evaluate(a: argparse.Namespace) -> None:
 
 
 def stage_ricl(a: argparse.Namespace) -> None:
+    if a.context_gate:  # the gate stage adds the gate to this stage's checkpoint
+        stage_ricl(ungated(a))
+        return
     source, recipe = _ricl_source(a)
     out = checkpoint(ricl_name(a), "ricl")
     if trained(out):
@@ -238,6 +252,23 @@ def stage_ricl(a: argparse.Namespace) -> None:
          *(["--freeze-front-end"] if a.freeze_front_end else []),
          *(["--wrist-relative"] if a.wrist_relative else []), *resume_flag(out)],
         f"train-ricl-{ricl_name(a)}")  # fmt: skip
+
+
+def stage_gate(a: argparse.Namespace) -> None:
+    if not a.context_gate:
+        raise SystemExit("the gate stage makes the --context-gate checkpoint: add --context-gate")
+    source, base = checkpoint(ricl_name(ungated(a)), "ricl"), checkpoint(a.base or a.name)
+    out = checkpoint(ricl_name(a), "ricl")
+    if trained(out):
+        return
+    for needed in (source, base):
+        if not trained(needed):
+            raise SystemExit(f"{needed} is not a finished training run")
+    folders = [str(demo_set.folder) for demo_set in sets(a)]
+    run([PYTHON, "-m", "model.train", "gate", "--ricl", str(source), "--base", str(base),
+         "--demos", *folders, "--out", str(out), "--cache-dir", str(CACHE),
+         "--threads", str(a.threads)],
+        f"train-gate-{ricl_name(a)}")  # fmt: skip
 
 
 def _ricl_source(a: argparse.Namespace) -> tuple[Path, list[str]]:
@@ -573,6 +604,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="with --object-cue: the chance per training context that its "
                         "neighbours' cues read absent, as for a demo that grasps nothing "
                         "(ricl-NAME-...-cue-dropP)")  # fmt: skip
+    p.add_argument("--context-gate", action="store_true",
+                   help="the RICL-VLA with a context gate over the base (model.gate), made by "
+                        "the gate stage (ricl-NAME-...-gate)")  # fmt: skip
     p.add_argument("--ricl-no-interpolation", action="store_true",
                    help="the ricl stage trains and serves without the interpolation layer: "
                         "the network's chunk is served as it is (ricl-NAME-...-noint)")  # fmt: skip
@@ -637,12 +671,15 @@ def main(argv: list[str] | None = None) -> int:
                          "--ricl-chunk-head relative")  # fmt: skip
     if a.cue_dropout and not a.object_cue:
         raise SystemExit("--cue-dropout hides the object cue: add --object-cue")
+    if a.context_gate and not a.object_cue:
+        raise SystemExit("--context-gate reads the neighbours' grasp colours: add --object-cue "
+                         "(and --ricl-chunk-head relative)")  # fmt: skip
     if a.ricl_source and a.ricl_chunk_head != "relative":
         raise SystemExit("--ricl-source names what a relative head trains onto: add "
                          "--ricl-chunk-head relative, or drop --ricl-source")  # fmt: skip
     os.environ.setdefault("MUJOCO_GL", "egl")
     runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate,
-               "ricl": stage_ricl, "calibrate": stage_calibrate,
+               "ricl": stage_ricl, "gate": stage_gate, "calibrate": stage_calibrate,
                "in-context": stage_in_context,
                "finetune": stage_finetune, "ablation": stage_ablation,
                "no-loss": stage_no_loss}  # fmt: skip

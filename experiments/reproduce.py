@@ -174,6 +174,7 @@ def ricl_name(cue: bool = False) -> str:
         cue_dropout=0.0,
         ricl_no_interpolation=cue,
         ricl_unfinished_index=False,
+        context_gate=False,
     )
     return mastery.ricl_name(chosen)
 

@@ -156,6 +156,12 @@ class TrainingSet:
             cues[changed] = self._search_cues(rows[changed], near[changed])
         return torch.from_numpy(cues)
 
+    def _grasp_colours(self, near: np.ndarray) -> torch.Tensor | None:
+        """(B, K, 3) the grasp colours of neighbours ``near`` (NaN: none), for a context gate."""
+        if self.step_cues is None:
+            return None
+        return torch.from_numpy(np.ascontiguousarray(self.step_cues[near][:, :, 0, :3]))
+
     def images(self, rows: np.ndarray) -> np.ndarray:
         return np.stack([self.demos[self.demo_of_row[r]].images[self.step_of_row[r]] for r in rows])
 
@@ -331,8 +337,11 @@ class TrainingSet:
         generator: torch.Generator,
         augment: Augment,
         tokens: bool = True,
+        near: np.ndarray | None = None,
     ) -> Batch:
-        """The contexts of ``rows``; ``tokens`` False: just BOS for the query (chunk head only)."""
+        """The contexts of ``rows``; ``tokens`` False: just BOS for the query (chunk head only);
+        ``near``: (B, K) rows to use as the neighbours, nearest first, instead of each row's
+        own retrieval."""
         cfg, k = self.config, self.config.num_neighbours
         rows = np.asarray(rows)
         images, query_features = self._query_inputs(rows, generator, augment.shift)
@@ -340,19 +349,28 @@ class TrainingSet:
             if self.features is None:
                 raise RuntimeError("call refresh_features(model) before asking for batches")
             assert self.neighbour_rows is not None and self.distance is not None
-            near = self.neighbour_rows[rows].copy()  # (B, k)
-            distance = self.distance[rows].copy()
+            if near is None:
+                near = self.neighbour_rows[rows].copy()  # (B, k)
+                distance = self.distance[rows].copy()
+            else:
+                nearest = np.stack([self._retrieval(int(r)) for r in near[:, 0]])
+                queries = np.stack([self._retrieval(int(r)) for r in rows])
+                distance = np.linalg.norm(nearest - queries, axis=1).astype(np.float32)
             self._unrelated(rows, near, distance, augment.unrelated_neighbours, generator)
             features = torch.from_numpy(self.features[near])
             cues = self._cues(rows, near)
+            colours = self._grasp_colours(near)
             if cues is not None and augment.cue_dropout > 0:
-                cues[torch.rand(len(rows), generator=generator) < augment.cue_dropout] = 0.0
+                dropped = torch.rand(len(rows), generator=generator) < augment.cue_dropout
+                cues[dropped] = 0.0
+                if colours is not None:
+                    colours[dropped] = float("nan")  # read absent, as the cue
             groups = np.concatenate([near, rows[:, None]], axis=1)
             neighbour_chunks = torch.from_numpy(self.chunks[near])
             distance = torch.from_numpy(distance)
         else:
             features = torch.zeros(len(rows), 0, cfg.cameras, cfg.feature_dim)
-            cues = None
+            cues = colours = None
             groups = rows[:, None]
             neighbour_chunks = torch.zeros(len(rows), 0, cfg.horizon, cfg.action_dim)
             distance = torch.zeros(len(rows))
@@ -394,6 +412,7 @@ class TrainingSet:
             query_actions=query_actions,
             query_features=query_features,
             cues=cues,
+            grasp_colours=colours,
         )
         return Batch(
             context,

@@ -73,6 +73,9 @@ class Prediction:
     # of decoded tokens where its argmax differs from the copy (tokens head), or the mean
     # absolute difference of the normalised chunks (chunk head). None without neighbours.
     differs_from_neighbour: float | None
+    # model.gate: the probability that the neighbours show the prompt's task (below
+    # model.gate.THRESHOLD the base's chunk was served); None without a context gate
+    context_gate: float | None = None
 
 
 class Predictor:
@@ -209,8 +212,10 @@ class Predictor:
             np.zeros((*shape, cfg.cameras, cfg.stored_feature_dim), np.float32)
         )  # fmt: skip
         features = np.ascontiguousarray(stored[..., : cfg.feature_dim])
-        cues = (
-            torch.from_numpy(cue.cue_inputs(images, stored[..., cfg.feature_dim :]))
+        step_cues = stored[..., cfg.feature_dim :]
+        cues = torch.from_numpy(cue.cue_inputs(images, step_cues)) if cfg.object_cue else None
+        colours = (
+            torch.from_numpy(np.ascontiguousarray(step_cues[:, :, 0, :3], np.float32))
             if cfg.object_cue
             else None
         )
@@ -225,6 +230,7 @@ class Predictor:
             neighbour_chunks=torch.from_numpy(chunks.astype(np.float32)),
             query_actions=torch.full((len(queries), 1), cfg.bos_id, dtype=torch.long),
             cues=cues,
+            grasp_colours=colours,
         )
         return context, used
 
@@ -258,7 +264,8 @@ class Predictor:
     def _predict_chunks(
         self, context: Context, weights: np.ndarray, nearest: list[float | None]
     ) -> list[Prediction]:
-        network = self.model.predict_chunk(context)
+        network, follow = self.model.predict_gated_chunk(context)
+        gates = [None] * len(network) if follow is None else follow.tolist()
         differs: list[float | None] = [None] * len(network)
         served = network
         if self.config.num_neighbours:
@@ -269,7 +276,9 @@ class Predictor:
         for i, chunk in enumerate(served.clamp(-1.0, 1.0).numpy()):
             actions = self.ckpt.norm.actions.unnormalize(chunk)
             w = float(weights[i])
-            results.append(Prediction(actions, "chunk", [], True, "", w, nearest[i], differs[i]))
+            results.append(
+                Prediction(actions, "chunk", [], True, "", w, nearest[i], differs[i], gates[i])
+            )
         return results
 
     def _predict_tokens(

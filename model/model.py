@@ -37,6 +37,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from model import cue
+from model.gate import THRESHOLD, ContextGate
 from model.interpolation import interpolated_probs
 from model.relative import RelativeChunkHead
 from model.vision import VisualFrontEnd
@@ -81,6 +82,9 @@ class RiclConfig:
     # the relative head also reads the object cue (model.cue): where each neighbour's grasped
     # object is in the query's frames; a stored step's features then carry its cue columns
     object_cue: bool = False
+    # model.gate's context gate: where it says the neighbours do not show the prompt's task,
+    # the chunk of the transformer over the query alone (the base VLA's weights) is served
+    context_gate: bool = False
     aux_dim: int = 5  # the training-only aux head's output (where the task's object is)
     aux_slots: int = 12  # scene-item slots the per-camera aux heads locate (training only)
 
@@ -143,6 +147,8 @@ class Context:
     query_features: torch.Tensor | None = None
     # (B, K, cue.INPUT_WIDTH): the object cue's inputs (config.object_cue only)
     cues: torch.Tensor | None = None
+    # (B, K, 3): each neighbour's grasp colour (model.cue; NaN: none), for the context gate
+    grasp_colours: torch.Tensor | None = None
 
 
 class LayerCache:
@@ -220,6 +226,12 @@ class RiclTransformer(nn.Module):
         if config.object_cue and config.chunk_head != "relative":
             raise ValueError("the object cue is read by the relative chunk head: needs "
                              "chunk_head='relative'")  # fmt: skip
+        if config.context_gate and not config.object_cue:
+            raise ValueError("the context gate reads the neighbours' grasp colours: needs "
+                             "object_cue (and so the relative chunk head)")  # fmt: skip
+        if config.context_gate and config.prompt_encoder != "minilm":
+            raise ValueError("the context gate reads the prompt as a vector: needs "
+                             "prompt_encoder='minilm'")  # fmt: skip
         self.config = config
         d = config.d_model
         self.front_end = VisualFrontEnd(config.cameras, config.conv_width, config.keypoints)
@@ -266,6 +278,11 @@ class RiclTransformer(nn.Module):
             if config.chunk_head == "relative"
             else None
         )
+        self.context_gate = (
+            ContextGate(config.prompt_dim, config.horizon, config.action_dim, config.state_dim)
+            if config.context_gate
+            else None
+        )
         never = torch.zeros(config.vocab_size)
         never[[config.pad_id, config.bos_id]] = float("-inf")
         self.register_buffer("never_predicted", never, persistent=False)
@@ -306,11 +323,15 @@ class RiclTransformer(nn.Module):
         state = self.state_proj(states.float())[:, :, None]
         return torch.cat([cams, prompt, state], dim=2)
 
-    def _positions(self, query_len: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """Group and slot id of every position of the flattened context."""
+    def _positions(
+        self, query_len: int, device: torch.device, alone: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Group and slot id of every position of the flattened context; ``alone``: of the
+        query's group without the neighbours' (its group id is still K)."""
         k = self.config.num_neighbours
-        neighbour_slots = torch.arange(CHUNK_SLOT + 1).repeat(k)
-        neighbour_groups = torch.arange(k).repeat_interleave(CHUNK_SLOT + 1)
+        shown = 0 if alone else k
+        neighbour_slots = torch.arange(CHUNK_SLOT + 1).repeat(shown)
+        neighbour_groups = torch.arange(shown).repeat_interleave(CHUNK_SLOT + 1)
         query_slots = torch.cat([torch.arange(PREFIX_SLOTS), BOS_SLOT + torch.arange(query_len)])
         slot = torch.cat([neighbour_slots, query_slots]).to(device)
         group = torch.cat([neighbour_groups, torch.full((len(query_slots),), k)]).to(device)
@@ -344,9 +365,11 @@ class RiclTransformer(nn.Module):
         x = torch.cat(parts, dim=1) + self.slot_emb(slot) + self.group_emb(group)
         return x, query_features[:, 0]
 
-    def attention_mask(self, query_len: int, device: torch.device) -> torch.Tensor:
+    def attention_mask(
+        self, query_len: int, device: torch.device, alone: bool = False
+    ) -> torch.Tensor:
         """(T, T) True where position i may attend to key j (the same for every context)."""
-        _, slot = self._positions(query_len, device)
+        _, slot = self._positions(query_len, device, alone)
         action = slot >= BOS_SLOT
         causal = slot[None, :] <= slot[:, None]
         return ~action[None, :] | (action[:, None] & action[None, :] & causal)
@@ -404,10 +427,24 @@ class RiclTransformer(nn.Module):
     def predict_chunk(self, ctx: Context) -> torch.Tensor:
         """The chunk head alone: one pass over the context with just BOS as the query's
         actions (a relative head needs no pass of the transformer)."""
+        return self.predict_gated_chunk(ctx)[0]
+
+    @torch.no_grad()
+    def predict_gated_chunk(self, ctx: Context) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """predict_chunk() and, with the context gate, its (B,) probabilities: the rows
+        below model.gate.THRESHOLD take the chunk of the query alone (query_alone_chunk)."""
         if self.relative_head is not None:
-            return self.relative_chunk(ctx, self.relative_query_features(ctx))
+            chunk = self.relative_chunk(ctx, self.relative_query_features(ctx))
+            if self.context_gate is None:
+                return chunk, None
+            follow = self.gate_logits(ctx).sigmoid()
+            declined = follow < THRESHOLD
+            if declined.any():
+                chunk[declined] = self.query_alone_chunk(_rows(ctx, declined))
+            return chunk, follow
         x, features = self._embed(ctx)
-        return self.chunk_of(self._run(x, self.attention_mask(1, x.device))[:, -1], ctx, features)
+        hidden = self._run(x, self.attention_mask(1, x.device))[:, -1]
+        return self.chunk_of(hidden, ctx, features), None
 
     def query_features(self, ctx: Context) -> torch.Tensor:
         """(B, cameras, feature_dim): the query's front-end features, given or computed."""
@@ -422,6 +459,34 @@ class RiclTransformer(nn.Module):
         if ctx.query_features is None:
             return self.front_end.camera(ctx.query_images, camera)
         return ctx.query_features[:, camera].float()
+
+    def gate_logits(self, ctx: Context) -> torch.Tensor:
+        """(B,) the context gate's logits that the neighbours show the prompt's task."""
+        assert self.context_gate is not None, "this network has no context gate"
+        if ctx.grasp_colours is None or ctx.cues is None:
+            raise ValueError("the context gate reads the neighbours' grasp colours and object "
+                             "cues: the context has none")  # fmt: skip
+        return self.context_gate(
+            ctx.prompts[:, -1],
+            ctx.neighbour_chunks,
+            ctx.states[:, -1:].float() - ctx.states[:, :-1].float(),
+            ctx.grasp_colours,
+            ctx.cues,
+        )
+
+    def query_alone_chunk(self, ctx: Context) -> torch.Tensor:
+        """(B, horizon, action_dim): the transformer's chunk head over the query's group
+        alone, no neighbour in it: for a gated network's trunk (the base VLA's weights,
+        model.train.gated_checkpoint) exactly what the base computes."""
+        cfg = self.config
+        features = self.query_features(ctx)[:, None]
+        prefix = self._prefix(features, ctx.prompts[:, -1:], ctx.states[:, -1:])[:, 0]
+        bos = torch.full((len(prefix), 1), cfg.bos_id, dtype=torch.long, device=prefix.device)
+        group, slot = self._positions(1, prefix.device, alone=True)
+        x = torch.cat([prefix, self.token_emb(bos)], 1)
+        x = x + self.slot_emb(slot) + self.group_emb(group)
+        hidden = self._run(x, self.attention_mask(1, prefix.device, alone=True))[:, -1]
+        return self.chunk_head(hidden).float().view(-1, cfg.horizon, cfg.action_dim)
 
     def relative_chunk(self, ctx: Context, query_features: torch.Tensor) -> torch.Tensor:
         """The relative head's (B, horizon, action_dim) chunk (model.relative), from the
@@ -626,6 +691,13 @@ def _draft(
 
 def _flat(tokens_left: int | torch.Tensor) -> int | torch.Tensor:
     return tokens_left.flatten() if isinstance(tokens_left, torch.Tensor) else tokens_left
+
+
+def _rows(ctx: Context, keep: torch.Tensor) -> Context:
+    """The contexts of the rows where ``keep`` (B,) is True."""
+    return Context(
+        **{name: None if value is None else value[keep] for name, value in vars(ctx).items()}
+    )
 
 
 def _init_weights(module: nn.Module) -> None:

@@ -24,6 +24,7 @@ from model.train import (
     prime,
     set_serving,
 )
+from model.train_gate import GateConfig, train_gate
 
 # The retrieval encoder's runtime when caching demos' embeddings: ONNX Runtime where it applies
 # gives the torch module's features (to ~1e-5, tests/test_onnx_encoder.py) ~2.3x faster here.
@@ -207,6 +208,17 @@ def _parser() -> argparse.ArgumentParser:
                         "(RICL_RETRIEVAL_STATE_WEIGHT's default; 0: the image alone)")  # fmt: skip
     v.add_argument("--reason", required=True,
                    help="how the values were chosen (recorded in the checkpoint)")  # fmt: skip
+    g = sub.add_parser("gate", help="a RICL-VLA with a context gate and the base as fallback "
+                       "(model.gate, model.train_gate)")  # fmt: skip
+    g.add_argument("--ricl", required=True, type=Path, help="a relative-head cue RICL-VLA")
+    g.add_argument("--base", required=True, type=Path, help="the base VLA to fall back on")
+    g.add_argument("--demos", required=True, type=Path, nargs="+", help="priming demo dirs")
+    g.add_argument("--out", required=True, type=Path)
+    g.add_argument("--steps", type=int, default=GateConfig.steps)
+    g.add_argument("--batch-size", type=int, default=GateConfig.batch_size)
+    g.add_argument("--seed", type=int, default=GateConfig.seed)
+    g.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
+    g.add_argument("--threads", type=int, default=0)
     k = sub.add_parser("calibrate", help="set the interpolation layer's serving lambda")
     k.add_argument("checkpoint", type=Path)
     k.add_argument("--demos", required=True, type=Path, help="DIR/<task_id>/demo_*.npz")
@@ -239,6 +251,13 @@ def main(argv: list[str] | None = None) -> None:
             args.demos, args.init_from, args.out, args.steps, cfg, args.cache_dir
         )
         print(json.dumps(ckpt.meta.training["stages"][-1], indent=2))
+        return
+    if args.command == "gate":
+        spec = read_config(args.ricl)["encoder_spec"]
+        cfg = GateConfig(steps=args.steps, batch_size=args.batch_size, seed=args.seed)
+        ckpt = train_gate(args.ricl, args.base, args.demos, args.out,
+                          make_encoder(spec, RUNTIME), cfg, cache_dir=args.cache_dir)  # fmt: skip
+        print(json.dumps(ckpt.meta.training["gate"], indent=2))
         return
     if args.command == "calibrate":
         spec = read_config(args.checkpoint)["encoder_spec"]

@@ -35,6 +35,7 @@ REPLY_STATS = (
     "action_tokens",
     "neighbours_used",
     "differs_from_neighbour",
+    "context_gate",
     "warnings",
 )
 

@@ -117,7 +117,7 @@ def _query_record(query) -> dict:
     # interpolation layer leaned on the neighbour, whether the tokens decoded, and how far
     # the network's own output was from replaying the neighbour.
     keys = ("interpolation_weight", "decode_ok", "decode_problem", "action_head")
-    for key in (*keys, "differs_from_neighbour"):
+    for key in (*keys, "differs_from_neighbour", "context_gate"):
         if key in query.result:
             record[key] = _scalar(query.result[key])
     neighbours = query.result.get("neighbours") or []

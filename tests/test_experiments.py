@@ -884,3 +884,28 @@ def test_tail_neighbours_counts_pre_grasp_queries_that_retrieve_a_demos_end(
     assert "| t | 3 | 2 (67 %) |" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no episodes of method base"):
         tail_neighbours.main([str(tmp_path / "eval"), str(tmp_path / "demos"), "--method", "base"])
+
+
+def test_mastery_gates_the_relative_head_over_the_base_in_its_own_checkpoint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cue_run = "ricl-x-rel-cue-noint"
+    finished = {"base-t", "src", cue_run}
+    mastery, commands = mastery_without_runs(tmp_path, monkeypatch, finished)
+    args = ["--name", "x", "--base", "t", "--tasks", *reproduce.priming()[:2],
+            "--ricl-chunk-head", "relative", "--object-cue", "--ricl-no-interpolation",
+            "--ricl-source", "src"]  # fmt: skip
+    with pytest.raises(SystemExit, match="add --context-gate"):
+        mastery.main([*args, "--stages", "gate"])
+    with pytest.raises(SystemExit, match="add --object-cue"):
+        mastery.main([a for a in args if a != "--object-cue"] + ["--context-gate"])
+    mastery.main([*args, "--context-gate", "--stages", "ricl", "gate"])
+    (gate,) = commands  # the ricl stage's checkpoint is finished: only the gate is made
+    assert gate[2:4] == ["model.train", "gate"]
+    assert gate[gate.index("--ricl") + 1].endswith(cue_run)
+    assert gate[gate.index("--base") + 1].endswith("base-t")
+    assert gate[gate.index("--out") + 1].endswith(f"{cue_run}-gate")
+    finished.add(f"{cue_run}-gate")
+    commands.clear()
+    mastery.main([*args, "--context-gate", "--stages", "gate"])
+    assert commands == []  # made once

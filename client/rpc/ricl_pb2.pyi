@@ -119,7 +119,7 @@ class ServerTiming(_message.Message):
     def __init__(self, infer_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., retrieval_ms: _Optional[float] = ..., policy_ms: _Optional[float] = ..., batch_size: _Optional[int] = ..., prev_total_ms: _Optional[float] = ...) -> None: ...
 
 class ActionChunk(_message.Message):
-    __slots__ = ("actions", "task", "policy", "neighbours", "server_timing", "interpolation_weight", "warnings", "action_head", "decode_ok", "decode_problem", "action_tokens", "neighbours_used", "differs_from_neighbour")
+    __slots__ = ("actions", "task", "policy", "neighbours", "server_timing", "interpolation_weight", "warnings", "action_head", "decode_ok", "decode_problem", "action_tokens", "neighbours_used", "differs_from_neighbour", "context_gate")
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     TASK_FIELD_NUMBER: _ClassVar[int]
     POLICY_FIELD_NUMBER: _ClassVar[int]
@@ -133,6 +133,7 @@ class ActionChunk(_message.Message):
     ACTION_TOKENS_FIELD_NUMBER: _ClassVar[int]
     NEIGHBOURS_USED_FIELD_NUMBER: _ClassVar[int]
     DIFFERS_FROM_NEIGHBOUR_FIELD_NUMBER: _ClassVar[int]
+    CONTEXT_GATE_FIELD_NUMBER: _ClassVar[int]
     actions: Tensor
     task: str
     policy: str
@@ -146,7 +147,8 @@ class ActionChunk(_message.Message):
     action_tokens: int
     neighbours_used: int
     differs_from_neighbour: float
-    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., task: _Optional[str] = ..., policy: _Optional[str] = ..., neighbours: _Optional[_Iterable[_Union[Neighbour, _Mapping]]] = ..., server_timing: _Optional[_Union[ServerTiming, _Mapping]] = ..., interpolation_weight: _Optional[float] = ..., warnings: _Optional[_Iterable[str]] = ..., action_head: _Optional[str] = ..., decode_ok: _Optional[bool] = ..., decode_problem: _Optional[str] = ..., action_tokens: _Optional[int] = ..., neighbours_used: _Optional[int] = ..., differs_from_neighbour: _Optional[float] = ...) -> None: ...
+    context_gate: float
+    def __init__(self, actions: _Optional[_Union[Tensor, _Mapping]] = ..., task: _Optional[str] = ..., policy: _Optional[str] = ..., neighbours: _Optional[_Iterable[_Union[Neighbour, _Mapping]]] = ..., server_timing: _Optional[_Union[ServerTiming, _Mapping]] = ..., interpolation_weight: _Optional[float] = ..., warnings: _Optional[_Iterable[str]] = ..., action_head: _Optional[str] = ..., decode_ok: _Optional[bool] = ..., decode_problem: _Optional[str] = ..., action_tokens: _Optional[int] = ..., neighbours_used: _Optional[int] = ..., differs_from_neighbour: _Optional[float] = ..., context_gate: _Optional[float] = ...) -> None: ...
 
 class PutTaskRequest(_message.Message):
     __slots__ = ("task_id", "prompt", "description")

@@ -90,6 +90,8 @@ class RiclPolicy:
             }
             if prediction.differs_from_neighbour is not None:
                 info["differs_from_neighbour"] = prediction.differs_from_neighbour
+            if prediction.context_gate is not None:
+                info["context_gate"] = prediction.context_gate
             if not prediction.decode_ok:
                 info["decode_problem"] = prediction.decode_problem
             results.append(PolicyResult(actions=prediction.actions, info=info))
