@@ -23,7 +23,7 @@ suite is spent on it:
             neighbours in context, the interpolation layer), with RICL's wrong-prompt and
             unrelated-neighbour contexts; with --freeze-front-end it keeps the base's front end
             and so reads the base's cached query features
-  gate      with --context-gate: model.train gate on the ricl stage's relative-head checkpoint
+  context-gate  with --context-gate: model.train gate on the ricl stage's relative-head checkpoint
             and the base (--base): the context gate (model.gate) trained on the same demos,
             the base's transformer as the fallback where it says the demos do not show the
             prompt's task (checkpoint ricl-NAME-...-gate; the ricl stage's stays as it is)
@@ -94,8 +94,8 @@ ENCODER = "efficientnet-lite0@160"
 WRIST_SCENE = "wrist-scene"  # --retrieval-camera: WRIST_SCENE_ENCODER
 TOP_WRIST = "top-wrist"  # --retrieval-camera: ENCODER on the wrist and on the top, side by side
 NOISE = 0.08
-STAGES = ("demos", "train", "evaluate", "ricl", "gate", "calibrate", "in-context", "finetune",
-          "ablation", "no-loss")  # fmt: skip
+STAGES = ("demos", "train", "evaluate", "ricl", "context-gate", "calibrate", "in-context",
+          "finetune", "ablation", "no-loss")  # fmt: skip
 HEADS = ("tokens", "chunk")
 # RICL priming of the base: the paper's wrong-prompt and unrelated-neighbour contexts
 RICL_AUGMENT = ("--wrong-prompt", "0.3", "--unrelated-neighbours", "0.15")
@@ -168,7 +168,7 @@ def ricl_name(a: argparse.Namespace) -> str:
 
 
 def ungated(a: argparse.Namespace) -> argparse.Namespace:
-    """The same attempt without --context-gate: the checkpoint the gate stage starts from."""
+    """The same attempt without --context-gate: what the context-gate stage starts from."""
     return argparse.Namespace(**{**vars(a), "context_gate": False})
 
 
@@ -234,7 +234,7 @@ def stage_evaluate(a: argparse.Namespace) -> None:
 
 
 def stage_ricl(a: argparse.Namespace) -> None:
-    if a.context_gate:  # the gate stage adds the gate to this stage's checkpoint
+    if a.context_gate:  # the context-gate stage adds the gate to this stage's checkpoint
         stage_ricl(ungated(a))
         return
     source, recipe = _ricl_source(a)
@@ -254,9 +254,10 @@ def stage_ricl(a: argparse.Namespace) -> None:
         f"train-ricl-{ricl_name(a)}")  # fmt: skip
 
 
-def stage_gate(a: argparse.Namespace) -> None:
+def stage_context_gate(a: argparse.Namespace) -> None:
     if not a.context_gate:
-        raise SystemExit("the gate stage makes the --context-gate checkpoint: add --context-gate")
+        raise SystemExit("the context-gate stage makes the --context-gate checkpoint: add "
+                         "--context-gate")  # fmt: skip
     source, base = checkpoint(ricl_name(ungated(a)), "ricl"), checkpoint(a.base or a.name)
     out = checkpoint(ricl_name(a), "ricl")
     if trained(out):
@@ -606,7 +607,7 @@ def main(argv: list[str] | None = None) -> int:
                         "(ricl-NAME-...-cue-dropP)")  # fmt: skip
     p.add_argument("--context-gate", action="store_true",
                    help="the RICL-VLA with a context gate over the base (model.gate), made by "
-                        "the gate stage (ricl-NAME-...-gate)")  # fmt: skip
+                        "the context-gate stage (ricl-NAME-...-gate)")  # fmt: skip
     p.add_argument("--ricl-no-interpolation", action="store_true",
                    help="the ricl stage trains and serves without the interpolation layer: "
                         "the network's chunk is served as it is (ricl-NAME-...-noint)")  # fmt: skip
@@ -679,7 +680,7 @@ def main(argv: list[str] | None = None) -> int:
                          "--ricl-chunk-head relative, or drop --ricl-source")  # fmt: skip
     os.environ.setdefault("MUJOCO_GL", "egl")
     runners = {"demos": stage_demos, "train": stage_train, "evaluate": stage_evaluate,
-               "ricl": stage_ricl, "gate": stage_gate, "calibrate": stage_calibrate,
+               "ricl": stage_ricl, "context-gate": stage_context_gate, "calibrate": stage_calibrate,
                "in-context": stage_in_context,
                "finetune": stage_finetune, "ablation": stage_ablation,
                "no-loss": stage_no_loss}  # fmt: skip

@@ -896,10 +896,10 @@ def test_mastery_gates_the_relative_head_over_the_base_in_its_own_checkpoint(
             "--ricl-chunk-head", "relative", "--object-cue", "--ricl-no-interpolation",
             "--ricl-source", "src"]  # fmt: skip
     with pytest.raises(SystemExit, match="add --context-gate"):
-        mastery.main([*args, "--stages", "gate"])
+        mastery.main([*args, "--stages", "context-gate"])
     with pytest.raises(SystemExit, match="add --object-cue"):
         mastery.main([a for a in args if a != "--object-cue"] + ["--context-gate"])
-    mastery.main([*args, "--context-gate", "--stages", "ricl", "gate"])
+    mastery.main([*args, "--context-gate", "--stages", "ricl", "context-gate"])
     (gate,) = commands  # the ricl stage's checkpoint is finished: only the gate is made
     assert gate[2:4] == ["model.train", "gate"]
     assert gate[gate.index("--ricl") + 1].endswith(cue_run)
@@ -907,5 +907,5 @@ def test_mastery_gates_the_relative_head_over_the_base_in_its_own_checkpoint(
     assert gate[gate.index("--out") + 1].endswith(f"{cue_run}-gate")
     finished.add(f"{cue_run}-gate")
     commands.clear()
-    mastery.main([*args, "--context-gate", "--stages", "gate"])
+    mastery.main([*args, "--context-gate", "--stages", "context-gate"])
     assert commands == []  # made once
