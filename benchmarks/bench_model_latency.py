@@ -1,7 +1,7 @@
 """Server-side infer latency of the RICL-VLA vs its base VLA, through the real server.
 
     python -m benchmarks.bench_model_latency --ricl CKPT --base CKPT --task-demos DIR/<task> \
-        [--queries 200] [--threads 2]
+        [--queries 200] [--threads 2] [--buffer-from DIR/<other task>]
 
 For each checkpoint: start the FastAPI app in-process (TestClient), create the
 task, upload its demos (the store computes their features); then send one query
@@ -10,6 +10,9 @@ over POST /v1/tasks/<task>/infer to each server in turn, the order swapped every
 query, and read the server's own timing (``server_timing``: encoder, retrieval,
 policy; ``infer_ms`` is their total). Prints p50/p99 per stage, the action tokens
 decoded, RICL / base as a ratio of the p50s and as the median of each query's pair.
+``--buffer-from``: the task's buffer holds that other task's demos instead (under this
+task's id and prompt, as the no-loss check's), where a gated RICL-VLA (model.gate) declines
+its demos and serves the base's chunk: what such a query costs.
 """
 
 from __future__ import annotations
@@ -30,22 +33,31 @@ import torch
 
 from client.wire import packb, unpackb
 from model.data import IMAGE_KEYS, STATE_KEY, read_task
+from model.gate import THRESHOLD
 
 MSGPACK = {"content-type": "application/msgpack"}
 
 
 @contextmanager
 def served_task(
-    kind: str, checkpoint: Path, task_dir: Path, buffer_demos: int, **settings: Any
+    kind: str,
+    checkpoint: Path,
+    task_dir: Path,
+    buffer_demos: int,
+    buffer_from: Path | None = None,
+    **settings: Any,
 ) -> Iterator[tuple[Any, str, list[dict]]]:
-    """The real app in-process with the task's demos 1.. uploaded; yields the client, the
-    task id and demo 0's steps as observations (three images, state, prompt)."""
+    """The real app in-process with the task's demos 1.. uploaded (``buffer_from``: that
+    folder's demos 1.. instead); yields the client, the task id and demo 0's steps as
+    observations (three images, state, prompt)."""
     from fastapi.testclient import TestClient
 
     from server.app import create_app
     from server.settings import Settings
 
     task_id, prompt, paths = read_task(task_dir)
+    if buffer_from is not None:
+        paths = paths[:1] + read_task(buffer_from)[2][1:]
     demos = []
     for path in paths[: buffer_demos + 1]:
         with np.load(path, allow_pickle=False) as npz:
@@ -91,14 +103,19 @@ def percentiles(values: list[float]) -> dict[str, float]:
 
 
 def run_interleaved(
-    servers: dict[str, Path], task_dir: Path, queries: int, warmup: int, buffer_demos: int
+    servers: dict[str, Path],
+    task_dir: Path,
+    queries: int,
+    warmup: int,
+    buffer_demos: int,
+    buffer_from: Path | None = None,
 ) -> tuple[dict[str, list[dict]], dict[str, dict]]:
     """Both servers up at once, each query sent to each in turn (the order swapped every
     query), so that the machine's load drifts hit both alike: per server its replies (in
     query order) and its /v1/info."""
     with contextlib.ExitStack() as stack:
         served = {
-            kind: stack.enter_context(served_task(kind, ckpt, task_dir, buffer_demos))
+            kind: stack.enter_context(served_task(kind, ckpt, task_dir, buffer_demos, buffer_from))
             for kind, ckpt in servers.items()
         }
         replies: dict[str, list[dict]] = {kind: [] for kind in servers}
@@ -133,7 +150,14 @@ def summarise(kind: str, replies: list[dict], info: dict, task_dir: Path, demos:
         "interpolation_weight_mean": float(
             np.mean([r.get("interpolation_weight", 0.0) for r in replies])
         ),
+        # a gated RICL-VLA: the share of queries whose demos it declined (the base's chunk)
+        "declined_share": _declined_share(replies),
     }
+
+
+def _declined_share(replies: list[dict]) -> float | None:
+    gates = [r["context_gate"] for r in replies if "context_gate" in r]
+    return float(np.mean(np.array(gates) < THRESHOLD)) if gates else None
 
 
 def main() -> None:
@@ -147,13 +171,14 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--buffer-demos", type=int, default=19, help="demos in the task")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--buffer-from", type=Path, help="another task's demos in the buffer")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     began = time.time()
     servers = {"ricl": args.ricl, "base": args.base}
     replies, infos = run_interleaved(
-        servers, args.task_demos, args.queries, args.warmup, args.buffer_demos
+        servers, args.task_demos, args.queries, args.warmup, args.buffer_demos, args.buffer_from
     )
     ricl, base = (
         summarise(kind, replies[kind], infos[kind], args.task_demos, args.buffer_demos)
