@@ -164,6 +164,8 @@ def ricl_name(a: argparse.Namespace) -> str:
         parts.append("uf")
     if a.context_gate:
         parts.append("gate")
+        if a.gate_novel_colours:
+            parts.append(f"nc{a.gate_novel_colours:g}")
     return "-".join(parts)
 
 
@@ -268,7 +270,7 @@ def stage_context_gate(a: argparse.Namespace) -> None:
     folders = [str(demo_set.folder) for demo_set in sets(a)]
     run([PYTHON, "-m", "model.train", "gate", "--ricl", str(source), "--base", str(base),
          "--demos", *folders, "--out", str(out), "--cache-dir", str(CACHE),
-         "--threads", str(a.threads)],
+         "--novel-colours", str(a.gate_novel_colours), "--threads", str(a.threads)],
         f"train-gate-{ricl_name(a)}")  # fmt: skip
 
 
@@ -608,6 +610,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--context-gate", action="store_true",
                    help="the RICL-VLA with a context gate over the base (model.gate), made by "
                         "the context-gate stage (ricl-NAME-...-gate)")  # fmt: skip
+    p.add_argument("--gate-novel-colours", type=float, default=0.0, metavar="P",
+                   help="context-gate stage: a share P of its novel-prompt contexts show a "
+                        "random grasp colour (ricl-NAME-...-gate-ncP)")  # fmt: skip
     p.add_argument("--ricl-no-interpolation", action="store_true",
                    help="the ricl stage trains and serves without the interpolation layer: "
                         "the network's chunk is served as it is (ricl-NAME-...-noint)")  # fmt: skip

@@ -175,6 +175,7 @@ def ricl_name(cue: bool = False) -> str:
         ricl_no_interpolation=cue,
         ricl_unfinished_index=False,
         context_gate=False,
+        gate_novel_colours=0.0,
     )
     return mastery.ricl_name(chosen)
 

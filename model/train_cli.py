@@ -217,6 +217,9 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--steps", type=int, default=GateConfig.steps)
     g.add_argument("--batch-size", type=int, default=GateConfig.batch_size)
     g.add_argument("--seed", type=int, default=GateConfig.seed)
+    g.add_argument("--novel-colours", type=float, default=GateConfig.novel_colours,
+                   help="chance that a novel-prompt context's demos show a random grasp "
+                        "colour (model.train_gate.GateConfig)")  # fmt: skip
     g.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE_DIR)
     g.add_argument("--threads", type=int, default=0)
     k = sub.add_parser("calibrate", help="set the interpolation layer's serving lambda")
@@ -254,7 +257,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.command == "gate":
         spec = read_config(args.ricl)["encoder_spec"]
-        cfg = GateConfig(steps=args.steps, batch_size=args.batch_size, seed=args.seed)
+        cfg = GateConfig(steps=args.steps, batch_size=args.batch_size, seed=args.seed,
+                         novel_colours=args.novel_colours)  # fmt: skip
         ckpt = train_gate(args.ricl, args.base, args.demos, args.out,
                           make_encoder(spec, RUNTIME), cfg, cache_dir=args.cache_dir)  # fmt: skip
         print(json.dumps(ckpt.meta.training["gate"], indent=2))

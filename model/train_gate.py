@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from model import cue
 from model.batch import Batch
 from model.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from model.data import load_demos
@@ -46,6 +47,9 @@ class GateConfig:
     weight_decay: float = 0.01
     seed: int = 0
     novel_prompts: int = 256
+    # chance that a novel-prompt context's neighbours show a random grasp colour instead of
+    # their own: a new task's object is one no priming task has, and so is its colour
+    novel_colours: float = 0.0
 
 
 def gated_checkpoint(ricl: Checkpoint, base: Checkpoint) -> Checkpoint:
@@ -93,8 +97,9 @@ def _name(ckpt: Checkpoint) -> str | None:
 class GateData:
     """Contexts of the three kinds for the gate, from a served-retrieval TrainingSet."""
 
-    def __init__(self, data: TrainingSet, novel: np.ndarray) -> None:
+    def __init__(self, data: TrainingSet, novel: np.ndarray, novel_colours: float = 0.0) -> None:
         self.data = data
+        self.novel_colours = novel_colours
         self.novel = torch.from_numpy(np.asarray(novel, np.float32))
         held_out = np.array([i % VALIDATION_EVERY == 0 for i in range(len(data.demos))])
         self.validation_rows = np.flatnonzero(held_out[data.demo_of_row])
@@ -137,7 +142,21 @@ class GateData:
         novel = self.data.batch(rows, generator, plain, tokens=False)
         picks = torch.randint(0, len(self.novel), (len(rows),), generator=generator)
         novel.context.prompts[:, -1] = self.novel[picks]
+        if self.novel_colours > 0:
+            recolour(novel.context.grasp_colours, self.novel_colours, generator)
         return [own, other, novel]
+
+
+def recolour(colours: torch.Tensor | None, chance: float, generator: torch.Generator) -> None:
+    """In place: in a share ``chance`` of the rows of (B, K, 3) grasp colours, every colour
+    a neighbour has becomes one random colour (uniform RGB, in model.cue's colour space)."""
+    if colours is None:
+        return
+    rows = torch.rand(len(colours), generator=generator) < chance
+    rgb = torch.rand(int(rows.sum()), 3, generator=generator).numpy()
+    replacement = torch.from_numpy(cue.colour_space(rgb))[:, None]
+    chosen = colours[rows]
+    colours[rows] = torch.where(torch.isfinite(chosen), replacement.expand_as(chosen), chosen)
 
 
 LABELS = torch.tensor([1.0, 0.0, 1.0])
@@ -191,7 +210,7 @@ def train_gate(
     assert data.query_features is not None
     data.features = data.query_features[:, 0].copy()
     novel = prompt_inputs(novel_prompts(cfg.novel_prompts, cfg.seed), "minilm", None)
-    gate_data = GateData(data, novel)
+    gate_data = GateData(data, novel, cfg.novel_colours)
     model = ckpt.model
     model.requires_grad_(False)
     assert model.context_gate is not None

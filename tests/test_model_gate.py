@@ -194,3 +194,20 @@ def assert_a_predictor_serves_the_gate(gated, demos_dir: Path) -> None:
     prediction = predictor.predict([query], [neighbours])[0]
     assert prediction.context_gate is not None and 0.0 <= prediction.context_gate <= 1.0
     assert np.isfinite(prediction.actions).all()
+
+
+def test_recolouring_gives_a_row_one_new_colour_and_keeps_a_missing_one_missing() -> None:
+    from model.train_gate import recolour
+
+    colours = torch.stack([torch.full((3, 3), 5.0), torch.full((3, 3), 7.0)])
+    colours[1, 2] = float("nan")  # a neighbour that grasps nothing
+    untouched = colours.clone()
+    recolour(colours, 0.0, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(colours, untouched, equal_nan=True)
+    recolour(colours, 1.0, torch.Generator().manual_seed(0))
+    assert torch.isnan(colours[1, 2]).all() and torch.isfinite(colours[1, :2]).all()
+    for row in colours:
+        present = row[torch.isfinite(row).all(-1)]
+        assert (present == present[0]).all()  # one colour per row
+    assert not torch.allclose(colours[0], untouched[0])
+    assert not torch.allclose(colours[0, 0], colours[1, 0])
