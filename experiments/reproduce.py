@@ -29,12 +29,15 @@ what is done, training resumes):
               training again
   cue-demos   the cue head's reduced priming set: 5 demos per task and set (demos/r-*, the
               same seeds as demos')
-  cue         the served RICL-VLA (v3r-cue): a relative chunk head that reads the object
-              cue (model.cue), trained alone onto ricl's network for 20 epochs, served
+  cue         the cue head (v3r-cue): a relative chunk head that reads the object cue
+              (model.cue), trained alone onto ricl's network for 20 epochs, served
               without the interpolation layer (with it, replay; measured in
               docs/RESULTS.md) and with each task's index leaving out every demo's steps
               after its last release (RICL_INDEX_FINISHED_STEPS=false; the cue stages'
               evaluations *-unfin)
+  context-gate  the served RICL-VLA: the cue head with a context gate (model.gate) over
+              the base (v3t), trained on the same demos; where it says a task's demos do
+              not show what the prompt asks, the base's chunk is served
   in-context  every held-out task: 20 clean demos uploaded over REST to RICL and
               retrieve-and-play (same retrieval encoder and buffer, both without the
               finished steps), the base (v3t) shown
@@ -42,7 +45,7 @@ what is done, training resumes):
   finetune    base-finetuned and ricl-finetuned on each held-out task's 20 demos
   ablation    ricl-5demos, ricl-10demos (the in-context stage's RICL is the 20)
   no-loss     RICL on the priming tasks with another task's demos in each buffer, 10 episodes
-  ship        the cue head's RICL-VLA -> checkpoints/ricl-default, serving its chunk head
+  ship        the gated cue head's RICL-VLA -> checkpoints/ricl-default, serving its chunk head
   figures     docs/results.json, docs/results/*.png (calibration.png among them), rollout
               gifs, tables.md
 
@@ -94,6 +97,7 @@ RECIPE = (
     "--retrieval-camera", RETRIEVAL_CAMERA, "--context-demos", "20",
     "--calibration-tasks", *CALIBRATION_TASKS,
 )  # fmt: skip
+GATE_NOVEL_COLOURS = 0.5  # model.train gate --novel-colours: chosen in docs/RESULTS.md
 # the served head: trained onto ricl's network from a reduced priming set (CUE_NAME's demos),
 # compared with RECIPE's base
 CUE_NAME = "r"
@@ -103,7 +107,7 @@ CUE_RECIPE = (
     "--ricl-epochs", "20", "--ricl-lambda", f"{RICL_LAMBDA:g}",
     "--retrieval-camera", RETRIEVAL_CAMERA, "--context-demos", "20",
     "--ricl-chunk-head", "relative", "--object-cue", "--ricl-no-interpolation",
-    "--unfinished-index",
+    "--unfinished-index", "--context-gate", "--gate-novel-colours", f"{GATE_NOVEL_COLOURS:g}",
 )  # fmt: skip
 SHIPPED = REPO / "checkpoints" / "ricl-default"
 # reproduce's stage -> (mastery's stage, episodes per task and method; None: evaluates none)
@@ -116,6 +120,7 @@ MASTERY_STAGES: dict[str, tuple[str, int | None]] = {
     "calibrate": ("calibrate", None),
     "cue-demos": ("demos", None),
     "cue": ("ricl", None),
+    "context-gate": ("context-gate", None),
     "in-context": ("in-context", HELD_OUT_EPISODES),
     "finetune": ("finetune", HELD_OUT_EPISODES),
     "ablation": ("ablation", HELD_OUT_EPISODES),
@@ -131,6 +136,7 @@ STAGES = (
     "keep",
     "cue-demos",
     "cue",
+    "context-gate",
     "in-context",
     "finetune",
     "ablation",
@@ -139,7 +145,9 @@ STAGES = (
     "figures",
 )
 # the stages run with CUE_RECIPE (the others with RECIPE)
-CUE_STAGES = ("cue-demos", "cue", "in-context", "finetune", "ablation", "no-loss")
+CUE_STAGES = (
+    "cue-demos", "cue", "context-gate", "in-context", "finetune", "ablation", "no-loss",
+)  # fmt: skip
 # train, train-more, ricl and cue keep what they finish, so a whole run needs no separate keep
 DEFAULT_STAGES = tuple(stage for stage in STAGES if stage != "keep")
 KEPT = REPO / "checkpoints"  # where keep copies the trained networks
@@ -161,9 +169,10 @@ def recipe(stage: str) -> list[str]:
     return [*names, *RECIPE, "--tasks", *priming(), "--unseen", *held_out()]
 
 
-def ricl_name(cue: bool = False) -> str:
+def ricl_name(cue: bool = False, gated: bool = True) -> str:
     """A RICL run's name in mastery's layout: RECIPE's (NAME-lamL-CAMERA), or with ``cue``
-    CUE_RECIPE's (CUE_NAME-lamL-CAMERA-rel-cue-noint)."""
+    CUE_RECIPE's (CUE_NAME-lamL-CAMERA-rel-cue-noint-gate-ncP; without ``gated`` the cue
+    head the context gate is added to, ...-noint)."""
     chosen = argparse.Namespace(
         name=CUE_NAME if cue else NAME,
         ricl_lambda=RICL_LAMBDA,
@@ -174,8 +183,8 @@ def ricl_name(cue: bool = False) -> str:
         cue_dropout=0.0,
         ricl_no_interpolation=cue,
         ricl_unfinished_index=False,
-        context_gate=False,
-        gate_novel_colours=0.0,
+        context_gate=cue and gated,
+        gate_novel_colours=GATE_NOVEL_COLOURS,
     )
     return mastery.ricl_name(chosen)
 
@@ -186,8 +195,13 @@ def transformer_checkpoint() -> Path:
 
 
 def ricl_checkpoint() -> Path:
-    """The served RICL-VLA: CUE_RECIPE's."""
+    """The served RICL-VLA: CUE_RECIPE's, its cue head gated over the base."""
     return mastery.checkpoint(ricl_name(cue=True), "ricl")
+
+
+def cue_checkpoint() -> Path:
+    """The cue head the context gate is added to."""
+    return mastery.checkpoint(ricl_name(cue=True, gated=False), "ricl")
 
 
 def results_dirs() -> dict[str, Path]:
@@ -218,12 +232,13 @@ def mastery_args(stage: str) -> list[str]:
 
 def kept_checkpoints() -> list[Path]:
     """The trainings worth keeping: the base VLA's two passes (the second starts from the
-    first), the RICL-VLA primed from the second and the cue head trained onto that."""
+    first), the RICL-VLA primed from the second and the cue head trained onto that (the
+    served network, gated, is checkpoints/ricl-default; its gate trains in minutes)."""
     return [
         mastery.checkpoint(FIRST_PASS),
         mastery.checkpoint(NAME),
         transformer_checkpoint(),
-        ricl_checkpoint(),
+        cue_checkpoint(),
     ]
 
 
@@ -268,12 +283,14 @@ def restore_gate() -> None:
 def stage_ship() -> None:
     source = ricl_checkpoint()
     if not trained(source):
-        raise SystemExit(f"{source} is not a finished training run; run the cue stage")
+        raise SystemExit(f"{source} is not a finished training run; run the cue and "
+                         "context-gate stages")  # fmt: skip
     staging = SHIPPED.with_name(SHIPPED.name + ".new")
     copy_checkpoint(source, staging)
     run([PYTHON, "-m", "model.train", "serve", str(staging), "--head", SERVED_HEAD,
          "--index-finished", "no", "--reason",
-         "v3r-cue: a relative chunk head reading the object cue, no interpolation layer; "
+         "v3r-cue-gate: a relative chunk head reading the object cue, no interpolation "
+         "layer, gated over the base where a task's demos do not show its prompt's task; "
          "the index without demos' finished steps, which pre-grasp queries mistook for "
          "the approach (experiments.reproduce)"], "ship")  # fmt: skip
     shutil.rmtree(SHIPPED, ignore_errors=True)

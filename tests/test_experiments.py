@@ -33,12 +33,13 @@ def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
     # each network is kept the moment it is trained
     assert [c[c.index("--stages") + 1] for c in calls] == [
         "demos", "train", "keep", "train", "keep", "evaluate", "ricl", "keep", "calibrate",
-        "keep", "demos", "ricl", "keep", "in-context", "finetune", "ablation", "no-loss",
+        "keep", "demos", "ricl", "keep", "context-gate", "in-context", "finetune", "ablation",
+        "no-loss",
     ]  # fmt: skip
     calls = [c for c in calls if c[-1] != "keep"]
     names = [c[c.index("--name") + 1] for c in calls]
     # the first pass, then the base trained on, then the served head trained onto its RICL-VLA
-    assert names == ["s", "s", *["t"] * 4, *[reproduce.CUE_NAME] * 6]
+    assert names == ["s", "s", *["t"] * 4, *[reproduce.CUE_NAME] * 7]
     for argv in calls[2:6]:  # on the first pass's demos and weights, its front end kept
         assert argv[argv.index("--continue-from") + 1] == "s"
         assert "--front-end-steps" not in argv
@@ -47,6 +48,7 @@ def test_reproduce_runs_masterys_recipe_on_the_whole_suite_stage_by_stage(
         assert argv[argv.index("--base") + 1] == "t"
         assert "--object-cue" in argv and "--ricl-no-interpolation" in argv
         assert argv[argv.index("--ricl-chunk-head") + 1] == "relative"
+        assert "--context-gate" in argv  # served gated over the base; the ricl stage trains
     assert calls[1][calls[1].index("--front-end-steps") + 1] == "2000"
     for argv in calls:
         tasks = argv[argv.index("--tasks") + 1 : argv.index("--unseen")]
@@ -67,8 +69,10 @@ def test_reproduce_reads_masterys_layout_for_its_figures_and_ships_its_ricl_run(
 
     assert reproduce.transformer_checkpoint() == mastery.CKPTS / "ricl-t-lam1-wrist"
     name = reproduce.ricl_name(cue=True)
-    assert name == "r-lam1-wrist-rel-cue-noint"
+    assert name == f"r-lam1-wrist-rel-cue-noint-gate-nc{reproduce.GATE_NOVEL_COLOURS:g}"
     assert reproduce.ricl_checkpoint() == mastery.CKPTS / f"ricl-{name}"
+    # the cue head the gate is added to, which the cue stage trains and keep keeps
+    assert reproduce.cue_checkpoint() == mastery.CKPTS / "ricl-r-lam1-wrist-rel-cue-noint"
     dirs = reproduce.results_dirs()
     assert dirs["main"] == mastery.EVAL / f"in-context-{name}-unfin"  # served without finished
     assert dirs["no-loss"] == mastery.EVAL / f"no-loss-{name}-unfin"  # steps in its index
