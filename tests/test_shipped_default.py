@@ -57,6 +57,7 @@ def test_shipped_ricl_serves_a_new_task_from_one_uploaded_demo(
     info = default_server.get("/v1/info").json()
     assert info["policy"] == "ricl" and info["num_neighbours"] == 4
     assert info["checkpoint"] and info["encoder"] == "efficientnet-lite0@160/pool2x2/wrist"
+    assert info["model"]["context_gate"] is True  # the base's chunk where demos do not fit
     assert default_server.put(f"/v1/tasks/{TASK.name}", json={"prompt": TASK.prompt}).is_success
     demo = {k: expert_demo[k] for k in schema.DEMO_KEYS}
     upload = default_server.post(
@@ -78,6 +79,8 @@ def test_shipped_ricl_serves_a_new_task_from_one_uploaded_demo(
     assert reply["neighbours"][0]["step"] == step and reply["neighbours"][0]["distance"] < 0.1
     assert reply["interpolation_weight"] == 0.0
     assert reply["decode_ok"] is True
+    # a held-out task taught by its own demo: the context gate follows them (model.gate)
+    assert reply["context_gate"] > 0.5
     actions = np.asarray(reply["actions"])
     expected = expert_demo[schema.ACTIONS][step : step + schema.HORIZON]
     assert actions.shape == (schema.HORIZON, schema.ACTION_DIM)

@@ -48,6 +48,10 @@ class RiclPolicy:
                 "keypoints_per_camera": cfg.keypoints,
                 "max_action_tokens": cfg.max_action_tokens,
                 "action_vocab": cfg.action_vocab,
+                "chunk_head": cfg.chunk_head,
+                "object_cue": cfg.object_cue,
+                # model.gate: the base's chunk where the demos do not show the prompt's task
+                "context_gate": cfg.context_gate,
             },
             "action_head": self.predictor.head,
             "hide_joints": self.predictor.hide_joints,
