@@ -114,16 +114,23 @@ class GateData:
         tasks = data.task_of_row[pool]
         self.rows_of_task = [pool[tasks == t] for t in range(len(data.prompt_of_task))]
 
-    def other_task_neighbours(self, rows: np.ndarray, generator: torch.Generator) -> np.ndarray:
+    def other_task_neighbours(
+        self, rows: np.ndarray, generator: torch.Generator, among: list[int] | None = None
+    ) -> np.ndarray:
         """(B, K) rows: for each query, the K steps nearest to it (retrieval features) among
-        POOL random steps of one other task, nearest first, as a buffer holding another
-        task's demos under this one's name retrieves (the no-loss check)."""
+        POOL random steps of one other task (``among``: one of these task indices), nearest
+        first, as a buffer holding another task's demos under this one's name retrieves
+        (the no-loss check)."""
         data, k = self.data, self.data.config.num_neighbours
         tasks = len(self.rows_of_task)
         near = np.empty((len(rows), k), np.int64)
         for i, row in enumerate(rows):
-            shift = int(torch.randint(1, tasks, (1,), generator=generator))
-            candidates = self.rows_of_task[(data.task_of_row[row] + shift) % tasks]
+            if among is None:
+                shift = int(torch.randint(1, tasks, (1,), generator=generator))
+                other = (data.task_of_row[row] + shift) % tasks
+            else:
+                other = among[int(torch.randint(0, len(among), (1,), generator=generator))]
+            candidates = self.rows_of_task[other]
             picks = torch.randint(0, len(candidates), (min(POOL, len(candidates)),),
                                   generator=generator).numpy()  # fmt: skip
             chosen = candidates[picks]
@@ -133,12 +140,15 @@ class GateData:
             near[i] = chosen[np.argsort(np.einsum("ij,ij->i", gaps, gaps))[:k]]
         return near
 
-    def batches(self, rows: np.ndarray, generator: torch.Generator) -> list[Batch]:
-        """The three kinds of context for ``rows``, in KINDS order."""
+    def batches(
+        self, rows: np.ndarray, generator: torch.Generator, among: list[int] | None = None
+    ) -> list[Batch]:
+        """The three kinds of context for ``rows``, in KINDS order (``among``: the tasks
+        the other-task kind draws from; default any other)."""
         plain = Augment(shift=False)
         own = self.data.batch(rows, generator, plain, tokens=False)
-        other = self.data.batch(rows, generator, plain, tokens=False,
-                                near=self.other_task_neighbours(rows, generator))  # fmt: skip
+        near = self.other_task_neighbours(rows, generator, among)
+        other = self.data.batch(rows, generator, plain, tokens=False, near=near)
         novel = self.data.batch(rows, generator, plain, tokens=False)
         picks = torch.randint(0, len(self.novel), (len(rows),), generator=generator)
         novel.context.prompts[:, -1] = self.novel[picks]
