@@ -28,6 +28,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 GIF_STRIDE = 3  # keep every 3rd control step (5 Hz) so the gifs stay ~1.5 MB
+# model.gate.THRESHOLD, not imported: the experiments' driver imports no torch (a test checks)
+GATE_THRESHOLD = 0.5
 METHOD_ORDER = ("base", "retrieve-and-play", "ricl", "base-finetuned", "ricl-finetuned")
 
 
@@ -251,11 +253,14 @@ def diagnostics_row(method: str, task: str, queries: list[dict]) -> str:
     failures = sum(1 for q in queries if q.get("decode_ok") is False)
     eights = sum(1 for q in queries if q.get("executed") == 8)
     infer = [q["server_timing"]["infer_ms"] for q in queries if "server_timing" in q]
+    gates = [q["context_gate"] for q in queries if "context_gate" in q]
+    declined = sum(1 for g in gates if g < GATE_THRESHOLD)
     return (
         f"| {method} | {task} | {'/'.join(heads) or '-'} | {len(queries)} | "
         f"{_percentiles(distance, 10, 50, 90)} | {_percentiles(weight, 10, 50, 90, digits=4)} | "
         f"{_percentiles(differs, 10, 50, 90)} | {_share(failures, len(queries))} | "
-        f"{_share(eights, len(queries))} | {_percentiles(infer, 50)} |"
+        f"{_share(eights, len(queries))} | {_share(declined, len(gates)) if gates else '-'} | "
+        f"{_percentiles(infer, 50)} |"
     )
 
 
@@ -264,12 +269,13 @@ def diagnostics_table(main: Path, methods: list[str], tasks: list[str]) -> str:
     step was, how much the interpolation layer leaned on it, how far the network's own
     output was from the neighbour's (tokens head: share of decoded tokens where its argmax
     differs from the copy; chunk head: mean |network - neighbour| of the normalised chunk),
-    and how decoding went."""
+    how decoding went, and with a context gate (model.gate) the queries whose demos it
+    declined (the base's chunk served)."""
     lines = [
         "| method | task | head | queries | nearest distance p10 / p50 / p90 | interpolation "
         "weight p10 / p50 / p90 | network vs neighbour p10 / p50 / p90 | decode failures | "
-        "8-action queries | server infer_ms p50 |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "8-action queries | demos declined (context gate) | server infer_ms p50 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for method in methods:
         every_task: list[dict] = []

@@ -211,3 +211,17 @@ def test_recolouring_gives_a_row_one_new_colour_and_keeps_a_missing_one_missing(
         assert (present == present[0]).all()  # one colour per row
     assert not torch.allclose(colours[0], untouched[0])
     assert not torch.allclose(colours[0, 0], colours[1, 0])
+
+
+def test_the_diagnostics_count_the_queries_whose_demos_the_gate_declined() -> None:
+    from experiments import figures
+
+    assert figures.GATE_THRESHOLD == gate.THRESHOLD
+    queries = [{"context_gate": g} for g in (0.9, 0.2, 0.6, 0.1)]
+    declined = 10  # the column, after the leading empty cell of the markdown row
+
+    def column(row: str) -> str:
+        return row.split("|")[declined].strip()
+
+    assert column(figures.diagnostics_row("ricl", "t", queries)) == "2 (50 %)"
+    assert column(figures.diagnostics_row("replay", "t", [{}])) == "-"  # no gate: no count
