@@ -106,10 +106,8 @@ class GateData:
         self.training_rows = np.flatnonzero(~held_out[data.demo_of_row])
         # every step's retrieval features in row order, widened once (~0.9 GB for 44k steps)
         self.retrieval = np.concatenate([d.retrieval for d in data.demos]).astype(np.float32)  # type: ignore[misc]
-        assert np.array_equal(
-            self.retrieval[len(self.retrieval) - 1],
-            data._retrieval(len(self.retrieval) - 1),
-        )
+        last = len(self.retrieval) - 1  # rows are the demos' steps in order: check the end
+        assert np.array_equal(self.retrieval[last], data._retrieval(last))
         pool = np.unique(data.neighbour_rows[:, 0]) if data.neighbour_rows is not None else []
         tasks = data.task_of_row[pool]
         self.rows_of_task = [pool[tasks == t] for t in range(len(data.prompt_of_task))]
@@ -134,9 +132,7 @@ class GateData:
             picks = torch.randint(0, len(candidates), (min(POOL, len(candidates)),),
                                   generator=generator).numpy()  # fmt: skip
             chosen = candidates[picks]
-            gaps = self.retrieval[chosen].astype(np.float32) - self.retrieval[row].astype(
-                np.float32
-            )
+            gaps = self.retrieval[chosen] - self.retrieval[row]
             near[i] = chosen[np.argsort(np.einsum("ij,ij->i", gaps, gaps))[:k]]
         return near
 
