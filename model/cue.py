@@ -127,12 +127,18 @@ def step_cues(images: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     return np.concatenate([colours, found], -1).astype(np.float32)
 
 
+def stored_grasp_colours(step_cues: np.ndarray) -> np.ndarray:
+    """Stored (..., cameras, STEP_WIDTH) step cues -> (..., 3) float32 grasp colours (NaN:
+    none); every camera's row holds the same colour."""
+    return np.ascontiguousarray(step_cues[..., 0, :3], np.float32)
+
+
 def cue_inputs(query_images: np.ndarray, neighbour_cues: np.ndarray) -> np.ndarray:
     """The query's (B, cameras, S, S, 3) frames and its neighbours' stored (B, K, cameras,
     STEP_WIDTH) cues -> (B, K, INPUT_WIDTH): per neighbour the query's cue searched with that
     neighbour's grasp colour, its offset from the neighbour's own, and whether the colour
     exists (all zeros where it does not)."""
-    colours = neighbour_cues[:, :, 0, :3].astype(np.float32)  # every camera row holds it
+    colours = stored_grasp_colours(neighbour_cues)
     own = neighbour_cues[..., 3:].astype(np.float32)  # (B, K, C, 3)
     found = locate(query_images, colours)  # (B, K, C, 3)
     present = np.isfinite(colours).all(-1)  # (B, K)

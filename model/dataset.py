@@ -160,7 +160,7 @@ class TrainingSet:
         """(B, K, 3) the grasp colours of neighbours ``near`` (NaN: none), for a context gate."""
         if self.step_cues is None:
             return None
-        return torch.from_numpy(np.ascontiguousarray(self.step_cues[near][:, :, 0, :3]))
+        return torch.from_numpy(cue.stored_grasp_colours(self.step_cues[near]))
 
     def images(self, rows: np.ndarray) -> np.ndarray:
         return np.stack([self.demos[self.demo_of_row[r]].images[self.step_of_row[r]] for r in rows])

@@ -214,11 +214,7 @@ class Predictor:
         features = np.ascontiguousarray(stored[..., : cfg.feature_dim])
         step_cues = stored[..., cfg.feature_dim :]
         cues = torch.from_numpy(cue.cue_inputs(images, step_cues)) if cfg.object_cue else None
-        colours = (
-            torch.from_numpy(np.ascontiguousarray(step_cues[:, :, 0, :3], np.float32))
-            if cfg.object_cue
-            else None
-        )
+        colours = torch.from_numpy(cue.stored_grasp_colours(step_cues)) if cfg.object_cue else None
         chunks = np.stack([[self._neighbour_chunk(n) for n in u] for u in used]) if k else (
             np.zeros((*shape, cfg.horizon, cfg.action_dim), np.float32)
         )  # fmt: skip
