@@ -434,11 +434,15 @@ class RiclTransformer(nn.Module):
         """predict_chunk() and, with the context gate, its (B,) probabilities: the rows
         below model.gate.THRESHOLD take the chunk of the query alone (query_alone_chunk)."""
         if self.relative_head is not None:
-            chunk = self.relative_chunk(ctx, self.relative_query_features(ctx))
             if self.context_gate is None:
-                return chunk, None
+                return self.relative_chunk_of(ctx), None
+            # the gate reads no image: decide first, then compute each row's chunk once
             follow = self.gate_logits(ctx).sigmoid()
             declined = follow < THRESHOLD
+            cfg = self.config
+            chunk = torch.empty(len(follow), cfg.horizon, cfg.action_dim, device=follow.device)
+            if (~declined).any():
+                chunk[~declined] = self.relative_chunk_of(_rows(ctx, ~declined))
             if declined.any():
                 chunk[declined] = self.query_alone_chunk(_rows(ctx, declined))
             return chunk, follow
@@ -459,6 +463,10 @@ class RiclTransformer(nn.Module):
         if ctx.query_features is None:
             return self.front_end.camera(ctx.query_images, camera)
         return ctx.query_features[:, camera].float()
+
+    def relative_chunk_of(self, ctx: Context) -> torch.Tensor:
+        """relative_chunk() with the query's features given or computed."""
+        return self.relative_chunk(ctx, self.relative_query_features(ctx))
 
     def gate_logits(self, ctx: Context) -> torch.Tensor:
         """(B,) the context gate's logits that the neighbours show the prompt's task."""

@@ -155,7 +155,7 @@ def _relative_loss(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """compute_loss for relative_head_only: the interpolated chunk's L1, as served."""
     ctx = batch.context
-    chunk = model.relative_chunk(ctx, model.relative_query_features(ctx))
+    chunk = model.relative_chunk_of(ctx)
     chunk_loss = served_chunk_l1(model, chunk, batch, layer_weight(model, batch, d_max))
     return cfg.chunk_loss_weight * chunk_loss, {"chunk_l1": float(chunk_loss.detach())}
 
